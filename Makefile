@@ -1,0 +1,22 @@
+# One command each for a newcomer; both create .venv and install what they need on first use.
+PY ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(VENV)/bin/pip install --upgrade pip
+	# torch 2.13.0 is a CPU build kept on local disk on the project's machines; elsewhere pip
+	# downloads it (CPU wheels: add --index-url for PyTorch's CPU index if you want to avoid CUDA).
+	$(VENV)/bin/pip install torch==2.13.0
+	$(VENV)/bin/pip install -e '.[sb3,test]'
+	touch $(STAMP)
+
+.PHONY: setup test train
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest tests
+
+train: $(STAMP)
+	$(VENV)/bin/wavefront-rl train $(ARGS)

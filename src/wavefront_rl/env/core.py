@@ -1,0 +1,181 @@
+"""The phase-diversity environment as pure JAX functions (gymnax style).
+
+``reset(key, params) -> (obs, state)`` and
+``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
+are pure, jit-able and vmappable over environments and seeds. ``params`` (an
+:class:`~wavefront_rl.env.params.EnvParams`) is static: pass it as a Python object.
+
+Observation layout (float32, length ``2 M^2 + n_actuators``): the in-focus image, then the
+diversity image, each flattened row-major (x fastest), in the configured normalisation, then the
+previous DM command in action units (zeros after a reset). Noisy pixels are clipped to the
+declared bounds (:func:`observation_bounds`).
+
+Action: the *absolute* DM shape in action units, ``d in [-1, 1]^n_actuators``, times
+``params.resolved_action_scale_nm`` nm on Zernike modes Noll 2 .. n_actuators+1. Finite
+out-of-range values are clipped. NaN checks live in the Gymnasium wrappers (a jit-compiled
+function cannot raise); see :func:`validate_action`.
+
+Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
+measured on the noisy image and clipped to [0, 1] (or the noise-free SR with
+``reward_strehl="noise_free"``), so it always lies in [-1, 0].
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ..optics.aberrations import sample_aberrations
+from ..optics.instrument import images_peak_units, normalize_channels, strehl_from_images
+from ..optics.noise import noisy_images
+from .params import EnvParams
+
+#: Declared image bounds, in units of each channel's normalisation peak.
+IMAGE_LOW, IMAGE_HIGH = -1.0, 3.0
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment (add leading axes to batch it).
+
+    Attributes
+    ----------
+    aberration_nm : (n_modes,) float32
+        Static entrance aberration of the episode, nm RMS, Noll 2 ..
+    dm_command : (n_actuators,) float32
+        Last DM command, action units in [-1, 1].
+    time : int32
+        Steps taken in the episode.
+    """
+
+    aberration_nm: jax.Array
+    dm_command: jax.Array
+    time: jax.Array
+
+
+def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` float32 arrays of the observation space."""
+    scale = np.asarray(params.instrument.channel_scale, np.float64)
+    m2 = params.image_size
+    img_low = np.concatenate([np.full(m2, IMAGE_LOW * s) for s in scale])
+    img_high = np.concatenate([np.full(m2, IMAGE_HIGH * s) for s in scale])
+    low = np.concatenate([img_low, -np.ones(params.n_actuators)]).astype(np.float32)
+    high = np.concatenate([img_high, np.ones(params.n_actuators)]).astype(np.float32)
+    return low, high
+
+
+def dm_shape_nm(action, params: EnvParams):
+    """DM shape on all ``n_modes`` modes (nm) of an action in [-1, 1] (zeros beyond n_actuators)."""
+    dm = jnp.asarray(action, jnp.float32) * jnp.float32(params.resolved_action_scale_nm)
+    pad = params.n_modes - params.n_actuators
+    return jnp.pad(dm, [(0, 0)] * (dm.ndim - 1) + [(0, pad)])
+
+
+def perfect_action(aberration_nm, params: EnvParams):
+    """The action that cancels the correctable part of an aberration (may exceed [-1, 1])."""
+    return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
+
+
+def residual_rms_nm(aberration_nm, action, params: EnvParams):
+    """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1])."""
+    res = aberration_nm + dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
+    return jnp.sqrt(jnp.sum(res * res, axis=-1))
+
+
+def observe(key, aberration_nm, action, params: EnvParams):
+    """Images of the pupil ``aberration + DM(action)``: ``(obs, strehl, strehl_measured)``.
+
+    ``action`` must already be clipped. Works for any leading batch shape.
+    """
+    clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
+    noisy = noisy_images(key, clean, params.snr, params.read_noise_e)
+    strehl = strehl_from_images(clean)
+    strehl_measured = strehl_from_images(noisy)
+    img = normalize_channels(params.instrument, noisy)
+    scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
+    img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
+    batch = img.shape[:-3]
+    obs = jnp.concatenate([img.reshape(batch + (-1,)), action.astype(jnp.float32)], axis=-1)
+    return obs, strehl, strehl_measured
+
+
+def reward_from_strehl(strehl):
+    """``-(1 - SR)^(2/5)`` with SR clipped to [0, 1]: always finite, in [-1, 0]."""
+    return -jnp.power(1.0 - jnp.clip(strehl, 0.0, 1.0), 0.4)
+
+
+def sample_screen(key, params: EnvParams, shape: tuple[int, ...] = ()):
+    """Random entrance aberrations ``shape + (n_modes,)`` nm, drawn as the paper's section 4."""
+    return sample_aberrations(
+        key, shape, params.n_modes, params.n_actuators, params.rms_nm, params.psd_exponent,
+        params.wavelength_nm, params.tiptilt_cap_lambda_over_d,
+    )
+
+
+def reset_to(key, aberration_nm, params: EnvParams):
+    """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``."""
+    aberration_nm = jnp.asarray(aberration_nm, jnp.float32)
+    zero = jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32)
+    obs, sr, sr_meas = observe(key, aberration_nm, zero, params)
+    state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32))
+    info = _info(state, sr, sr_meas, params)
+    return obs, state, info
+
+
+def reset(key, params: EnvParams):
+    """Start an episode on a fresh random screen: ``(obs, state)``."""
+    k_screen, k_noise = jax.random.split(key)
+    obs, state, _ = reset_to(k_noise, sample_screen(k_screen, params), params)
+    return obs, state
+
+
+def step(key, state: EnvState, action, params: EnvParams):
+    """Apply the DM command ``action`` and observe.
+
+    Returns ``(obs, state, reward, terminated, truncated, info)``; ``info`` holds ``strehl``
+    (noise-free), ``strehl_measured`` and ``residual_rms_nm``. No automatic reset.
+    """
+    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    obs, sr, sr_meas = observe(key, state.aberration_nm, action, params)
+    state = EnvState(state.aberration_nm, action, state.time + 1)
+    reward = reward_from_strehl(sr if params.reward_strehl == "noise_free" else sr_meas)
+    truncated = state.time >= params.episode_length
+    terminated = jnp.zeros_like(truncated)
+    return obs, state, reward, terminated, truncated, _info(state, sr, sr_meas, params)
+
+
+def _info(state: EnvState, sr, sr_meas, params: EnvParams) -> dict[str, Any]:
+    return {
+        "strehl": sr,
+        "strehl_measured": sr_meas,
+        "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params),
+    }
+
+
+def validate_action(action, params: EnvParams) -> np.ndarray:
+    """Check an action on the host: shape ``(..., n_actuators)`` and finite, else ``ValueError``."""
+    a = np.asarray(action, dtype=np.float32)
+    if a.ndim == 0 or a.shape[-1] != params.n_actuators:
+        raise ValueError(
+            f"action must have shape (..., n_actuators={params.n_actuators}), got {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise ValueError("action must be finite (no NaN or inf); values in [-1, 1], larger are clipped")
+    return a
+
+
+def validate_aberration(aberration_nm, params: EnvParams, batch: tuple[int, ...] = ()) -> np.ndarray:
+    """Check a replayed aberration: shape ``batch + (n_modes,)`` nm and finite, else ``ValueError``."""
+    c = np.asarray(aberration_nm, dtype=np.float32)
+    if c.shape[-1:] != (params.n_modes,) or (batch and c.shape[:-1] != batch):
+        raise ValueError(
+            f"aberration_nm must have shape {batch + (params.n_modes,)} (n_modes={params.n_modes}, "
+            f"nm RMS, Noll 2..{params.n_modes + 1}), got {c.shape}"
+        )
+    if not np.all(np.isfinite(c)):
+        raise ValueError("aberration_nm must be finite (no NaN or inf)")
+    return c

@@ -1,0 +1,184 @@
+"""Environment parameters: one immutable, hashable, validated record.
+
+:class:`EnvParams` is registered as a *static* pytree (it has no array leaves): every field
+fixes array shapes or compile-time constants, so a jit-compiled ``reset``/``step`` is specialised
+to one parameter set and recompiles (once) for another.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+import jax
+
+from ..optics.aberrations import mode_bounds_nm
+from ..optics.instrument import NORMALIZATIONS, Instrument, make_instrument
+
+REWARD_STREHL = ("measured", "noise_free")
+
+
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class EnvParams:
+    """Every parameter of the phase-diversity environment (defaults: the paper's control case).
+
+    Parameters
+    ----------
+    n_modes : int
+        Zernike modes in the entrance aberration, Noll 2 .. n_modes+1 (piston excluded).
+    n_actuators : int
+        Modes the ideal Zernike DM reproduces (the first ``n_actuators`` of them);
+        ``n_actuators <= n_modes``.
+    rms_nm : float
+        RMS (in coefficient space) of the first ``n_actuators`` modes of each screen before the
+        tip/tilt cap, nm. 125 nm is lambda/4 at 500 nm.
+    wavelength_nm : float
+        Observing wavelength, nm.
+    snr : float or None
+        Global SNR of the paper: ``N / sqrt(N + read_noise_e^2)`` for the unaberrated in-focus
+        peak pixel. ``None`` gives noise-free images.
+    read_noise_e : float
+        Gaussian read-out noise, electrons RMS per pixel.
+    episode_length : int
+        Steps per episode; episodes are truncated (never terminated) after it.
+    detector_pixels : int
+        Detector side M in pixels; the optical axis is the centre of pixel (M/2, M/2).
+    pixels_per_lambda_over_d : float
+        Sampling q of the focal plane; 2 is Nyquist.
+    diversity_pv_waves : float
+        Peak-to-valley of the diversity defocus, waves (1 wave = lambda/(2 sqrt 3) RMS).
+    n_pupil : int
+        Pupil samples across the diameter. The default 36 keeps images within 1e-2 (worst case,
+        peak units) of a 512-sample pupil; see ``docs/physics.md``.
+    psd_exponent : float
+        Exponent alpha of the aberration phase PSD ``f^-alpha``, see
+        :mod:`wavefront_rl.optics.aberrations`. The default is calibrated on the paper's own numbers
+        (``scripts/calibrate_psd_exponent.py``, ``docs/physics.md``).
+    tiptilt_cap_lambda_over_d : float
+        Cap on tip and tilt, lambda/D (0.5: ``|c| <= lambda/8``).
+    action_scale_nm : float or None
+        nm of DM command per action unit. ``None``: the largest per-mode bound ``max_i max(c_i)``
+        (paper, section 3.3). See :attr:`resolved_action_scale_nm`.
+    normalization : {"common", "per_image"}
+        ``"common"``: both images divided by the unaberrated in-focus peak (default).
+        ``"per_image"``: each image divided by its own unaberrated peak, which scales the
+        diversity image about 20x.
+    reward_strehl : {"measured", "noise_free"}
+        Strehl used in the reward ``-(1 - SR)^(2/5)``: from the noisy in-focus image (clipped to
+        [0, 1]) or the noise-free one.
+    """
+
+    n_modes: int = 21
+    n_actuators: int = 21
+    rms_nm: float = 125.0
+    wavelength_nm: float = 500.0
+    snr: Optional[float] = 100.0
+    read_noise_e: float = 1.0
+    episode_length: int = 4
+    detector_pixels: int = 16
+    pixels_per_lambda_over_d: float = 2.0
+    diversity_pv_waves: float = 1.0
+    n_pupil: int = 36
+    psd_exponent: float = 1.0
+    tiptilt_cap_lambda_over_d: float = 0.5
+    action_scale_nm: Optional[float] = None
+    normalization: str = "common"
+    reward_strehl: str = "measured"
+
+    def __post_init__(self):
+        validate(self)
+
+    def replace(self, **changes) -> "EnvParams":
+        """A copy with some fields changed (validated); unknown names raise ``TypeError``."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def instrument(self) -> Instrument:
+        """The cached precomputed optics of this configuration."""
+        return make_instrument(
+            n_pupil=self.n_pupil,
+            detector_pixels=self.detector_pixels,
+            pixels_per_lambda_over_d=float(self.pixels_per_lambda_over_d),
+            n_modes=self.n_modes,
+            wavelength_nm=float(self.wavelength_nm),
+            diversity_pv_waves=float(self.diversity_pv_waves),
+            normalization=self.normalization,
+        )
+
+    @property
+    def mode_bounds_nm(self):
+        """Per-mode uniform bounds ``max(c_i)``, nm (see :func:`mode_bounds_nm`)."""
+        return mode_bounds_nm(self.n_modes, self.n_actuators, self.rms_nm, self.psd_exponent)
+
+    @property
+    def resolved_action_scale_nm(self) -> float:
+        """DM nm per action unit: ``action_scale_nm`` or, when ``None``, ``max_i max(c_i)``."""
+        if self.action_scale_nm is not None:
+            return float(self.action_scale_nm)
+        return float(self.mode_bounds_nm.max())
+
+    @property
+    def image_size(self) -> int:
+        return self.detector_pixels * self.detector_pixels
+
+    @property
+    def observation_size(self) -> int:
+        """Two flattened images then the previous DM command."""
+        return 2 * self.image_size + self.n_actuators
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _require(ok: bool, name: str, allowed: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate(p: EnvParams) -> None:
+    """Raise ``ValueError`` naming the first out-of-range parameter and its allowed range."""
+    _require(_is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
+    _require(
+        _is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes,
+        "n_actuators", f"an integer in [1, n_modes={p.n_modes}]", p.n_actuators,
+    )
+    _require(_is_real(p.rms_nm) and p.rms_nm >= 0, "rms_nm", "a finite number >= 0 (nm)", p.rms_nm)
+    _require(_is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
+             "a finite number > 0 (nm)", p.wavelength_nm)
+    _require(p.snr is None or (_is_real(p.snr) and p.snr > 0), "snr",
+             "None (noise-free) or a finite number > 0", p.snr)
+    _require(_is_real(p.read_noise_e) and p.read_noise_e >= 0, "read_noise_e",
+             "a finite number >= 0 (electrons)", p.read_noise_e)
+    _require(_is_int(p.episode_length) and p.episode_length >= 1, "episode_length",
+             "an integer >= 1", p.episode_length)
+    _require(_is_int(p.detector_pixels) and p.detector_pixels >= 2, "detector_pixels",
+             "an integer >= 2", p.detector_pixels)
+    _require(_is_real(p.pixels_per_lambda_over_d) and p.pixels_per_lambda_over_d > 0,
+             "pixels_per_lambda_over_d", "a finite number > 0", p.pixels_per_lambda_over_d)
+    _require(_is_real(p.diversity_pv_waves), "diversity_pv_waves", "a finite number (waves)",
+             p.diversity_pv_waves)
+    _require(_is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
+             p.n_pupil)
+    _require(_is_real(p.psd_exponent) and p.psd_exponent < 4, "psd_exponent",
+             "a finite number < 4 (tip/tilt variance diverges at 4)", p.psd_exponent)
+    _require(_is_real(p.tiptilt_cap_lambda_over_d) and p.tiptilt_cap_lambda_over_d >= 0,
+             "tiptilt_cap_lambda_over_d", "a finite number >= 0", p.tiptilt_cap_lambda_over_d)
+    _require(p.action_scale_nm is None or (_is_real(p.action_scale_nm) and p.action_scale_nm > 0),
+             "action_scale_nm", "None or a finite number > 0 (nm)", p.action_scale_nm)
+    _require(p.normalization in NORMALIZATIONS, "normalization", f"one of {NORMALIZATIONS}",
+             p.normalization)
+    _require(p.reward_strehl in REWARD_STREHL, "reward_strehl", f"one of {REWARD_STREHL}",
+             p.reward_strehl)
+    _require(p.action_scale_nm is not None or p.rms_nm > 0, "action_scale_nm",
+             "set explicitly (> 0) when rms_nm is 0", p.action_scale_nm)

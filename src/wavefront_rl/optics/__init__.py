@@ -1,0 +1,19 @@
+"""Optics: pupil, Zernike basis, MFT imaging, detector noise and the aberration sampler."""
+
+from .aberrations import mode_bounds_nm, power_law_variance, sample_aberrations, tiptilt_cap_nm
+from .instrument import (
+    Instrument,
+    images_peak_units,
+    make_instrument,
+    normalize_channels,
+    pupil_phase,
+    strehl_exact,
+    strehl_from_images,
+)
+from .noise import add_detector_noise, noisy_images, peak_photons
+
+__all__ = [
+    "Instrument", "make_instrument", "images_peak_units", "normalize_channels", "pupil_phase",
+    "strehl_exact", "strehl_from_images", "add_detector_noise", "noisy_images", "peak_photons",
+    "mode_bounds_nm", "power_law_variance", "sample_aberrations", "tiptilt_cap_nm",
+]

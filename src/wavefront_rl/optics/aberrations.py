@@ -1,0 +1,70 @@
+"""Random static aberrations with a power-law spectrum (paper, section 4).
+
+A screen is drawn mode by mode: ``c_i ~ Uniform(-b_i, b_i)`` with per-mode bounds ``b_i``
+proportional to the standard deviation that a phase PSD ``f^-alpha`` gives the Zernike
+coefficients of radial order ``n``::
+
+    var_n  propto  (n + 1) Gamma(n + 1 - alpha / 2) / Gamma(n + 2 + alpha / 2)
+
+(Noll's integral with a general exponent; ``1 / (n (n + 2))`` for ``alpha = 2``, Noll 1976 for
+``alpha = 11 / 3``). Each screen is then rescaled so that its first ``n_actuators`` modes have
+RMS ``rms_nm`` (wavefront RMS is measured in coefficient space, ``sqrt(sum c_i^2)``); further
+modes get the same factor. Finally tip and tilt are capped at ``+-tiptilt_cap_lambda_over_d``
+(0.5 lambda/D is ``|c| <= lambda / 8`` nm RMS), which lowers the RMS of many screens.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.special import gammaln
+
+from .zernike import radial_orders
+
+
+def power_law_variance(n, alpha: float) -> np.ndarray:
+    """Relative variance of a Zernike coefficient of radial order ``n >= 1`` for PSD ``f^-alpha``.
+
+    Valid for ``alpha < 2 n + 2`` (the Gamma function argument must stay positive).
+    """
+    n = np.asarray(n, dtype=np.float64)
+    if np.any(n + 1 - alpha / 2 <= 0):
+        raise ValueError(f"psd_exponent {alpha} too steep for radial order {n.min():g}")
+    return (n + 1) * np.exp(gammaln(n + 1 - alpha / 2) - gammaln(n + 2 + alpha / 2))
+
+
+def mode_bounds_nm(n_modes: int, n_actuators: int, rms_nm: float, psd_exponent: float) -> np.ndarray:
+    """Per-mode bounds ``max(c_i)`` in nm (Noll 2 ..), scaled for the configured RMS.
+
+    The bounds are those of uniform draws whose *expected* RMS over the first ``n_actuators``
+    modes is ``rms_nm`` (``E[c^2] = b^2 / 3``); modes beyond keep the same proportionality.
+    """
+    std = np.sqrt(power_law_variance(radial_orders(n_modes), psd_exponent))
+    k = rms_nm * np.sqrt(3.0 / np.sum(std[:n_actuators] ** 2))
+    return k * std
+
+
+def tiptilt_cap_nm(wavelength_nm: float, cap_lambda_over_d: float = 0.5) -> float:
+    """Largest tip/tilt coefficient (nm RMS) allowed by a cap in lambda/D: ``cap * lambda / 4``."""
+    return cap_lambda_over_d * wavelength_nm / 4.0
+
+
+def sample_aberrations(
+    key,
+    shape: tuple[int, ...],
+    n_modes: int,
+    n_actuators: int,
+    rms_nm: float,
+    psd_exponent: float,
+    wavelength_nm: float,
+    tiptilt_cap_lambda_over_d: float = 0.5,
+):
+    """Draw screens of shape ``shape + (n_modes,)`` in nm RMS (Noll 2 ..), as the module describes."""
+    bounds = jnp.asarray(mode_bounds_nm(n_modes, n_actuators, max(rms_nm, 1e-30), psd_exponent), jnp.float32)
+    c = jax.random.uniform(key, shape + (n_modes,), jnp.float32, -1.0, 1.0) * bounds
+    norm = jnp.sqrt(jnp.sum(c[..., :n_actuators] ** 2, axis=-1, keepdims=True))
+    c = c * (jnp.float32(rms_nm) / jnp.maximum(norm, 1e-30))
+    cap = jnp.float32(tiptilt_cap_nm(wavelength_nm, tiptilt_cap_lambda_over_d))
+    tt = jnp.clip(c[..., :2], -cap, cap)
+    return jnp.concatenate([tt, c[..., 2:]], axis=-1)

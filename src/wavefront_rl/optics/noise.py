@@ -1,0 +1,67 @@
+"""Detector noise: photon (Poisson) noise plus Gaussian read-out noise.
+
+The photon budget follows the paper's definition of the global SNR: the signal-to-noise ratio
+``N / sqrt(N + sigma_ron^2)`` of the brightest pixel of the *unaberrated in-focus* image, where
+``N`` is its expected photo-electron count. Both images receive the same flux.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+#: Expected counts at or above which Poisson noise is drawn from its Gaussian approximation
+#: ``Normal(lam, lam)``; below it the draw is exact (inverse CDF, see :func:`poisson_small`).
+GAUSSIAN_THRESHOLD = 20.0
+#: Number of CDF terms of the exact small-count sampler. ``P(X > 63)`` for ``lam < 20`` is below
+#: 1e-13, so truncating there changes nothing observable.
+_POISSON_TERMS = 64
+
+
+def peak_photons(snr: float, read_noise_e: float) -> float:
+    """Expected counts ``N`` in the unaberrated peak pixel giving ``N / sqrt(N + s^2) = snr``."""
+    s2 = snr * snr
+    return 0.5 * (s2 + math.sqrt(s2 * s2 + 4.0 * s2 * read_noise_e**2))
+
+
+def poisson_small(key, lam):
+    """Exact Poisson draws for small means by inverse-CDF search over a fixed number of terms.
+
+    Branch-free (no while loop), so it vectorises well on a CPU; valid for ``lam`` well below
+    ``_POISSON_TERMS`` (it is only used below :data:`GAUSSIAN_THRESHOLD`).
+    """
+    u = jax.random.uniform(key, lam.shape, lam.dtype)
+    pmf = jnp.exp(-lam)
+    cdf = pmf
+    count = jnp.zeros_like(lam)
+    for k in range(1, _POISSON_TERMS):
+        count = count + (cdf < u)
+        pmf = pmf * lam / k
+        cdf = cdf + pmf
+    return count
+
+
+def add_detector_noise(key, expected_counts, read_noise_e: float):
+    """Measured counts ``Poisson(expected) + Normal(0, read_noise_e)``, elementwise.
+
+    Poisson is exact below :data:`GAUSSIAN_THRESHOLD` expected counts and ``Normal(lam, lam)``
+    at or above it (relative skewness error ``< 1 / sqrt(20)`` of a sigma there).
+    """
+    k_small, k_gauss, k_read = jax.random.split(key, 3)
+    lam = jnp.maximum(expected_counts, 0.0)
+    small = lam < GAUSSIAN_THRESHOLD
+    exact = poisson_small(k_small, jnp.where(small, lam, 0.0))
+    gauss = lam + jnp.sqrt(lam) * jax.random.normal(k_gauss, lam.shape, lam.dtype)
+    photons = jnp.where(small, exact, gauss)
+    return photons + read_noise_e * jax.random.normal(k_read, lam.shape, lam.dtype)
+
+
+def noisy_images(key, images_peak, snr, read_noise_e: float):
+    """Noisy images in in-focus peak units from noise-free ones (``snr=None``: returned as is)."""
+    if snr is None:
+        return images_peak
+    n = peak_photons(float(snr), float(read_noise_e))
+    counts = add_detector_noise(key, images_peak * jnp.float32(n), read_noise_e)
+    return counts / jnp.float32(n)
