@@ -1,0 +1,20 @@
+"""wavefront-rl: focal-plane wavefront correction with model-free reinforcement learning in JAX.
+
+Importing the package registers the Gymnasium environment ``"wavefront_rl/PhaseDiversity-v0"``.
+"""
+
+import gymnasium as _gym
+
+from .env.params import EnvParams
+
+__version__ = "0.1.0"
+__all__ = ["EnvParams", "__version__"]
+
+if "wavefront_rl/PhaseDiversity-v0" not in _gym.registry:
+    _gym.register(
+        id="wavefront_rl/PhaseDiversity-v0",
+        entry_point="wavefront_rl.env.gym_env:PhaseDiversityEnv",
+        vector_entry_point="wavefront_rl.env.gym_env:PhaseDiversityVectorEnv",
+        max_episode_steps=None,
+        disable_env_checker=False,
+    )

@@ -28,3 +28,46 @@ def benchmark_screens(params: EnvParams, n: int = BENCHMARK_SIZE, seed: int = BE
         raise ValueError(f"n must be >= 1, got {n}")
     screen_key, _ = benchmark_keys(seed)
     return sample_screen(screen_key, params, (n,))
+
+
+def evaluate_policy(act, params: EnvParams, screens=None, seed: int = BENCHMARK_SEED) -> dict:
+    """Run a host-side policy for one full episode on each benchmark screen.
+
+    Parameters
+    ----------
+    act : callable
+        ``act(obs) -> actions`` for a batch ``(n_screens, obs_size)`` of observations (numpy in,
+        array-like out), e.g. ``lambda o: sb3_model.predict(o, deterministic=True)[0]``.
+    params : EnvParams
+    screens : array ``(n, n_modes)``, optional
+        Aberrations in nm; default :func:`benchmark_screens` of ``params``.
+    seed : int
+        Seed of the noise realisation (fixed, so every evaluation sees the same noise).
+
+    Returns
+    -------
+    dict
+        ``strehl`` (noise-free, end of episode, per screen), ``strehl_measured``,
+        ``residual_rms_nm`` and ``strehl_per_step`` (``(episode_length, n)``), numpy arrays.
+    """
+    import numpy as np
+
+    from .gym_env import PhaseDiversityVectorEnv
+
+    if screens is None:
+        screens = benchmark_screens(params, seed=seed)
+    screens = np.asarray(screens, np.float32)
+    fields = {f: getattr(params, f) for f in params.field_names()}
+    venv = PhaseDiversityVectorEnv(screens.shape[0], **fields)
+    obs, _ = venv.reset(seed=seed, options={"aberration_nm": screens})
+    per_step = []
+    for _ in range(params.episode_length):
+        obs, _, _, trunc, info = venv.step(np.asarray(act(np.array(obs)), np.float32))
+        per_step.append(info["strehl"])
+        last = info
+    return {
+        "strehl": last["strehl"],
+        "strehl_measured": last["strehl_measured"],
+        "residual_rms_nm": last["residual_rms_nm"],
+        "strehl_per_step": np.stack(per_step),
+    }

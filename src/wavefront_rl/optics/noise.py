@@ -15,9 +15,9 @@ import jax.numpy as jnp
 #: Expected counts at or above which Poisson noise is drawn from its Gaussian approximation
 #: ``Normal(lam, lam)``; below it the draw is exact (inverse CDF, see :func:`poisson_small`).
 GAUSSIAN_THRESHOLD = 20.0
-#: Number of CDF terms of the exact small-count sampler. ``P(X > 63)`` for ``lam < 20`` is below
-#: 1e-13, so truncating there changes nothing observable.
-_POISSON_TERMS = 64
+#: Number of CDF terms of the exact small-count sampler: ``P(X >= 56) < 1e-9`` for ``lam < 20``,
+#: so truncating there changes nothing observable.
+_POISSON_TERMS = 56
 
 
 def peak_photons(snr: float, read_noise_e: float) -> float:
@@ -49,13 +49,15 @@ def add_detector_noise(key, expected_counts, read_noise_e: float):
     Poisson is exact below :data:`GAUSSIAN_THRESHOLD` expected counts and ``Normal(lam, lam)``
     at or above it (relative skewness error ``< 1 / sqrt(20)`` of a sigma there).
     """
-    k_small, k_gauss, k_read = jax.random.split(key, 3)
+    k_small, k_normal = jax.random.split(key)
     lam = jnp.maximum(expected_counts, 0.0)
     small = lam < GAUSSIAN_THRESHOLD
     exact = poisson_small(k_small, jnp.where(small, lam, 0.0))
-    gauss = lam + jnp.sqrt(lam) * jax.random.normal(k_gauss, lam.shape, lam.dtype)
-    photons = jnp.where(small, exact, gauss)
-    return photons + read_noise_e * jax.random.normal(k_read, lam.shape, lam.dtype)
+    # One standard normal per pixel serves both branches, which are exclusive: the read noise
+    # of an exact-Poisson pixel, or photon and read noise together, Normal(0, lam + s^2), above.
+    z = jax.random.normal(k_normal, lam.shape, lam.dtype)
+    read = jnp.float32(read_noise_e)
+    return jnp.where(small, exact + read * z, lam + jnp.sqrt(lam + read * read) * z)
 
 
 def noisy_images(key, images_peak, snr, read_noise_e: float):
