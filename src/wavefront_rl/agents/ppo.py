@@ -1,0 +1,755 @@
+"""Proximal Policy Optimisation in one file (PureJaxRL style), matching Stable-Baselines3 2.x.
+
+The whole algorithm is here, top to bottom: configuration, networks, the Gaussian policy, the
+pure loss / GAE pieces, the rollout with auto-reset, the PPO epochs, the benchmark evaluation and
+the host-side training loop. One call of :func:`update` is one SB3 iteration (``collect_rollouts``
+then ``train``) followed by the paper's benchmark evaluation, jit-compiled as a single XLA
+program (``lax.scan`` over rollout steps, epochs and minibatches) and ``vmap``-ed over seeds.
+
+Behaviour reproduced from SB3 ``PPO`` (``MlpPolicy``, defaults except those of the paper,
+section 3.3: ``n_steps * n_envs = 8000``, ``batch_size = 500``, ``learning_rate`` 1e-3 decayed
+linearly, ``gamma = 0``):
+
+* separate actor and critic MLPs (``net_arch=dict(pi=[64, 64], vf=[64, 64])``), tanh, orthogonal
+  init (gain ``sqrt 2`` hidden, 0.01 action mean, 1 value), zero biases;
+* diagonal Gaussian with a state-independent learned ``log_std`` initialised to 0; sampled
+  actions are clipped to ``[-1, 1]`` for the environment while the *unclipped* action and its
+  log-probability are stored;
+* on truncation ``reward += gamma * V(terminal_obs)``; GAE(lambda) with SB3's done handling;
+* per epoch a fresh permutation of the buffer; per minibatch advantages normalised with the
+  unbiased std (``ddof=1``) plus 1e-8; loss = clipped surrogate ``+ vf_coef * MSE(V, returns)
+  - ent_coef * entropy`` (no value clipping); one global gradient-norm clip (torch's
+  ``clip_grad_norm_``: factor ``max_norm / (norm + 1e-6)`` capped at 1) over all parameters,
+  then Adam (eps 1e-5, SB3's PPO default; betas 0.9, 0.999);
+* learning rate set before each update from SB3's progress remaining, counting the rollout just
+  collected: ``lr = lr0 * (1 - timesteps_done / total_timesteps)``;
+* logged metrics averaged like SB3's logger (``approx_kl`` over the last epoch only).
+
+Known differences from SB3: random numbers (JAX threefry, not numpy/torch); the learning rate
+of a last, partial update is clamped at 0 (SB3 would make it negative when ``total_timesteps`` is
+not a multiple of the buffer size); no ``target_kl`` early stopping (SB3's default is off).
+
+The environment is synchronous: every environment of every seed starts together and the
+episodes have a fixed length and never terminate, so all environments truncate on the same step.
+The auto-reset therefore runs under a ``lax.cond`` on that shared step (costing one extra
+observation every ``episode_length`` steps instead of every step).
+
+Typical use::
+
+    from wavefront_rl.agents import ppo
+    from wavefront_rl.env.params import EnvParams
+
+    state = ppo.init([0, 1, 2], EnvParams(), ppo.PPOConfig())
+    state, history = ppo.train(state, callback=lambda s, m: print(m["bench_strehl_mean"]))
+    action = ppo.act(ppo.seed_params(state, 0), images, previous_command)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from ..env import core
+from ..env.benchmark import benchmark_keys, benchmark_screens
+from ..env.params import EnvParams
+
+LR_SCHEDULES = ("linear", "constant")
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: the paper's, i.e. SB3's PPO defaults except where noted).
+
+    Parameters
+    ----------
+    num_envs : int
+        Parallel environments per seed (SB3 ``n_envs``). Default 80.
+    num_steps : int
+        Steps per environment per rollout (SB3 ``n_steps``). Default 100, so the rollout buffer
+        holds ``num_envs * num_steps = 8000`` transitions (paper). 80 x 100 keeps the batched
+        environment step large enough to vectorise well while leaving whole episodes (100 is a
+        multiple of the default ``episode_length`` 4, though this is not required).
+    minibatch_size : int
+        Transitions per gradient step (SB3 ``batch_size``); must divide the buffer. Default 500.
+    n_epochs : int
+        Passes over the buffer per update. Default 10.
+    learning_rate : float
+        Initial Adam learning rate ``lr0``. Default 1e-3.
+    lr_schedule : {"linear", "constant"}
+        ``"linear"``: ``lr0 * (1 - timesteps_done / total_timesteps)`` (SB3 progress remaining,
+        paper); ``"constant"``: ``lr0``.
+    gamma : float
+        Discount in [0, 1]. Default 0 (paper).
+    gae_lambda : float
+        GAE lambda in [0, 1]. Default 0.95.
+    clip_range : float
+        PPO ratio clip epsilon, > 0. Default 0.2.
+    vf_coef : float
+        Weight of the value MSE in the loss, >= 0. Default 0.5.
+    ent_coef : float
+        Weight of the entropy bonus, >= 0. Default 0.
+    max_grad_norm : float
+        Global gradient-norm clip over all parameters, > 0. Default 0.5.
+    adam_eps : float
+        Adam epsilon, > 0. Default 1e-5 (what SB3 passes to Adam for PPO).
+    total_timesteps : int
+        Training length in environment steps; sets the learning-rate decay and
+        :attr:`num_updates`. Default 10 000 000 (paper).
+    hidden_sizes : tuple of int
+        Hidden layer widths, the same for actor and critic. Default ``(64, 64)``.
+    log_std_init : float
+        Initial value of the learned ``log_std``. Default 0.
+    normalize_advantage : bool
+        Normalise advantages per minibatch (SB3 default True).
+    """
+
+    num_envs: int = 80
+    num_steps: int = 100
+    minibatch_size: int = 500
+    n_epochs: int = 10
+    learning_rate: float = 1e-3
+    lr_schedule: str = "linear"
+    gamma: float = 0.0
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-5
+    total_timesteps: int = 10_000_000
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    log_std_init: float = 0.0
+    normalize_advantage: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.hidden_sizes, list):
+            object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        _validate_config(self)
+
+    def replace(self, **changes) -> "PPOConfig":
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per rollout, ``num_envs * num_steps`` (SB3's buffer size)."""
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_minibatches(self) -> int:
+        return self.batch_size // self.minibatch_size
+
+    @property
+    def num_updates(self) -> int:
+        """Updates of a full training, ``ceil(total_timesteps / batch_size)`` (SB3's loop)."""
+        return -(-self.total_timesteps // self.batch_size)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_real(v) -> bool:
+    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+            and math.isfinite(v))
+
+
+def _require(ok: bool, name: str, allowed: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{name} must be {allowed}, got {value!r}")
+
+
+def _validate_config(c: PPOConfig) -> None:
+    """Raise ``ValueError`` naming the first bad parameter and its allowed range."""
+    for name in ("num_envs", "num_steps", "n_epochs"):
+        v = getattr(c, name)
+        _require(_is_int(v) and v >= 1, name, "an integer >= 1", v)
+    _require(_is_int(c.minibatch_size) and c.minibatch_size >= 2, "minibatch_size",
+             "an integer >= 2 (advantages are normalised with ddof=1)", c.minibatch_size)
+    _require(c.batch_size % c.minibatch_size == 0, "minibatch_size",
+             f"a divisor of num_envs * num_steps = {c.batch_size}", c.minibatch_size)
+    _require(_is_real(c.learning_rate) and c.learning_rate > 0, "learning_rate",
+             "a finite number > 0", c.learning_rate)
+    _require(c.lr_schedule in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}",
+             c.lr_schedule)
+    for name in ("gamma", "gae_lambda"):
+        v = getattr(c, name)
+        _require(_is_real(v) and 0 <= v <= 1, name, "a number in [0, 1]", v)
+    _require(_is_real(c.clip_range) and c.clip_range > 0, "clip_range", "a finite number > 0",
+             c.clip_range)
+    for name in ("vf_coef", "ent_coef"):
+        v = getattr(c, name)
+        _require(_is_real(v) and v >= 0, name, "a finite number >= 0", v)
+    for name in ("max_grad_norm", "adam_eps"):
+        v = getattr(c, name)
+        _require(_is_real(v) and v > 0, name, "a finite number > 0", v)
+    _require(_is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
+             "total_timesteps", f"an integer in [num_envs * num_steps = {c.batch_size}, 2**31)",
+             c.total_timesteps)
+    _require(isinstance(c.hidden_sizes, tuple) and len(c.hidden_sizes) >= 1
+             and all(_is_int(h) and h >= 1 for h in c.hidden_sizes), "hidden_sizes",
+             "a non-empty tuple of integers >= 1", c.hidden_sizes)
+    _require(_is_real(c.log_std_init), "log_std_init", "a finite number", c.log_std_init)
+    _require(isinstance(c.normalize_advantage, bool), "normalize_advantage", "a bool",
+             c.normalize_advantage)
+
+
+# --------------------------------------------------------------------------------------------
+# Networks and the Gaussian policy
+# --------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """Tanh MLP with SB3's orthogonal init: gain sqrt(2) hidden, ``out_gain`` output, zero bias."""
+
+    hidden_sizes: tuple[int, ...]
+    out_features: int
+    out_gain: float
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden_sizes:
+            x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)),
+                         bias_init=nn.initializers.zeros)(x)
+            x = jnp.tanh(x)
+        return nn.Dense(self.out_features, kernel_init=nn.initializers.orthogonal(self.out_gain),
+                        bias_init=nn.initializers.zeros)(x)
+
+
+def _mlp_of(net_params, out_gain: float = 1.0) -> MLP:
+    """The :class:`MLP` whose parameters are ``net_params`` (widths read from the kernels)."""
+    kernels = [net_params[f"Dense_{i}"]["kernel"] for i in range(len(net_params))]
+    return MLP(tuple(int(k.shape[-1]) for k in kernels[:-1]), int(kernels[-1].shape[-1]),
+               out_gain)
+
+
+def init_params(key, obs_size: int, action_size: int, cfg: PPOConfig):
+    """Fresh policy parameters ``{"actor", "critic", "log_std"}`` for one seed."""
+    k_actor, k_critic = jax.random.split(key)
+    dummy = jnp.zeros((1, obs_size), jnp.float32)
+    actor = MLP(cfg.hidden_sizes, action_size, 0.01).init(k_actor, dummy)["params"]
+    critic = MLP(cfg.hidden_sizes, 1, 1.0).init(k_critic, dummy)["params"]
+    log_std = jnp.full((action_size,), cfg.log_std_init, jnp.float32)
+    return {"actor": actor, "critic": critic, "log_std": log_std}
+
+
+def policy_mean(params, obs):
+    """Mean action (unclipped) of the actor for observations ``(..., obs_size)``."""
+    return _mlp_of(params["actor"]).apply({"params": params["actor"]}, obs)
+
+
+def value(params, obs):
+    """Critic value ``V(obs)`` for observations ``(..., obs_size)``, shape ``(...)``."""
+    return _mlp_of(params["critic"]).apply({"params": params["critic"]}, obs)[..., 0]
+
+
+def deterministic_action(params, obs):
+    """The evaluation action: the policy mean clipped to ``[-1, 1]``."""
+    return jnp.clip(policy_mean(params, obs), -1.0, 1.0)
+
+
+def act(params, images, previous_command):
+    """Testbed-style controller: DM command in ``[-1, 1]`` from two images and the last command.
+
+    Parameters
+    ----------
+    params : dict
+        One seed's policy parameters (see :func:`seed_params`).
+    images : array, shape ``(..., 2, M, M)``
+        In-focus then diversity image, already normalised (and clipped) like the environment's
+        observation (:func:`wavefront_rl.env.core.observe`).
+    previous_command : array, shape ``(..., n_actuators)``
+        Last DM command in action units (zeros at the start of an episode).
+    """
+    images = jnp.asarray(images, jnp.float32)
+    flat = images.reshape(images.shape[:-3] + (-1,))
+    obs = jnp.concatenate([flat, jnp.asarray(previous_command, jnp.float32)], axis=-1)
+    return deterministic_action(params, obs)
+
+
+def gaussian_log_prob(action, mean, log_std):
+    """Log-density of a diagonal Gaussian, summed over the last axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    """Entropy of a diagonal Gaussian, summed over the last axis."""
+    return jnp.sum(0.5 + 0.5 * math.log(2.0 * math.pi) + log_std, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Pure algorithm pieces (tested against numpy)
+# --------------------------------------------------------------------------------------------
+
+
+def gae(rewards, values, dones, last_value, gamma: float, gae_lambda: float):
+    """GAE(lambda) advantages and returns, SB3's ``compute_returns_and_advantage``.
+
+    Parameters
+    ----------
+    rewards, values, dones : arrays, shape ``(T, ...)``
+        Per step: reward (already bootstrapped on truncation), ``V(obs_t)``, and whether the
+        episode ended *after* step ``t`` (SB3's ``episode_starts[t + 1]``; ``dones`` for the
+        last step).
+    last_value : array, shape ``(...)``
+        ``V`` of the observation following the last step.
+
+    Returns
+    -------
+    advantages, returns : arrays, shape ``(T, ...)``; ``returns = advantages + values``.
+    """
+    not_done = 1.0 - dones.astype(rewards.dtype)
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    deltas = rewards + gamma * next_values * not_done - values
+
+    def back(carry, x):
+        delta, nd = x
+        carry = delta + gamma * gae_lambda * nd * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (deltas, not_done), reverse=True)
+    return adv, adv + values
+
+
+def normalize_advantages(adv, eps: float = 1e-8):
+    """``(adv - mean) / (std + eps)`` with the unbiased std (``ddof=1``), as SB3 (torch.std)."""
+    return (adv - adv.mean()) / (jnp.std(adv, ddof=1) + eps)
+
+
+def ppo_loss_terms(log_prob, old_log_prob, advantages, values, returns, entropy,
+                   clip_range: float, vf_coef: float, ent_coef: float):
+    """PPO loss of one minibatch from its per-sample terms (SB3 ``PPO.train``).
+
+    ``advantages`` are used as given (normalise them first). ``entropy`` is per sample.
+
+    Returns
+    -------
+    loss : scalar
+        ``policy_loss + vf_coef * value_loss - ent_coef * mean(entropy)``.
+    aux : dict
+        ``policy_loss``, ``value_loss``, ``entropy`` (mean), ``approx_kl``
+        (``mean(exp(r) - 1 - r)``, ``r`` the log-ratio) and ``clip_fraction``.
+    """
+    log_ratio = log_prob - old_log_prob
+    ratio = jnp.exp(log_ratio)
+    surrogate = jnp.minimum(advantages * ratio,
+                            advantages * jnp.clip(ratio, 1.0 - clip_range, 1.0 + clip_range))
+    policy_loss = -jnp.mean(surrogate)
+    value_loss = jnp.mean((returns - values) ** 2)
+    mean_entropy = jnp.mean(entropy)
+    loss = policy_loss + vf_coef * value_loss - ent_coef * mean_entropy
+    log_ratio = jax.lax.stop_gradient(log_ratio)
+    ratio = jax.lax.stop_gradient(ratio)
+    aux = {
+        "policy_loss": policy_loss,
+        "value_loss": value_loss,
+        "entropy": mean_entropy,
+        "approx_kl": jnp.mean((jnp.exp(log_ratio) - 1.0) - log_ratio),
+        "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > clip_range).astype(jnp.float32)),
+    }
+    return loss, aux
+
+
+def learning_rate_at(update_index, cfg: PPOConfig):
+    """Learning rate of update ``update_index`` (0-based), SB3 progress-remaining semantics.
+
+    ``lr0 * (1 - (update_index + 1) * batch_size / total_timesteps)`` for ``"linear"``
+    (clamped at 0), ``lr0`` for ``"constant"``. Works on ints and (traced) arrays.
+    """
+    if cfg.lr_schedule == "constant":
+        return jnp.float32(cfg.learning_rate) + 0.0 * jnp.asarray(update_index, jnp.float32)
+    done = (jnp.asarray(update_index, jnp.int32) + 1) * cfg.batch_size
+    remaining = jnp.maximum(cfg.total_timesteps - done, 0).astype(jnp.float32)
+    return jnp.float32(cfg.learning_rate) * remaining / jnp.float32(cfg.total_timesteps)
+
+
+def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
+    """torch's ``clip_grad_norm_``: scale by ``min(1, max_norm / (global_norm + 1e-6))``."""
+
+    def init_fn(params):
+        del params
+        return optax.EmptyState()
+
+    def update_fn(updates, state, params=None):
+        del params
+        norm = optax.global_norm(updates)
+        scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+        return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(init_fn, update_fn)
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    """Gradient clip then Adam, with the learning rate injected (``opt_state.hyperparams``)."""
+
+    def chain(learning_rate):
+        return optax.chain(clip_by_global_norm_torch(cfg.max_grad_norm),
+                           optax.adam(learning_rate, b1=0.9, b2=0.999, eps=cfg.adam_eps))
+
+    return optax.inject_hyperparams(chain)(learning_rate=jnp.float32(cfg.learning_rate))
+
+
+# --------------------------------------------------------------------------------------------
+# Train state
+# --------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class TrainState:
+    """Everything needed to resume a run bitwise (leading axis: seeds, once :func:`init`-ed).
+
+    Attributes
+    ----------
+    params : dict
+        ``{"actor", "critic", "log_std"}`` policy parameters.
+    opt_state : optax state
+        Gradient clip + Adam state, with the current learning rate in ``hyperparams``.
+    env_state : EnvState
+        The ``num_envs`` training environments.
+    obs : (num_envs, obs_size) float32
+        Their current observations.
+    key : (2,) uint32
+        Random key of the run (consumed and replaced each update).
+    update : int32
+        Updates done so far; ``timesteps = update * batch_size``.
+    env_params, cfg
+        Static configuration (part of the pytree structure, not leaves).
+    """
+
+    params: Any
+    opt_state: Any
+    env_state: core.EnvState
+    obs: jax.Array
+    key: jax.Array
+    update: jax.Array
+    env_params: EnvParams = struct.field(pytree_node=False)
+    cfg: PPOConfig = struct.field(pytree_node=False)
+
+    @property
+    def num_seeds(self) -> int:
+        return int(self.update.shape[0])
+
+    @property
+    def timesteps(self):
+        """Environment steps done so far, per seed."""
+        return self.update * self.cfg.batch_size
+
+
+def _init_one(key, env_params: EnvParams, cfg: PPOConfig) -> TrainState:
+    k_net, k_env, k_run = jax.random.split(key, 3)
+    params = init_params(k_net, env_params.observation_size, env_params.n_actuators, cfg)
+    opt_state = make_optimizer(cfg).init(params)
+    obs, env_state = jax.vmap(lambda k: core.reset(k, env_params))(
+        jax.random.split(k_env, cfg.num_envs))
+    return TrainState(params, opt_state, env_state, obs, k_run, jnp.zeros((), jnp.int32),
+                      env_params, cfg)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _init_batched(keys, env_params, cfg):
+    return jax.vmap(lambda k: _init_one(k, env_params, cfg))(keys)
+
+
+def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
+         cfg: PPOConfig = PPOConfig()) -> TrainState:
+    """Initial train state of several seeds (leading axis ``len(seeds)``).
+
+    Parameters
+    ----------
+    seeds : sequence of int
+        Distinct non-negative integers; seed ``s`` uses ``jax.random.PRNGKey(s)`` for the
+        network init, the environments and the training randomness.
+    env_params : EnvParams
+    cfg : PPOConfig
+    """
+    seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
+    _require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
+             seeds)
+    _require(all(_is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
+             "integers in [0, 2**32)", seeds)
+    _require(len(set(int(s) for s in seeds)) == len(seeds), "seeds", "distinct", seeds)
+    if not isinstance(env_params, EnvParams):
+        raise TypeError(f"env_params must be an EnvParams, got {type(env_params).__name__}")
+    if not isinstance(cfg, PPOConfig):
+        raise TypeError(f"cfg must be a PPOConfig, got {type(cfg).__name__}")
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    return _init_batched(keys, env_params, cfg)
+
+
+def seed_params(state: TrainState, i: int):
+    """Policy parameters of seed number ``i`` (its position in ``seeds``) of a batched state."""
+    return jax.tree.map(lambda x: x[i], state.params)
+
+
+# --------------------------------------------------------------------------------------------
+# Rollout
+# --------------------------------------------------------------------------------------------
+
+
+class Transition(NamedTuple):
+    """One rollout step of ``num_envs`` environments (stacked to ``(num_steps, num_envs, ...)``)."""
+
+    obs: jax.Array         # observation the action was taken from
+    action: jax.Array      # UNCLIPPED sampled action
+    log_prob: jax.Array    # its log-probability
+    value: jax.Array       # V(obs)
+    reward: jax.Array      # reward, + gamma * V(terminal obs) on truncation
+    raw_reward: jax.Array  # the environment's reward
+    done: jax.Array        # episode ended after this step (terminated or truncated)
+    strehl: jax.Array      # noise-free Strehl after the step
+
+
+def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfig):
+    """Collect ``num_steps`` steps of ``num_envs`` environments with the stochastic policy.
+
+    ``t`` is the (shared) step index within the episode of all environments; it must not carry a
+    batch axis under ``vmap`` (it drives the auto-reset ``lax.cond``).
+
+    Returns ``(traj, env_state, obs, t, last_done)``: the stacked :class:`Transition`, the
+    environments and observations after the last step, and the updated shared step index.
+    """
+    n = cfg.num_envs
+    step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env_params))
+    reset_envs = jax.vmap(lambda k: core.reset(k, env_params))
+
+    def one_step(carry, k):
+        env_state, obs, t = carry
+        k_act, k_step, k_reset = jax.random.split(k, 3)
+        mean = policy_mean(params, obs)
+        log_std = params["log_std"]
+        v = value(params, obs)
+        action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, mean.dtype)
+        log_prob = gaussian_log_prob(action, mean, log_std)
+        next_obs, next_state, reward, terminated, truncated, info = step_envs(
+            jax.random.split(k_step, n), env_state, jnp.clip(action, -1.0, 1.0))
+        done = terminated | truncated
+        t_next = t + 1
+        episode_over = t_next >= env_params.episode_length  # the same for every environment
+
+        def with_reset(_):
+            r = reward
+            if cfg.gamma != 0.0:  # SB3 timeout bootstrap on the terminal observation
+                boot = truncated & ~terminated
+                r = r + jnp.where(boot, cfg.gamma * value(params, next_obs), 0.0)
+            new_obs, new_state = reset_envs(jax.random.split(k_reset, n))
+            sel = lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
+            return (sel(new_obs, next_obs), jax.tree.map(sel, new_state, next_state), r)
+
+        def without_reset(_):
+            return next_obs, next_state, reward
+
+        next_obs, next_state, boot_reward = jax.lax.cond(episode_over, with_reset,
+                                                         without_reset, None)
+        t_next = jnp.where(episode_over, 0, t_next)
+        tr = Transition(obs, action, log_prob, v, boot_reward, reward, done, info["strehl"])
+        return (next_state, next_obs, t_next), tr
+
+    keys = jax.random.split(key, cfg.num_steps)
+    (env_state, obs, t), traj = jax.lax.scan(one_step, (env_state, obs, t), keys)
+    return traj, env_state, obs, t, traj.done[-1]
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmark evaluation
+# --------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _benchmark_constants(env_params: EnvParams):
+    """The 100 benchmark screens and noise key as numpy (computed eagerly, even while tracing)."""
+    with jax.ensure_compile_time_eval():
+        screens = np.asarray(benchmark_screens(env_params))
+        noise_key = np.asarray(benchmark_keys()[1])
+    return screens, noise_key
+
+
+def benchmark_metrics(params, env_params: EnvParams):
+    """Deterministic policy on the fixed benchmark screens for one full episode (one seed).
+
+    Noise (at ``env_params.snr``) comes from keys derived from the benchmark noise key, so every
+    call sees the same realisation: step ``i`` (0 = reset) uses ``fold_in(noise_key, i)`` split
+    over the screens.
+
+    Returns
+    -------
+    dict
+        ``bench_strehl_{mean,median,p25,p75}`` (noise-free end-of-episode Strehl, the paper's
+        score), ``bench_strehl_measured_{...}`` (from the noisy image) and
+        ``bench_strehl_per_step`` ``(episode_length + 1,)``: mean noise-free Strehl after the
+        reset (index 0, before any correction) and after each step.
+    """
+    screens, noise_key = _benchmark_constants(env_params)
+    n = screens.shape[0]
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(noise_key, i), n))(
+        jnp.arange(env_params.episode_length + 1))
+    obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(keys[0], screens)
+
+    def one_step(carry, k):
+        obs, state = carry
+        action = deterministic_action(params, obs)
+        obs, state, _, _, _, info = jax.vmap(lambda kk, s, a: core.step(kk, s, a, env_params))(
+            k, state, action)
+        return (obs, state), (info["strehl"], info["strehl_measured"])
+
+    _, (sr, sr_meas) = jax.lax.scan(one_step, (obs, state), keys[1:])
+    out = {}
+    for name, x in (("bench_strehl", sr[-1]), ("bench_strehl_measured", sr_meas[-1])):
+        p25, p50, p75 = jnp.percentile(x, jnp.array([25.0, 50.0, 75.0]))
+        out.update({f"{name}_mean": x.mean(), f"{name}_median": p50, f"{name}_p25": p25,
+                    f"{name}_p75": p75})
+    out["bench_strehl_per_step"] = jnp.concatenate([info0["strehl"].mean()[None],
+                                                    sr.mean(axis=1)])
+    return out
+
+
+@jax.jit
+def evaluate(state: TrainState):
+    """:func:`benchmark_metrics` of every seed of a batched state (leading axis: seeds)."""
+    return jax.vmap(lambda p: benchmark_metrics(p, state.env_params))(state.params)
+
+
+# --------------------------------------------------------------------------------------------
+# One update: rollout, GAE, epochs of minibatch Adam steps, benchmark
+# --------------------------------------------------------------------------------------------
+
+
+def _loss(params, batch, cfg: PPOConfig):
+    obs, action, old_log_prob, advantages, returns = batch
+    mean = policy_mean(params, obs)
+    log_std = params["log_std"]
+    log_prob = gaussian_log_prob(action, mean, log_std)
+    entropy = jnp.broadcast_to(gaussian_entropy(log_std), log_prob.shape)
+    if cfg.normalize_advantage:
+        advantages = normalize_advantages(advantages)
+    return ppo_loss_terms(log_prob, old_log_prob, advantages, value(params, obs), returns,
+                          entropy, cfg.clip_range, cfg.vf_coef, cfg.ent_coef)
+
+
+def _update_one(state: TrainState, t):
+    """One SB3 iteration for one seed; ``t`` is the shared (unbatched) in-episode step."""
+    cfg, env_params = state.cfg, state.env_params
+    key, k_roll, k_epochs = jax.random.split(state.key, 3)
+    params = state.params
+
+    traj, env_state, obs, _, last_done = rollout(params, state.env_state, state.obs, k_roll, t,
+                                                 env_params, cfg)
+    advantages, returns = gae(traj.reward, traj.value, traj.done, value(params, obs),
+                              cfg.gamma, cfg.gae_lambda)
+
+    # Learning rate for this update, from the timesteps including the rollout just collected.
+    lr = learning_rate_at(state.update, cfg)
+    hyper = dict(state.opt_state.hyperparams, learning_rate=lr)
+    opt_state = state.opt_state._replace(hyperparams=hyper)
+    tx = make_optimizer(cfg)
+
+    flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])
+    data = (flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(advantages),
+            flat(returns))
+
+    def minibatch_step(carry, idx):
+        params, opt_state = carry
+        batch = jax.tree.map(lambda x: x[idx], data)
+        grads, aux = jax.grad(_loss, has_aux=True)(params, batch, cfg)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), aux
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, cfg.batch_size)
+        return jax.lax.scan(minibatch_step, carry,
+                            perm.reshape(cfg.num_minibatches, cfg.minibatch_size))
+
+    (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state),
+                                            jax.random.split(k_epochs, cfg.n_epochs))
+    # aux: (n_epochs, num_minibatches) each. SB3 logs approx_kl of the last epoch only.
+    y, v = returns.ravel(), traj.value.ravel()
+    var_y = jnp.var(y)
+    metrics = {
+        "timesteps": (state.update + 1) * cfg.batch_size,
+        "learning_rate": lr,
+        "train_reward_mean": traj.raw_reward.mean(),
+        "train_strehl_mean": traj.strehl.mean(),
+        "policy_loss": aux["policy_loss"].mean(),
+        "value_loss": aux["value_loss"].mean(),
+        "entropy": aux["entropy"].mean(),
+        "approx_kl": aux["approx_kl"][-1].mean(),
+        "clip_fraction": aux["clip_fraction"].mean(),
+        "explained_variance": jnp.where(var_y == 0, jnp.nan, 1.0 - jnp.var(y - v) / var_y),
+        "std": jnp.exp(params["log_std"]).mean(),
+    }
+    metrics.update(benchmark_metrics(params, env_params))
+    new_state = state.replace(params=params, opt_state=opt_state, env_state=env_state, obs=obs,
+                              key=key, update=state.update + 1)
+    return new_state, metrics
+
+
+@jax.jit
+def update(state: TrainState):
+    """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, benchmark evaluation.
+
+    Parameters
+    ----------
+    state : TrainState
+        Batched over seeds (from :func:`init` or a previous :func:`update`). Not modified.
+
+    Returns
+    -------
+    state : TrainState
+    metrics : dict of arrays, leading axis seeds
+        ``timesteps``, ``learning_rate``, ``train_reward_mean``, ``train_strehl_mean``,
+        ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl``, ``clip_fraction``,
+        ``explained_variance``, ``std`` and the :func:`benchmark_metrics` entries.
+    """
+    # All environments of all seeds are at the same in-episode step (synchronous episodes).
+    t = state.env_state.time[0, 0]
+    return jax.vmap(_update_one, in_axes=(0, None))(state, t)
+
+
+def train(state: TrainState, num_updates: Optional[int] = None,
+          callback: Optional[Callable[[TrainState, dict], Optional[bool]]] = None):
+    """Run :func:`update` repeatedly on the host, with a callback after each update.
+
+    Parameters
+    ----------
+    state : TrainState
+        From :func:`init` or a checkpoint; training continues from ``state.update``.
+    num_updates : int, optional
+        Updates to run now (default: until ``cfg.num_updates``; never beyond it).
+    callback : callable, optional
+        ``callback(state, metrics)`` after each update, with ``metrics`` as numpy arrays
+        (leading axis seeds); return ``False`` to stop early. Use it for progress, logs and
+        checkpoints (``flax.serialization.to_bytes(state)``).
+
+    Returns
+    -------
+    state : TrainState
+    history : list of dict
+        The metrics of each update run, as numpy.
+    """
+    done = int(np.asarray(state.update).max())
+    remaining = max(state.cfg.num_updates - done, 0)
+    if num_updates is not None:
+        _require(_is_int(num_updates) and num_updates >= 0, "num_updates", "an integer >= 0",
+                 num_updates)
+        remaining = min(remaining, num_updates)
+    history = []
+    for _ in range(remaining):
+        state, metrics = update(state)
+        metrics = jax.device_get(metrics)
+        history.append(metrics)
+        if callback is not None and callback(state, metrics) is False:
+            break
+    return state, history
