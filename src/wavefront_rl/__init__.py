@@ -8,7 +8,14 @@ import gymnasium as _gym
 from .env.params import EnvParams
 
 __version__ = "0.1.0"
-__all__ = ["EnvParams", "__version__"]
+__all__ = ["EnvParams", "load_policy", "__version__"]
+
+
+def load_policy(run_dir, seed_index: int = 0):
+    """Load a trained policy from a run directory (see :mod:`wavefront_rl.experiments.policy`)."""
+    from .experiments.policy import load_policy as _load
+
+    return _load(run_dir, seed_index)
 
 if "wavefront_rl/PhaseDiversity-v0" not in _gym.registry:
     _gym.register(

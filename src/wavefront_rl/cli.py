@@ -1,0 +1,120 @@
+"""Command line: ``wavefront-rl train`` and ``wavefront-rl evaluate``.
+
+Examples::
+
+    wavefront-rl train                                   # the paper's reference case, 10 M steps
+    wavefront-rl train --config quick --output runs/quick
+    wavefront-rl train --seeds 0,1,2,3,4 --total-steps 2000000 --set snr=30 --set ppo.gamma=0.5
+    wavefront-rl train --resume runs/reference
+    wavefront-rl evaluate runs/reference --rms-nm 166 --screens 1000 --output eval.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .experiments.config import ConfigError, named_configs, read_config_file, resolve
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip() != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="wavefront-rl", description="Focal-plane wavefront correction with RL.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train PPO agents (default: the paper's reference case)")
+    t.add_argument("--config", default="reference",
+                   help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
+    t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides ppo.total_timesteps)")
+    g = t.add_mutually_exclusive_group()
+    g.add_argument("--seed", type=int, help="a single seed")
+    g.add_argument("--seeds", type=_seeds, help="comma-separated seeds trained together, e.g. 0,1,2,3,4")
+    t.add_argument("--output", type=Path, help="run directory (default runs/<config name>)")
+    t.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any [env] or [ppo] parameter, e.g. --set snr=30 --set ppo.gamma=0.5")
+    t.add_argument("--checkpoint-every", type=int, default=25, help="updates between checkpoints (default 25)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e = sub.add_parser("evaluate", help="score a trained run on the benchmark or fresh screens")
+    e.add_argument("run_dir", type=Path)
+    e.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
+    e.add_argument("--seed", type=int, default=0, help="seed of the fresh screens and their noise")
+    e.add_argument("--rms-nm", type=float, help="evaluate at another aberration RMS (trained action scale kept)")
+    e.add_argument("--snr", type=str, help="evaluate at another SNR ('none' for noise-free)")
+    e.add_argument("--episode-length", type=int, help="evaluate with another episode length")
+    e.add_argument("--output", type=Path, help="JSON file to write (default RUN_DIR/evaluation.json)")
+    return ap
+
+
+def _train(args) -> int:
+    from .experiments import run
+
+    if args.resume is not None:
+        if args.overrides or args.total_steps or args.seed is not None or args.seeds:
+            raise ConfigError("--resume continues a run as configured; it takes no overrides")
+        cfg = run.load_run_config(args.resume)
+        summary = run.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
+                                progress=not args.no_progress)
+        out = args.resume
+    else:
+        seeds = [args.seed] if args.seed is not None else args.seeds
+        cfg = resolve(read_config_file(args.config), args.overrides, seeds, args.total_steps)
+        name = Path(args.config).stem if args.config.endswith(".toml") else args.config
+        out = args.output or Path("runs") / name
+        run.prepare_run_dir(out, cfg)
+        summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+    across = summary["final_benchmark_strehl_across_seeds"]
+    if across:
+        print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "
+              f"(p25 {across['p25']:.4f}, p75 {across['p75']:.4f}) in {summary['wall_s']:.0f} s")
+    return 130 if summary["interrupted"] else 0
+
+
+def _evaluate(args) -> int:
+    from .experiments.policy import evaluate_policy, load_policy
+    from .experiments.run import load_run_config
+
+    cfg = load_run_config(args.run_dir)
+    changes = {}
+    if args.rms_nm is not None:
+        changes["rms_nm"] = args.rms_nm
+    if args.snr is not None:
+        changes["snr"] = None if args.snr.lower() == "none" else float(args.snr)
+    if args.episode_length is not None:
+        changes["episode_length"] = args.episode_length
+    results = []
+    for i, seed in enumerate(cfg.seeds):
+        policy = load_policy(args.run_dir, i)
+        try:
+            p = policy.env_params.replace(**changes)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        r = evaluate_policy(policy, p, args.screens, args.seed)
+        r["seed"] = seed
+        results.append(r)
+        print(f"seed {seed}: SR mean {r['strehl']['mean']:.4f} median {r['strehl']['median']:.4f} "
+              f"(p25 {r['strehl']['p25']:.4f}, p75 {r['strehl']['p75']:.4f}) on {r['screens']}")
+    out = args.output or args.run_dir / "evaluation.json"
+    out.write_text(json.dumps({"run": str(args.run_dir), "results": results}, indent=2, default=str))
+    print(f"wrote {out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _train(args) if args.command == "train" else _evaluate(args)
+    except ConfigError as e:
+        print(f"wavefront-rl: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Runs on disk: configurations, training runs, checkpoints, trained policies and evaluation."""

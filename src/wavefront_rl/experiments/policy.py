@@ -1,0 +1,132 @@
+"""Trained policies outside training: load one in a line, apply it to images, score it.
+
+    >>> from wavefront_rl import load_policy
+    >>> policy = load_policy("runs/reference")          # doctest: +SKIP
+    >>> command_nm = policy.command_nm(in_focus, diversity, previous_command)   # doctest: +SKIP
+
+That is the call a testbed would make: two images (``M x M``, in the run's normalisation, i.e.
+divided by the unaberrated in-focus peak for ``"common"``) and the previous command in action
+units, returning the next absolute DM command.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..agents import ppo
+from ..env import core
+from ..env.benchmark import benchmark_keys, benchmark_screens
+from ..env.params import EnvParams
+from .config import ConfigError, RunConfig
+
+
+class Policy:
+    """A trained deterministic policy (the actor's mean action) and the parameters it was trained on."""
+
+    def __init__(self, params, env_params: EnvParams, seed: int | None = None):
+        self.params = params
+        self.env_params = env_params
+        self.seed = seed
+        self._act = jax.jit(ppo.deterministic_action)
+
+    @property
+    def action_scale_nm(self) -> float:
+        return self.env_params.resolved_action_scale_nm
+
+    def observation(self, in_focus, diversity, previous_command) -> np.ndarray:
+        """The observation vector from two images and the previous command (validated)."""
+        p = self.env_params
+        m = p.detector_pixels
+        imgs = [np.asarray(in_focus, np.float32), np.asarray(diversity, np.float32)]
+        for name, img in zip(("in_focus", "diversity"), imgs):
+            if img.shape != (m, m):
+                raise ValueError(f"{name} must have shape ({m}, {m}), got {img.shape}")
+            if not np.all(np.isfinite(img)):
+                raise ValueError(f"{name} must be finite")
+        prev = core.validate_action(previous_command, p)
+        if prev.shape != (p.n_actuators,):
+            raise ValueError(f"previous_command must have shape ({p.n_actuators},), got {prev.shape}")
+        return np.concatenate([imgs[0].ravel(), imgs[1].ravel(), np.clip(prev, -1, 1)])
+
+    def __call__(self, in_focus, diversity, previous_command) -> np.ndarray:
+        """Next DM command in action units ``[-1, 1]^n_actuators``."""
+        obs = self.observation(in_focus, diversity, previous_command)
+        return np.asarray(self._act(self.params, jnp.asarray(obs)))
+
+    def act_batch(self, obs) -> np.ndarray:
+        """Commands for a batch of observation vectors ``(n, obs_size)``."""
+        return np.asarray(self._act(self.params, jnp.asarray(obs, jnp.float32)))
+
+    def command_nm(self, in_focus, diversity, previous_command) -> np.ndarray:
+        """Next DM command as Zernike coefficients in nm RMS (Noll 2 ..)."""
+        return self(in_focus, diversity, previous_command) * self.action_scale_nm
+
+
+def load_policy(run_dir, seed_index: int = 0) -> Policy:
+    """Load the policy of seed number ``seed_index`` of a run directory's latest checkpoint."""
+    from .run import load_checkpoint, load_run_config
+
+    run_dir = Path(run_dir)
+    cfg = load_run_config(run_dir)
+    if not 0 <= seed_index < len(cfg.seeds):
+        raise ConfigError(f"seed_index must be in [0, {len(cfg.seeds) - 1}], got {seed_index}")
+    state = load_checkpoint(run_dir, cfg)
+    return Policy(ppo.seed_params(state, seed_index), cfg.env, cfg.seeds[seed_index])
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _episode(params, env_params: EnvParams, screens, noise_key):
+    n = screens.shape[0]
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(noise_key, i), n))(
+        jnp.arange(env_params.episode_length + 1))
+    obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(keys[0], screens)
+
+    def one(carry, k):
+        obs, state = carry
+        a = ppo.deterministic_action(params, obs)
+        obs, state, _, _, _, info = jax.vmap(lambda kk, s, aa: core.step(kk, s, aa, env_params))(k, state, a)
+        return (obs, state), info
+
+    _, infos = jax.lax.scan(one, (obs, state), keys[1:])
+    return info0, infos
+
+
+def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
+                    seed: int = 0) -> dict:
+    """Score a policy for one episode per screen: the benchmark (default) or ``n_screens`` fresh ones.
+
+    ``env_params`` defaults to the training ones; the agent's trained action scale is always kept
+    (paper, section 5.4), whatever ``rms_nm`` is evaluated. Returns per-screen arrays and summary
+    statistics of the end-of-episode Strehl (noise-free and measured).
+    """
+    p = env_params or policy.env_params
+    p = p.replace(action_scale_nm=policy.action_scale_nm)
+    if p.n_actuators != policy.env_params.n_actuators or p.observation_size != policy.env_params.observation_size:
+        raise ConfigError("evaluation parameters must keep the trained n_actuators and detector size")
+    if n_screens is None:
+        screens = benchmark_screens(p)
+        noise_key = benchmark_keys()[1]
+    else:
+        if n_screens < 1:
+            raise ValueError(f"n_screens must be >= 1, got {n_screens}")
+        k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
+        screens = core.sample_screen(k_screen, p, (n_screens,))
+    info0, infos = _episode(policy.params, p, screens, noise_key)
+    sr = np.asarray(infos["strehl"])
+    out = {
+        "n_screens": int(sr.shape[1]),
+        "screens": "benchmark" if n_screens is None else f"{n_screens} fresh (seed {seed})",
+        "env": {k: getattr(p, k) for k in p.field_names()},
+        "strehl_initial_mean": float(np.asarray(info0["strehl"]).mean()),
+        "strehl_per_step_mean": [float(x) for x in sr.mean(axis=1)],
+    }
+    for name, x in (("strehl", sr[-1]), ("strehl_measured", np.asarray(infos["strehl_measured"])[-1]),
+                    ("residual_rms_nm", np.asarray(infos["residual_rms_nm"])[-1])):
+        out[name] = {"mean": float(x.mean()), "median": float(np.median(x)),
+                     "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+    return out
