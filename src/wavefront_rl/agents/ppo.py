@@ -212,6 +212,28 @@ def _validate_config(c: PPOConfig) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+def orthogonal_init(gain: float):
+    """Orthogonal kernel initialiser (``torch.nn.init.orthogonal_`` semantics), run on the host.
+
+    A standard-normal matrix is drawn with JAX from ``key`` and orthonormalised with numpy's QR
+    (signs fixed by ``diag(R)``), then scaled by ``gain``. The QR runs in numpy on purpose: XLA's
+    LAPACK custom call inside a vmapped program intermittently deadlocks XLA:CPU in jaxlib
+    0.10.2. Needs a concrete key, so networks are initialised eagerly (see :func:`init_params`).
+    """
+
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = shape
+        z = np.asarray(jax.random.normal(key, (max(rows, cols), min(rows, cols)), jnp.float32),
+                       np.float64)
+        q, r = np.linalg.qr(z)
+        q = q * np.sign(np.diag(r))
+        if rows < cols:
+            q = q.T
+        return jnp.asarray(gain * q, dtype)
+
+    return init
+
+
 class MLP(nn.Module):
     """Tanh MLP with SB3's orthogonal init: gain sqrt(2) hidden, ``out_gain`` output, zero bias."""
 
@@ -222,10 +244,10 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for width in self.hidden_sizes:
-            x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)),
+            x = nn.Dense(width, kernel_init=orthogonal_init(math.sqrt(2.0)),
                          bias_init=nn.initializers.zeros)(x)
             x = jnp.tanh(x)
-        return nn.Dense(self.out_features, kernel_init=nn.initializers.orthogonal(self.out_gain),
+        return nn.Dense(self.out_features, kernel_init=orthogonal_init(self.out_gain),
                         bias_init=nn.initializers.zeros)(x)
 
 
@@ -237,7 +259,7 @@ def _mlp_of(net_params, out_gain: float = 1.0) -> MLP:
 
 
 def init_params(key, obs_size: int, action_size: int, cfg: PPOConfig):
-    """Fresh policy parameters ``{"actor", "critic", "log_std"}`` for one seed."""
+    """Fresh policy parameters ``{"actor", "critic", "log_std"}`` for one seed (eager, host)."""
     k_actor, k_critic = jax.random.split(key)
     dummy = jnp.zeros((1, obs_size), jnp.float32)
     actor = MLP(cfg.hidden_sizes, action_size, 0.01).init(k_actor, dummy)["params"]
@@ -449,19 +471,27 @@ class TrainState:
         return self.update * self.cfg.batch_size
 
 
-def _init_one(key, env_params: EnvParams, cfg: PPOConfig) -> TrainState:
-    k_net, k_env, k_run = jax.random.split(key, 3)
+def _split_seed_key(key):
+    """``(k_net, k_env, k_run)`` of a seed's root key."""
+    return jax.random.split(key, 3)
+
+
+def _init_networks(key, env_params: EnvParams, cfg: PPOConfig):
+    """Parameters and optimiser state of one seed (eager: see :func:`orthogonal_init`)."""
+    k_net, _, _ = _split_seed_key(key)
     params = init_params(k_net, env_params.observation_size, env_params.n_actuators, cfg)
-    opt_state = make_optimizer(cfg).init(params)
-    obs, env_state = jax.vmap(lambda k: core.reset(k, env_params))(
-        jax.random.split(k_env, cfg.num_envs))
-    return TrainState(params, opt_state, env_state, obs, k_run, jnp.zeros((), jnp.int32),
-                      env_params, cfg)
+    return params, make_optimizer(cfg).init(params)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
-def _init_batched(keys, env_params, cfg):
-    return jax.vmap(lambda k: _init_one(k, env_params, cfg))(keys)
+def _init_envs(keys, env_params: EnvParams, cfg: PPOConfig):
+    """Environments, observations and run keys of every seed."""
+    def one(key):
+        _, k_env, k_run = _split_seed_key(key)
+        obs, env_state = jax.vmap(lambda k: core.reset(k, env_params))(
+            jax.random.split(k_env, cfg.num_envs))
+        return env_state, obs, k_run
+    return jax.vmap(one)(keys)
 
 
 def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
@@ -487,7 +517,13 @@ def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
     if not isinstance(cfg, PPOConfig):
         raise TypeError(f"cfg must be a PPOConfig, got {type(cfg).__name__}")
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    return _init_batched(keys, env_params, cfg)
+    # Compute the benchmark screens eagerly now, outside any trace (they are cached).
+    _benchmark_constants(env_params)
+    nets = [_init_networks(k, env_params, cfg) for k in keys]
+    params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *nets)
+    env_state, obs, key = _init_envs(keys, env_params, cfg)
+    update = jnp.zeros((len(seeds),), jnp.int32)
+    return TrainState(params, opt_state, env_state, obs, key, update, env_params, cfg)
 
 
 def seed_params(state: TrainState, i: int):

@@ -195,7 +195,7 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         # the last completed update is a consistent state: keep it
         save_checkpoint(run_dir, last["state"], cfg)
     summary = write_summary(run_dir, cfg, wall0 + time.perf_counter() - t_start, interrupted)
-    if progress and not interrupted:
+    if read_metrics(run_dir):
         plot_learning_curve(run_dir)
     if interrupted:
         print(f"interrupted after update {last['update']}; resume with: wavefront-rl train --resume {run_dir}")

@@ -1,0 +1,86 @@
+"""Command line, run directories, checkpoints, resume and the loaded policy."""
+
+import json
+
+import numpy as np
+import pytest
+
+from wavefront_rl import load_policy
+from wavefront_rl.cli import main
+from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
+from wavefront_rl.experiments.run import read_metrics
+
+TINY = ["--config", "quick", "--total-steps", "4000", "--no-progress",
+        "--set", "ppo.num_envs=8", "--set", "ppo.num_steps=50", "--set", "ppo.minibatch_size=100"]
+
+
+def test_train_writes_a_complete_run(tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", *TINY, "--seeds", "0,1", "--output", str(out)]) == 0
+    for name in ("config.toml", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png"):
+        assert (out / name).is_file(), name
+    rows = read_metrics(out)
+    assert len(rows) == 10 * 2 and {r["seed"] for r in rows} == {"0", "1"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["timesteps"] == 4000
+    assert set(summary["final_benchmark_strehl_per_seed"]) == {"0", "1"}
+    # evaluate on fresh screens at another RMS, keeping the trained action scale
+    assert main(["evaluate", str(out), "--screens", "20", "--rms-nm", "50"]) == 0
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert ev["results"][0]["n_screens"] == 20 and ev["results"][0]["env"]["rms_nm"] == 50.0
+    # the testbed call: two images and the previous command -> next command
+    policy = load_policy(out)
+    cmd = policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3))
+    assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
+    with pytest.raises(ValueError, match="in_focus"):
+        policy(np.zeros((8, 8)), np.zeros((16, 16)), np.zeros(3))
+
+
+def test_resume_is_bitwise_and_metrics_identical(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["train", *TINY, "--seed", "3", "--output", str(a)]) == 0
+    from wavefront_rl.experiments import run
+
+    cfg = resolve(read_config_file("quick"), ["ppo.num_envs=8", "ppo.num_steps=50", "ppo.minibatch_size=100"],
+                  [3], 4000)
+    run.prepare_run_dir(b, cfg)
+    run.train_run(cfg, b, progress=False, max_updates=4, checkpoint_every=2)
+    # pretend a crash after update 4 left extra rows behind the checkpoint: resume must drop them
+    with open(b / "metrics.csv", "a") as f:
+        f.write("5,3,5000,0.0" + ",0" * 14 + "\n")
+    assert main(["train", "--resume", str(b), "--no-progress"]) == 0
+    assert (a / "checkpoint.msgpack").read_bytes() == (b / "checkpoint.msgpack").read_bytes()
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    assert strip(read_metrics(a)) == strip(read_metrics(b))
+
+
+def test_bad_input_one_line_errors(tmp_path, capsys):
+    assert main(["train", "--config", "nonexistent", "--no-progress"]) == 2
+    assert "unknown config 'nonexistent'" in capsys.readouterr().err
+    assert main(["train", *TINY, "--set", "snrr=3", "--output", str(tmp_path / "x")]) == 2
+    assert "did you mean 'snr'" in capsys.readouterr().err
+    assert main(["train", *TINY, "--set", "snr=-1", "--output", str(tmp_path / "x")]) == 2
+    assert "snr must be" in capsys.readouterr().err
+    out = tmp_path / "r"
+    assert main(["train", *TINY, "--output", str(out)]) == 0
+    before = (out / "metrics.csv").read_bytes()
+    assert main(["train", *TINY, "--set", "gamma=0.5", "--output", str(out)]) == 2
+    assert "different run" in capsys.readouterr().err
+    assert (out / "metrics.csv").read_bytes() == before  # nothing overwritten
+    (out / "checkpoint.msgpack").write_bytes(b"not a checkpoint")
+    assert main(["train", "--resume", str(out), "--no-progress"]) == 2
+    assert "corrupt" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path), "--no-progress"]) == 2
+    assert "not a wavefront-rl run directory" in capsys.readouterr().err
+
+
+def test_override_parsing():
+    cfg = resolve(read_config_file("reference"), ["snr=none", "ppo.gamma=0.5", "normalization=per_image"])
+    assert cfg.env.snr is None and cfg.ppo.gamma == 0.5 and cfg.env.normalization == "per_image"
+    # the resolved config round-trips through its TOML, None included
+    import tomllib
+
+    again = resolve(tomllib.loads(cfg.to_toml()))
+    assert again == cfg
+    with pytest.raises(ConfigError, match="unknown parameter"):
+        resolve({}, ["nothing=1"])
