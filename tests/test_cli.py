@@ -84,3 +84,22 @@ def test_override_parsing():
     assert again == cfg
     with pytest.raises(ConfigError, match="unknown parameter"):
         resolve({}, ["nothing=1"])
+
+
+def test_policy_numpy_path_matches_jax(tmp_path):
+    import jax
+
+    from wavefront_rl.agents import ppo
+    from wavefront_rl.env.params import EnvParams
+    from wavefront_rl.experiments.policy import Policy
+
+    p = EnvParams()
+    params = ppo.init_params(jax.random.PRNGKey(1), p.observation_size, p.n_actuators, ppo.PPOConfig())
+    params["actor"]["Dense_2"]["kernel"] = params["actor"]["Dense_2"]["kernel"] * 300  # non-trivial output
+    policy = Policy(params, p)
+    rng = np.random.default_rng(0)
+    a, b, prev = rng.random((16, 16)), rng.random((16, 16)) * 0.05, rng.uniform(-1, 1, 21)
+    fast = policy(a, b, prev)
+    ref = np.asarray(ppo.deterministic_action(params, policy.observation(a, b, prev)))
+    np.testing.assert_allclose(fast, ref, atol=1e-5)
+    assert np.abs(fast).max() > 0.1

@@ -218,10 +218,13 @@ def orthogonal_init(gain: float):
     A standard-normal matrix is drawn with JAX from ``key`` and orthonormalised with numpy's QR
     (signs fixed by ``diag(R)``), then scaled by ``gain``. The QR runs in numpy on purpose: XLA's
     LAPACK custom call inside a vmapped program intermittently deadlocks XLA:CPU in jaxlib
-    0.10.2. Needs a concrete key, so networks are initialised eagerly (see :func:`init_params`).
+    0.10.2. With a traced key it falls back to ``flax.linen.initializers.orthogonal`` (same
+    distribution); :func:`init` initialises networks eagerly, so it never does.
     """
 
     def init(key, shape, dtype=jnp.float32):
+        if isinstance(key, jax.core.Tracer):  # traced (e.g. flax's eval_shape check in apply)
+            return nn.initializers.orthogonal(gain)(key, shape, dtype)
         rows, cols = shape
         z = np.asarray(jax.random.normal(key, (max(rows, cols), min(rows, cols)), jnp.float32),
                        np.float64)

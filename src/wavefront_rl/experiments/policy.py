@@ -33,6 +33,11 @@ class Policy:
         self.env_params = env_params
         self.seed = seed
         self._act = jax.jit(ppo.deterministic_action)
+        # For one observation at a time a numpy forward pass avoids JAX's dispatch cost (the
+        # latency a testbed sees); it is the same tanh MLP, in float32.
+        actor = params["actor"]
+        self._layers = [(np.asarray(actor[f"Dense_{i}"]["kernel"]), np.asarray(actor[f"Dense_{i}"]["bias"]))
+                        for i in range(len(actor))]
 
     @property
     def action_scale_nm(self) -> float:
@@ -55,8 +60,12 @@ class Policy:
 
     def __call__(self, in_focus, diversity, previous_command) -> np.ndarray:
         """Next DM command in action units ``[-1, 1]^n_actuators``."""
-        obs = self.observation(in_focus, diversity, previous_command)
-        return np.asarray(self._act(self.params, jnp.asarray(obs)))
+        x = self.observation(in_focus, diversity, previous_command)
+        for i, (w, b) in enumerate(self._layers):
+            x = x @ w + b
+            if i < len(self._layers) - 1:
+                x = np.tanh(x)
+        return np.clip(x, -1.0, 1.0)
 
     def act_batch(self, obs) -> np.ndarray:
         """Commands for a batch of observation vectors ``(n, obs_size)``."""
