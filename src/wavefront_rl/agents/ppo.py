@@ -76,12 +76,15 @@ class PPOConfig:
     Parameters
     ----------
     num_envs : int
-        Parallel environments per seed (SB3 ``n_envs``). Default 80.
+        Parallel environments per seed (SB3 ``n_envs``). Default 800.
     num_steps : int
-        Steps per environment per rollout (SB3 ``n_steps``). Default 100, so the rollout buffer
-        holds ``num_envs * num_steps = 8000`` transitions (paper). 80 x 100 keeps the batched
-        environment step large enough to vectorise well while leaving whole episodes (100 is a
-        multiple of the default ``episode_length`` 4, though this is not required).
+        Steps per environment per rollout (SB3 ``n_steps``). Default 10, so the rollout buffer
+        holds ``num_envs * num_steps = 8000`` transitions (paper). Only the product is the
+        paper's; the split is free. With ``gamma = 0`` it does not change the algorithm at all
+        (the advantage is ``r - V(s)``); with ``gamma > 0`` it sets how often a partial episode
+        is bootstrapped at the end of a rollout. 800 x 10 rolls out about 20 % faster than
+        80 x 100 on 2 CPU cores (larger batched environment steps, fewer scan iterations);
+        episodes may span rollouts (10 is not a multiple of ``episode_length`` 4), as in SB3.
     minibatch_size : int
         Transitions per gradient step (SB3 ``batch_size``); must divide the buffer. Default 500.
     n_epochs : int
@@ -116,8 +119,8 @@ class PPOConfig:
         Normalise advantages per minibatch (SB3 default True).
     """
 
-    num_envs: int = 80
-    num_steps: int = 100
+    num_envs: int = 800
+    num_steps: int = 10
     minibatch_size: int = 500
     n_epochs: int = 10
     learning_rate: float = 1e-3
@@ -411,7 +414,7 @@ def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
 
     def update_fn(updates, state, params=None):
         del params
-        norm = optax.global_norm(updates)
+        norm = optax.tree.norm(updates)
         scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
 
@@ -678,21 +681,35 @@ def _loss(params, batch, cfg: PPOConfig):
                           entropy, cfg.clip_range, cfg.vf_coef, cfg.ent_coef)
 
 
-def _update_one(state: TrainState, t):
-    """One SB3 iteration for one seed; ``t`` is the shared (unbatched) in-episode step."""
-    cfg, env_params = state.cfg, state.env_params
-    key, k_roll, k_epochs = jax.random.split(state.key, 3)
-    params = state.params
+def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, cfg: PPOConfig):
+    """SB3's ``train()`` for one seed: GAE, then ``n_epochs`` passes of minibatch Adam steps.
 
-    traj, env_state, obs, _, last_done = rollout(params, state.env_state, state.obs, k_roll, t,
-                                                 env_params, cfg)
-    advantages, returns = gae(traj.reward, traj.value, traj.done, value(params, obs),
-                              cfg.gamma, cfg.gae_lambda)
+    Parameters
+    ----------
+    params, opt_state
+        Policy parameters and optimiser state before the update.
+    traj : Transition
+        The rollout, ``(num_steps, num_envs, ...)``.
+    last_value : array ``(num_envs,)``
+        ``V`` of the observations after the rollout.
+    key : PRNG key
+        For the per-epoch permutations.
+    learning_rate : scalar
+        Learning rate of this update (:func:`learning_rate_at`).
 
-    # Learning rate for this update, from the timesteps including the rollout just collected.
-    lr = learning_rate_at(state.update, cfg)
-    hyper = dict(state.opt_state.hyperparams, learning_rate=lr)
-    opt_state = state.opt_state._replace(hyperparams=hyper)
+    Returns
+    -------
+    params, opt_state
+        After the update.
+    aux : dict
+        :func:`ppo_loss_terms` statistics, each ``(n_epochs, num_minibatches)``.
+    returns : array ``(num_steps, num_envs)``
+        GAE returns (targets of the critic).
+    """
+    advantages, returns = gae(traj.reward, traj.value, traj.done, last_value, cfg.gamma,
+                              cfg.gae_lambda)
+    hyper = dict(opt_state.hyperparams, learning_rate=jnp.asarray(learning_rate, jnp.float32))
+    opt_state = opt_state._replace(hyperparams=hyper)
     tx = make_optimizer(cfg)
 
     flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])
@@ -706,14 +723,28 @@ def _update_one(state: TrainState, t):
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), aux
 
-    def epoch(carry, k):
+    def epoch(carry, k):  # a fresh permutation of the whole buffer every epoch
         perm = jax.random.permutation(k, cfg.batch_size)
         return jax.lax.scan(minibatch_step, carry,
                             perm.reshape(cfg.num_minibatches, cfg.minibatch_size))
 
     (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state),
-                                            jax.random.split(k_epochs, cfg.n_epochs))
-    # aux: (n_epochs, num_minibatches) each. SB3 logs approx_kl of the last epoch only.
+                                            jax.random.split(key, cfg.n_epochs))
+    return params, opt_state, aux, returns
+
+
+def _update_one(state: TrainState, t):
+    """One SB3 iteration for one seed; ``t`` is the shared (unbatched) in-episode step."""
+    cfg, env_params = state.cfg, state.env_params
+    key, k_roll, k_epochs = jax.random.split(state.key, 3)
+
+    traj, env_state, obs, _, _ = rollout(state.params, state.env_state, state.obs, k_roll, t,
+                                         env_params, cfg)
+    # Learning rate for this update, from the timesteps including the rollout just collected.
+    lr = learning_rate_at(state.update, cfg)
+    params, opt_state, aux, returns = learn(state.params, state.opt_state, traj,
+                                            value(state.params, obs), k_epochs, lr, cfg)
+
     y, v = returns.ravel(), traj.value.ravel()
     var_y = jnp.var(y)
     metrics = {
@@ -721,6 +752,7 @@ def _update_one(state: TrainState, t):
         "learning_rate": lr,
         "train_reward_mean": traj.raw_reward.mean(),
         "train_strehl_mean": traj.strehl.mean(),
+        # Averaged over every minibatch of every epoch, except approx_kl: the last epoch (SB3).
         "policy_loss": aux["policy_loss"].mean(),
         "value_loss": aux["value_loss"].mean(),
         "entropy": aux["entropy"].mean(),
@@ -769,8 +801,9 @@ def train(state: TrainState, num_updates: Optional[int] = None,
         Updates to run now (default: until ``cfg.num_updates``; never beyond it).
     callback : callable, optional
         ``callback(state, metrics)`` after each update, with ``metrics`` as numpy arrays
-        (leading axis seeds); return ``False`` to stop early. Use it for progress, logs and
-        checkpoints (``flax.serialization.to_bytes(state)``).
+        (leading axis seeds); return ``False`` to stop early (the update already dispatched
+        ahead is then discarded). Use it for progress, logs and checkpoints
+        (``flax.serialization.to_bytes(state)``); it runs while the next update computes.
 
     Returns
     -------
@@ -785,10 +818,16 @@ def train(state: TrainState, num_updates: Optional[int] = None,
                  num_updates)
         remaining = min(remaining, num_updates)
     history = []
-    for _ in range(remaining):
-        state, metrics = update(state)
+    # One update in flight ahead: update k+1 is dispatched (asynchronously) before the metrics of
+    # update k are fetched and the callback runs, so host work overlaps the next computation.
+    # States are never donated, so the callback may keep or serialise the one it receives.
+    pending = update(state) if remaining else None
+    for i in range(remaining):
+        new_state, metrics = pending
+        pending = update(new_state) if i + 1 < remaining else None
         metrics = jax.device_get(metrics)
         history.append(metrics)
+        state = new_state
         if callback is not None and callback(state, metrics) is False:
             break
     return state, history
