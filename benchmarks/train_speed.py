@@ -30,7 +30,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from wavefront_rl.agents import ppo
 from wavefront_rl.env.params import EnvParams
@@ -63,7 +62,8 @@ def main(argv=None):
         cfg = cfg.replace(num_envs=args.num_envs, num_steps=cfg.batch_size // args.num_envs)
     batch = cfg.batch_size
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs "
-          f"({platform.processor() or platform.machine()}); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+          f"({platform.processor() or platform.machine()}); "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"reference case: {env_params.n_modes} modes, SNR {env_params.snr}, episode "
           f"{env_params.episode_length}; buffer {cfg.num_envs} envs x {cfg.num_steps} steps, "
           f"minibatch {cfg.minibatch_size}, {cfg.n_epochs} epochs; {cfg.num_updates} updates")

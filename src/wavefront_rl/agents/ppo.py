@@ -34,6 +34,12 @@ episodes have a fixed length and never terminate, so all environments truncate o
 The auto-reset therefore runs under a ``lax.cond`` on that shared step (costing one extra
 observation every ``episode_length`` steps instead of every step).
 
+XLA:CPU caveat (jaxlib 0.10.2): programs holding LAPACK custom calls (QR) inside ``vmap``, or
+such programs running concurrently, intermittently deadlock (every thread idle, the result never
+ready). The orthogonal init therefore runs its QR in numpy (:func:`orthogonal_init`) and no
+compiled program here contains one. The XLA flag
+``--xla_cpu_enable_concurrency_optimized_scheduler=false`` also avoided the hang in our tests.
+
 Typical use::
 
     from wavefront_rl.agents import ppo
@@ -399,7 +405,7 @@ def learning_rate_at(update_index, cfg: PPOConfig):
     (clamped at 0), ``lr0`` for ``"constant"``. Works on ints and (traced) arrays.
     """
     if cfg.lr_schedule == "constant":
-        return jnp.float32(cfg.learning_rate) + 0.0 * jnp.asarray(update_index, jnp.float32)
+        return jnp.full(jnp.shape(update_index), cfg.learning_rate, jnp.float32)
     done = (jnp.asarray(update_index, jnp.int32) + 1) * cfg.batch_size
     remaining = jnp.maximum(cfg.total_timesteps - done, 0).astype(jnp.float32)
     return jnp.float32(cfg.learning_rate) * remaining / jnp.float32(cfg.total_timesteps)
@@ -558,8 +564,11 @@ class Transition(NamedTuple):
 def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfig):
     """Collect ``num_steps`` steps of ``num_envs`` environments with the stochastic policy.
 
-    ``t`` is the (shared) step index within the episode of all environments; it must not carry a
-    batch axis under ``vmap`` (it drives the auto-reset ``lax.cond``).
+    ``t`` is the step index within the episode shared by all environments: it must equal every
+    ``env_state.time`` (true for states from :func:`init` / :func:`update`) and must not carry a
+    batch axis under ``vmap``, since it drives the auto-reset ``lax.cond``. Truncated
+    environments are reset to fresh screens (``core.reset``); the terminal observation is only
+    used for the ``gamma * V(terminal_obs)`` bootstrap, skipped when ``gamma == 0``.
 
     Returns ``(traj, env_state, obs, t, last_done)``: the stacked :class:`Transition`, the
     environments and observations after the last step, and the updated shared step index.

@@ -170,21 +170,22 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     csv_file = open(run_dir / "metrics.csv", "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_COLUMNS)
     interrupted = False
+    def on_update(state, metrics):
+        u = int(np.asarray(state.update).max())
+        wall = wall0 + time.perf_counter() - t_start
+        writer.writerows(metrics_rows(metrics, cfg.seeds, u, wall))
+        csv_file.flush()
+        last.update(state=state, update=u)
+        if u % checkpoint_every == 0 or u == total:
+            save_checkpoint(run_dir, state, cfg)
+        if bar is not None:
+            bar.update(min(cfg.ppo.batch_size, cfg.ppo.total_timesteps - bar.n))
+            bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
+
     try:
         todo = total - done if max_updates is None else min(total - done, max_updates)
-        for _ in range(todo):
-            state, metrics = ppo.update(state)
-            metrics = jax.device_get(metrics)
-            u = int(np.asarray(state.update).max())
-            wall = wall0 + time.perf_counter() - t_start
-            writer.writerows(metrics_rows(metrics, cfg.seeds, u, wall))
-            csv_file.flush()
-            last.update(state=state, update=u)
-            if u % checkpoint_every == 0 or u == total:
-                save_checkpoint(run_dir, state, cfg)
-            if bar is not None:
-                bar.update(min(cfg.ppo.batch_size, cfg.ppo.total_timesteps - bar.n))
-                bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
+        # ppo.train keeps the next update in flight while this host-side callback runs
+        ppo.train(state, num_updates=todo, callback=on_update)
     except (KeyboardInterrupt, _Interrupted):
         interrupted = True
     finally:

@@ -1,0 +1,1 @@
+"""Agents: the PPO trainer (:mod:`wavefront_rl.agents.ppo`)."""
