@@ -65,7 +65,7 @@ import optax
 from flax import struct
 
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens
+from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
 from ..env.params import EnvParams
 
 LR_SCHEDULES = ("linear", "constant")
@@ -644,19 +644,9 @@ def benchmark_metrics(params, env_params: EnvParams):
         reset (index 0, before any correction) and after each step.
     """
     screens, noise_key = _benchmark_constants(env_params)
-    n = screens.shape[0]
-    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(noise_key, i), n))(
-        jnp.arange(env_params.episode_length + 1))
-    obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(keys[0], screens)
-
-    def one_step(carry, k):
-        obs, state = carry
-        action = deterministic_action(params, obs)
-        obs, state, _, _, _, info = jax.vmap(lambda kk, s, a: core.step(kk, s, a, env_params))(
-            k, state, action)
-        return (obs, state), (info["strehl"], info["strehl_measured"])
-
-    _, (sr, sr_meas) = jax.lax.scan(one_step, (obs, state), keys[1:])
+    info0, infos = run_episode(lambda obs: deterministic_action(params, obs), env_params,
+                               jnp.asarray(screens), jnp.asarray(noise_key))
+    sr, sr_meas = infos["strehl"], infos["strehl_measured"]
     out = {}
     for name, x in (("bench_strehl", sr[-1]), ("bench_strehl_measured", sr_meas[-1])):
         p25, p50, p75 = jnp.percentile(x, jnp.array([25.0, 50.0, 75.0]))

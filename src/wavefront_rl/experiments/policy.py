@@ -20,7 +20,7 @@ import numpy as np
 
 from ..agents import ppo
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens
+from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
 from ..env.params import EnvParams
 from .config import ConfigError, RunConfig
 
@@ -90,19 +90,7 @@ def load_policy(run_dir, seed_index: int = 0) -> Policy:
 
 @functools.partial(jax.jit, static_argnums=(1,))
 def _episode(params, env_params: EnvParams, screens, noise_key):
-    n = screens.shape[0]
-    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(noise_key, i), n))(
-        jnp.arange(env_params.episode_length + 1))
-    obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(keys[0], screens)
-
-    def one(carry, k):
-        obs, state = carry
-        a = ppo.deterministic_action(params, obs)
-        obs, state, _, _, _, info = jax.vmap(lambda kk, s, aa: core.step(kk, s, aa, env_params))(k, state, a)
-        return (obs, state), info
-
-    _, infos = jax.lax.scan(one, (obs, state), keys[1:])
-    return info0, infos
+    return run_episode(lambda obs: ppo.deterministic_action(params, obs), env_params, screens, noise_key)
 
 
 def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
