@@ -24,6 +24,7 @@ VARIANTS = {
     "per_image_normalization": ({"normalization": "per_image"}, {}),
     "psd_exponent_2": ({"psd_exponent": 2.0}, {}),
     "action_scale_x1.5": ({"action_scale_nm": 1.5 * EnvParams().resolved_action_scale_nm}, {}),
+    "action_scale_x0.75": ({"action_scale_nm": 0.75 * EnvParams().resolved_action_scale_nm}, {}),
     "n_pupil_64": ({"n_pupil": 64}, {}),
     "num_envs_8": ({}, {"num_envs": 8, "num_steps": 1000}),
     "num_envs_400": ({}, {"num_envs": 400, "num_steps": 20}),
