@@ -61,7 +61,7 @@ def main():
     sb3_sr = float(evaluate_policy(lambda o: model.predict(o, deterministic=True)[0], params)["strehl"].mean())
 
     print(f"{ours_steps:,} steps, reference case (21 modes, 125 nm, SNR 100), seed {args.seed}")
-    print(f"ours (JAX, 80 envs x 100 steps): {ours_s:8.1f} s  {ours_steps / ours_s:9,.0f} steps/s  benchmark SR {ours_sr:.4f}")
+    print(f"ours (JAX, {cfg.num_envs} envs x {cfg.num_steps} steps, incl. compile): {ours_s:8.1f} s  {ours_steps / ours_s:9,.0f} steps/s  benchmark SR {ours_sr:.4f}")
     print(f"SB3 (DummyVecEnv, {args.sb3_envs} envs):   {sb3_s:8.1f} s  {ours_steps / sb3_s:9,.0f} steps/s  benchmark SR {sb3_sr:.4f}")
     print(f"speed ratio ours / SB3: {sb3_s / ours_s:.1f} x (target >= 5 x)")
 
