@@ -98,7 +98,26 @@ def _host(tree) -> dict[str, Any]:
     return {k: np.asarray(v) for k, v in tree.items()}
 
 
-class PhaseDiversityEnv(gym.Env):
+def _aberration_option(options: dict | None):
+    """The ``aberration_nm`` reset option (or None); any other option is a ``ValueError``."""
+    options = dict(options or {})
+    aberration = options.pop("aberration_nm", None)
+    if options:
+        raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['aberration_nm']")
+    return aberration
+
+
+class _JaxKeyed:
+    """The wrappers' JAX key: each ``reset``/``step`` consumes ``split(key)[1]`` (module docstring)."""
+
+    _key = None
+
+    def _next_key(self):
+        self._key, sub = jax.random.split(self._key)
+        return sub
+
+
+class PhaseDiversityEnv(_JaxKeyed, gym.Env):
     """One phase-diversity wavefront-correction environment (see the module docstring).
 
     Observation: ``Box`` of ``2 M^2 + n_actuators`` float32 (in-focus image, diversity image,
@@ -123,20 +142,13 @@ class PhaseDiversityEnv(gym.Env):
         self._state = None
         self._last_obs = None
 
-    def _next_key(self):
-        self._key, sub = jax.random.split(self._key)
-        return sub
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
         elif self._key is None:
             self._key = jax.random.PRNGKey(int(self.np_random.integers(2**31 - 1)))
-        options = dict(options or {})
-        aberration = options.pop("aberration_nm", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['aberration_nm']")
+        aberration = _aberration_option(options)
         key = self._next_key()
         if aberration is None:
             obs, state, info = self._fns["reset"](key)
@@ -179,7 +191,7 @@ def render_observation(obs, params: EnvParams, zoom: int = 8) -> np.ndarray:
     return (np.stack([gray] * 3, axis=-1) * 255).astype(np.uint8)
 
 
-class PhaseDiversityVectorEnv(gym.vector.VectorEnv):
+class PhaseDiversityVectorEnv(_JaxKeyed, gym.vector.VectorEnv):
     """``num_envs`` environments stepped together by one jit-compiled JAX call.
 
     Autoreset mode ``SAME_STEP`` (declared in ``metadata["autoreset_mode"]``): when an episode
@@ -208,10 +220,6 @@ class PhaseDiversityVectorEnv(gym.vector.VectorEnv):
         self._key = None
         self._state = None
 
-    def _next_key(self):
-        self._key, sub = jax.random.split(self._key)
-        return sub
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             if not isinstance(seed, int):
@@ -220,10 +228,7 @@ class PhaseDiversityVectorEnv(gym.vector.VectorEnv):
             self._np_random, _ = gym.utils.seeding.np_random(seed)
         elif self._key is None:
             self._key = jax.random.PRNGKey(int(np.random.SeedSequence().generate_state(1)[0] >> 1))
-        options = dict(options or {})
-        aberration = options.pop("aberration_nm", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['aberration_nm']")
+        aberration = _aberration_option(options)
         key = self._next_key()
         if aberration is None:
             obs, state, info = self._fns["vec_reset"](key, self.num_envs)
