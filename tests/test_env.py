@@ -55,6 +55,26 @@ def test_reward_finite_and_bounded_even_at_low_snr():
     np.testing.assert_array_equal(o[:, -21:], np.clip(np.asarray(acts), -1, 1))  # previous command
 
 
+@pytest.mark.parametrize("normalization", ["common", "per_image"])
+def test_measured_strehl_is_the_observed_in_focus_maximum(normalization):
+    """strehl_measured = max of the observed in-focus pixels (channel 0 is never rescaled); at
+    SNR 1e4 it is within 2 % of the noise-free SR, at SNR 3 it scatters but stays <= 3."""
+    for snr, tol in ((1e4, 0.02), (3.0, None)):
+        params = EnvParams(snr=snr, normalization=normalization)
+        keys = jax.random.split(jax.random.PRNGKey(4), 128)
+        obs, state = jax.vmap(core.reset, in_axes=(0, None))(keys, params)
+        zero = jnp.zeros((128, params.n_actuators))
+        obs, sr, sr_meas = jax.vmap(lambda k, c, a: core.observe(k, c, a, params))(
+            keys, state.aberration_nm, zero)
+        m2 = params.image_size
+        np.testing.assert_array_equal(np.asarray(sr_meas), np.asarray(obs)[:, :m2].max(axis=1))
+        if tol is not None:
+            np.testing.assert_allclose(np.asarray(sr_meas), np.asarray(sr), rtol=tol)
+        else:
+            assert np.asarray(sr_meas).max() <= core.IMAGE_HIGH
+            assert np.std(np.asarray(sr_meas) - np.asarray(sr)) > 0.05
+
+
 def test_episodes_truncate_and_screens_are_static():
     env = gym.make(ENV_ID, episode_length=3)
     obs, info = env.reset(seed=0)

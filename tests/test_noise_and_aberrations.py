@@ -11,7 +11,39 @@ from wavefront_rl.env.params import EnvParams
 from wavefront_rl.optics.aberrations import mode_bounds_nm, power_law_variance, sample_aberrations
 from wavefront_rl.optics.instrument import make_instrument, pupil_polar
 from wavefront_rl.optics.noise import GAUSSIAN_THRESHOLD, add_detector_noise, noisy_images, peak_photons
+from wavefront_rl.optics.threefry import key_words, threefry2x32, uniform_and_normal
 from wavefront_rl.optics.zernike import radial_orders, zernike_basis
+
+
+def test_threefry_matches_jax():
+    """Our unrolled hash is bit-for-bit JAX's Threefry-2x32 (public jax.extend.random API)."""
+    import jax.extend.random
+
+    for seed in (0, 7, 2**31 - 1):
+        key = jax.random.PRNGKey(seed)
+        lo = jnp.arange(1000, dtype=jnp.uint32) * jnp.uint32(2654435761)
+        hi = jnp.arange(1000, dtype=jnp.uint32) ^ jnp.uint32(0xDEADBEEF)
+        ref = np.asarray(jax.extend.random.threefry_2x32(key, jnp.concatenate([lo, hi])))
+        w0, w1 = threefry2x32(*key_words(key), lo, hi)
+        np.testing.assert_array_equal(np.concatenate([np.asarray(w0), np.asarray(w1)]), ref)
+    typed = jax.random.key(3)
+    assert [int(w) for w in key_words(typed)] == [int(w) for w in jax.random.key_data(typed)]
+    with pytest.raises(ValueError, match="threefry2x32 key"):
+        key_words(jnp.zeros(4, jnp.uint32))
+
+
+def test_uniform_and_normal_distributions():
+    """KS tests against U[0, 1) and N(0, 1) (p > 1e-4), no correlation between the two words,
+    and different keys give different streams."""
+    u, z = uniform_and_normal(jax.random.PRNGKey(5), (400, 500))
+    u, z = np.asarray(u, np.float64).ravel(), np.asarray(z, np.float64).ravel()
+    assert u.min() >= 0.0 and u.max() < 1.0 and np.all(np.isfinite(z))
+    assert stats.kstest(u, "uniform").pvalue > 1e-4
+    assert stats.kstest(z, "norm").pvalue > 1e-4
+    assert abs(np.corrcoef(u, z)[0, 1]) < 5 / np.sqrt(u.size)
+    assert abs(np.corrcoef(u[:-1], u[1:])[0, 1]) < 5 / np.sqrt(u.size)
+    u2, _ = uniform_and_normal(jax.random.PRNGKey(6), (400, 500))
+    assert np.mean(np.asarray(u2).ravel() == u.astype(np.float32)) < 1e-3
 
 
 @pytest.mark.parametrize("snr", [1.0, 10.0, 100.0, 1000.0])

@@ -18,6 +18,8 @@ from wavefront_rl.optics.instrument import (
     strehl_exact,
     strehl_from_images,
 )
+from wavefront_rl.optics.mft import mft_blocks, mft_intensity, mft_matrix
+from wavefront_rl.optics.trig import sincos
 from wavefront_rl.optics.zernike import gram_matrix, noll_to_nm, zernike_basis
 
 N_DEFAULT = EnvParams().n_pupil
@@ -41,6 +43,32 @@ def hcipy_images(coeffs_nm, n_pupil, n_modes=21, wavelength_nm=500.0, m=16, q=2)
                 for d in (0.0, defocus)]
         out.append(np.stack(imgs))
     return np.array(out)
+
+
+def test_sincos_accuracy():
+    """The fast polynomial sin/cos: absolute error < 6e-7 against float64 for |x| <= 1000 rad."""
+    x = np.concatenate([np.linspace(-1000, 1000, 2_000_001), np.pi * np.arange(-20, 21) / 2])
+    x = x.astype(np.float32)
+    s, c = jax.jit(sincos)(x)
+    xd = x.astype(np.float64)
+    assert np.abs(np.asarray(s, np.float64) - np.sin(xd)).max() < 6e-7
+    assert np.abs(np.asarray(c, np.float64) - np.cos(xd)).max() < 6e-7
+    s0, c0 = sincos(np.float32(0.0))
+    assert float(s0) == 0.0 and float(c0) == 1.0
+
+
+def test_real_block_mft_equals_complex_transform():
+    """mft_intensity (real block products) equals |A U A^T|^2 in complex128 to 1e-5 of the peak,
+    for random fields with a batch axis, at a non-square pixel count and an odd pupil."""
+    rng = np.random.default_rng(0)
+    for n, m, q in ((36, 16, 2.0), (21, 10, 1.5)):
+        a = mft_matrix(n, m, q)
+        u = rng.normal(size=(3, n, n)) + 1j * rng.normal(size=(3, n, n))
+        ref = np.abs(a @ u @ a.T) ** 2
+        right, left = mft_blocks(a)
+        got = np.asarray(mft_intensity(u.real.astype(np.float32), u.imag.astype(np.float32), right, left))
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() < 1e-5 * ref.max()
 
 
 def test_noll_indices_match_hcipy():

@@ -89,17 +89,25 @@ def residual_rms_nm(aberration_nm, action, params: EnvParams):
 def observe(key, aberration_nm, action, params: EnvParams):
     """Images of the pupil ``aberration + DM(action)``: ``(obs, strehl, strehl_measured)``.
 
-    ``action`` must already be clipped. Works for any leading batch shape.
+    ``action`` must already be clipped. Works for any leading batch shape. ``strehl_measured``
+    is the maximum of the in-focus image *as observed* (noisy, clipped to the declared bounds,
+    so at most ``IMAGE_HIGH`` = 3); ``strehl`` is the noise-free value.
     """
     clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     noisy = noisy_images(key, clean, params.snr, params.read_noise_e)
     strehl = strehl_from_images(clean)
-    strehl_measured = strehl_from_images(noisy)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
     img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
     batch = img.shape[:-3]
     obs = jnp.concatenate([img.reshape(batch + (-1,)), action.astype(jnp.float32)], axis=-1)
+    # The measured Strehl is read back from the observation through a mask rather than taken
+    # from ``noisy`` directly: a second consumer of ``noisy`` makes XLA's CPU fusion recompute
+    # the whole noise model (hash, Poisson search) for it and split out its exp/sqrt/log terms,
+    # which measured 1.5-2x slower for the whole step. Channel 0 is never rescaled, so this is
+    # the in-focus maximum in in-focus peak units.
+    in_focus = jnp.arange(obs.shape[-1]) < params.image_size
+    strehl_measured = jnp.max(jnp.where(in_focus, obs, -jnp.inf), axis=-1)
     return obs, strehl, strehl_measured
 
 

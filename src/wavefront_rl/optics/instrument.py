@@ -13,11 +13,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .mft import mft_intensity, mft_matrix, pupil_coordinates
+from .mft import mft_blocks, mft_intensity, mft_matrix, pupil_coordinates
+from .trig import sincos
 from .zernike import zernike_basis
 
 #: Image normalisations. ``"common"``: both images divided by the unaberrated *in-focus* peak
@@ -44,6 +44,8 @@ class Instrument:
         ``exp(i theta)`` of the diversity defocus (peak-to-valley ``diversity_pv_waves``).
     mft : ndarray, (M, N) complex64
         MFT matrix (see :func:`wavefront_rl.optics.mft.mft_matrix`).
+    mft_right, mft_left : ndarray, float32
+        Its real block forms (see :func:`wavefront_rl.optics.mft.mft_blocks`), used by the images.
     intensity_to_peak : float
         ``1 / (sum of aperture)**2``: turns raw MFT intensity into units of the unaberrated
         in-focus peak (which sits exactly on pixel ``(M/2, M/2)``).
@@ -65,6 +67,8 @@ class Instrument:
     basis_rad_per_nm: np.ndarray
     diversity: np.ndarray
     mft: np.ndarray
+    mft_right: np.ndarray
+    mft_left: np.ndarray
     intensity_to_peak: float
     diversity_reference_peak: float
     channel_scale: np.ndarray
@@ -109,6 +113,7 @@ def make_instrument(
     div_peak = float(div_img.max())
     scale = np.array([1.0, 1.0 if normalization == "common" else 1.0 / div_peak])
     f32 = np.float32
+    right, left = mft_blocks(a)
     return Instrument(
         n_pupil=n_pupil,
         detector_pixels=detector_pixels,
@@ -123,6 +128,8 @@ def make_instrument(
         .astype(f32),
         diversity=np.exp(1j * theta).astype(np.complex64),
         mft=a.astype(np.complex64),
+        mft_right=right,
+        mft_left=left,
         intensity_to_peak=float(intensity_to_peak),
         diversity_reference_peak=div_peak,
         channel_scale=scale.astype(f32),
@@ -155,10 +162,13 @@ def images_peak_units(inst: Instrument, coeffs_nm):
     """
     phase = pupil_phase(inst, coeffs_nm)
     p = jnp.asarray(inst.aperture)
-    u = jax.lax.complex(p * jnp.cos(phase), p * jnp.sin(phase))
+    sin, cos = sincos(phase)
+    ur, ui = p * cos, p * sin
     # diversity field U exp(i theta): one complex product instead of a second sin/cos
-    field = jnp.stack([u, u * jnp.asarray(inst.diversity)], axis=-3)
-    inten = mft_intensity(field, jnp.asarray(inst.mft))
+    dr, di = inst.diversity.real, inst.diversity.imag
+    re = jnp.stack([ur, ur * dr - ui * di], axis=-3)
+    im = jnp.stack([ui, ur * di + ui * dr], axis=-3)
+    inten = mft_intensity(re, im, jnp.asarray(inst.mft_right), jnp.asarray(inst.mft_left))
     return inten * jnp.float32(inst.intensity_to_peak)
 
 

@@ -36,36 +36,49 @@ def mft_matrix(n_pupil: int, n_pixels: int, pixels_per_lambda_over_d: float) -> 
     return np.exp(-2j * np.pi * np.outer(u, x))
 
 
-def mft_intensity(field, a):
-    """``|A U A^T|^2`` for a batch of complex pupil fields.
+def mft_blocks(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Real block forms of the complex MFT matrix ``A`` (shape ``(M, N)``) for :func:`mft_intensity`.
+
+    Returns ``(right, left)``, float32: ``right`` (``(2N, 2M)``) maps a pupil row
+    ``[Re U, Im U]`` to ``[Re, Im]`` of ``U A^T``; ``left`` (``(2M, 2N)``) maps the stacked
+    ``[Re V; Im V]`` to ``[Re, Im]`` of ``A V``.
+    """
+    ar, ai = a.real, a.imag
+    right = np.block([[ar.T, ai.T], [-ai.T, ar.T]]).astype(np.float32)
+    left = np.block([[ar, -ai], [ai, ar]]).astype(np.float32)
+    return right, left
+
+
+def mft_intensity(field_re, field_im, right, left):
+    """``|A U A^T|^2`` for a batch of pupil fields given as real and imaginary parts.
 
     Parameters
     ----------
-    field : complex64 array, shape ``(..., N, N)``
-        Pupil field ``U`` (y first, x last).
-    a : complex64 array, shape ``(M, N)``
-        MFT matrix ``A`` (see :func:`mft_matrix`).
+    field_re, field_im : float32 arrays, shape ``(..., N, N)``
+        Real and imaginary parts of the pupil field ``U`` (y first, x last).
+    right, left : float32 arrays
+        The block matrices of :func:`mft_blocks` for the MFT matrix ``A`` (see :func:`mft_matrix`).
 
     Returns
     -------
     float32 array, shape ``(..., M, M)``
-        Intensity, unnormalised (divide by ``(sum of the pupil)**2`` for peak units).
+        Intensity ``[ky, kx]``, unnormalised (divide by ``(sum of the pupil)**2`` for peak units).
 
     Notes
     -----
-    The batch is folded into the rows of each product, so each stage is one tall GEMM
-    (``(B N) x N`` by ``N x M``) rather than B small ones: that is what makes the simulator fast
-    on a CPU. XLA's complex GEMM measured faster here than the same work split into four real
-    products, and folding the mirror symmetry of ``A`` (halving the flops) was slower still,
-    because the step is bound by memory traffic, not arithmetic (``benchmarks/simulator_throughput.py``).
+    Complex arithmetic is written as real block products, and the batch is folded into each
+    product: stage 1 is one tall GEMM ``(B N, 2N) x (2N, 2M)`` over x, stage 2 one wide GEMM
+    ``(2M, 2N) x (2N, B M)`` over y, so neither is a loop of B small products. On a 2-core CPU
+    this measured 1.9x faster than XLA's complex64 GEMMs for the same transform; folding the
+    mirror symmetry of ``A`` (half the flops) was slower, the step being bound by memory traffic.
     """
-    batch = field.shape[:-2]
-    n = field.shape[-1]
-    m = a.shape[0]
+    batch = field_re.shape[:-2]
+    n = field_re.shape[-1]
+    m = right.shape[1] // 2
     b = int(np.prod(batch)) if batch else 1
-    at = a.T
-    v = (field.reshape(b * n, n) @ at).reshape(b, n, m)  # V[b, ny, kx] = sum_nx U A[kx, nx]
-    vt = jnp.swapaxes(v, 1, 2).reshape(b * m, n)
-    et = (vt @ at).reshape(b, m, m)  # E^T[b, kx, ky]
-    intensity = et.real * et.real + et.imag * et.imag
-    return jnp.swapaxes(intensity, 1, 2).reshape(batch + (m, m))
+    rows = jnp.concatenate([field_re, field_im], axis=-1).reshape(b * n, 2 * n)
+    v = (rows @ right).reshape(b, n, 2, m)  # V[b, ny, re/im, kx] = sum_nx U A[kx, nx]
+    v = jnp.transpose(v, (0, 2, 1, 3)).reshape(b, 2 * n, m)  # [b, (re/im, ny), kx]
+    e = jnp.einsum("ij,bjk->bik", left, v).reshape(b, 2, m, m)  # [b, re/im, ky, kx]
+    intensity = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]
+    return intensity.reshape(batch + (m, m))

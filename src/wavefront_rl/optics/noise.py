@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 
+from .threefry import uniform_and_normal
+
 #: Expected counts at or above which Poisson noise is drawn from its Gaussian approximation
-#: ``Normal(lam, lam)``; below it the draw is exact (inverse CDF, see :func:`poisson_small`).
+#: ``Normal(lam, lam)``; below it the draw is exact (inverse CDF, see :func:`poisson_inverse_cdf`).
 GAUSSIAN_THRESHOLD = 20.0
 #: Number of CDF terms of the exact small-count sampler: ``P(X >= 56) < 1e-9`` for ``lam < 20``,
 #: so truncating there changes nothing observable.
@@ -26,19 +27,19 @@ def peak_photons(snr: float, read_noise_e: float) -> float:
     return 0.5 * (s2 + math.sqrt(s2 * s2 + 4.0 * s2 * read_noise_e**2))
 
 
-def poisson_small(key, lam):
-    """Exact Poisson draws for small means by inverse-CDF search over a fixed number of terms.
+def poisson_inverse_cdf(u, lam):
+    """Exact Poisson draws for small means: the smallest ``k`` with ``CDF(k; lam) > u``.
 
-    Branch-free (no while loop), so it vectorises well on a CPU; valid for ``lam`` well below
-    ``_POISSON_TERMS`` (it is only used below :data:`GAUSSIAN_THRESHOLD`).
+    ``u`` is uniform on [0, 1). Branch-free over a fixed number of CDF terms (no while loop), so it
+    vectorises well on a CPU; valid for ``lam`` well below ``_POISSON_TERMS`` (it is only used
+    below :data:`GAUSSIAN_THRESHOLD`).
     """
-    u = jax.random.uniform(key, lam.shape, lam.dtype)
     pmf = jnp.exp(-lam)
     cdf = pmf
     count = jnp.zeros_like(lam)
     for k in range(1, _POISSON_TERMS):
-        count = count + (cdf < u)
-        pmf = pmf * lam / k
+        count = count + (cdf <= u)
+        pmf = pmf * lam * jnp.float32(1.0 / k)
         cdf = cdf + pmf
     return count
 
@@ -47,15 +48,15 @@ def add_detector_noise(key, expected_counts, read_noise_e: float):
     """Measured counts ``Poisson(expected) + Normal(0, read_noise_e)``, elementwise.
 
     Poisson is exact below :data:`GAUSSIAN_THRESHOLD` expected counts and ``Normal(lam, lam)``
-    at or above it (relative skewness error ``< 1 / sqrt(20)`` of a sigma there).
+    at or above it (relative skewness error ``< 1 / sqrt(20)`` of a sigma there). Each pixel takes
+    one uniform and one normal from one Threefry block (:mod:`wavefront_rl.optics.threefry`).
     """
-    k_small, k_normal = jax.random.split(key)
     lam = jnp.maximum(expected_counts, 0.0)
+    u, z = uniform_and_normal(key, lam.shape)
     small = lam < GAUSSIAN_THRESHOLD
-    exact = poisson_small(k_small, jnp.where(small, lam, 0.0))
-    # One standard normal per pixel serves both branches, which are exclusive: the read noise
-    # of an exact-Poisson pixel, or photon and read noise together, Normal(0, lam + s^2), above.
-    z = jax.random.normal(k_normal, lam.shape, lam.dtype)
+    exact = poisson_inverse_cdf(u, jnp.where(small, lam, 0.0))
+    # The normal serves both branches, which are exclusive: the read noise of an exact-Poisson
+    # pixel, or photon and read noise together, Normal(0, lam + s^2), above the threshold.
     read = jnp.float32(read_noise_e)
     return jnp.where(small, exact + read * z, lam + jnp.sqrt(lam + read * read) * z)
 
