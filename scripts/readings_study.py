@@ -6,7 +6,8 @@ Usage: python scripts/readings_study.py [--steps 2000000] [--seeds 0,1] [--varia
 Each variant changes one open reading from the documented defaults and trains PPO (paper
 hyperparameters, the learning-rate schedule of a 10 M-step run, so that the short runs follow
 the start of the paper's curve) for ``--steps`` steps per seed, all seeds in one program. Prints
-the mean benchmark Strehl across seeds at a few step counts and appends rows to a CSV.
+the mean benchmark Strehl across seeds at a few step counts and appends rows to a CSV. The last
+variants are algorithm ablations (SB3's ``target_kl``, a lower learning rate), not readings.
 """
 
 import argparse
@@ -28,6 +29,13 @@ VARIANTS = {
     "n_pupil_64": ({"n_pupil": 64}, {}),
     "num_envs_8": ({}, {"num_envs": 8, "num_steps": 1000}),
     "num_envs_400": ({}, {"num_envs": 400, "num_steps": 20}),
+    # The two readings that helped at 480 k steps, together.
+    "psd2_scale_x0.75": ({"psd_exponent": 2.0,
+                          "action_scale_nm": 0.75 * EnvParams().resolved_action_scale_nm}, {}),
+    # Algorithm ablations (not readings of the paper: they depart from its stated settings).
+    "target_kl_0.03": ({}, {"target_kl": 0.03}),
+    "target_kl_0.01": ({}, {"target_kl": 0.01}),
+    "lr_3e-4": ({}, {"learning_rate": 3e-4}),
 }
 
 

@@ -84,6 +84,15 @@ def test_override_parsing():
     assert again == cfg
     with pytest.raises(ConfigError, match="unknown parameter"):
         resolve({}, ["nothing=1"])
+    # optional algorithm keys: an int is read as a float, "none" switches it off, and an off key
+    # is left out of the TOML (so the fingerprint of runs made before it existed is unchanged)
+    kl = resolve(read_config_file("reference"), ["ppo.target_kl=1"])
+    assert kl.ppo.target_kl == 1.0 and "target_kl = 1.0" in kl.to_toml()
+    assert resolve(tomllib.loads(kl.to_toml())) == kl
+    off = resolve(read_config_file("reference"), ["target_kl=none"])
+    assert off.ppo.target_kl is None and "target_kl" not in off.to_toml()
+    with pytest.raises(ConfigError, match="target_kl"):
+        resolve({}, ["ppo.target_kl=-0.1"])
 
 
 def test_policy_numpy_path_matches_jax(tmp_path):

@@ -376,6 +376,26 @@ def test_seed_batch_independence(trained):
         np.testing.assert_allclose(np.asarray(x)[1], np.asarray(y)[0], rtol=1e-4, atol=1e-6)
 
 
+def test_target_kl_early_stopping():
+    """SB3's target_kl: a huge target changes nothing (same parameters up to float rounding, as
+    it is a different compiled program; every minibatch applied); a tiny one applies only the first minibatch of each update (its KL is 0 before
+    the step, the next one's is not), so the parameters move far less."""
+    cfg = CFG.replace(total_timesteps=400 * 4)  # lr stays > 0 over the 2 updates trained
+    off, h_off = ppo.train(ppo.init([0], ENV, cfg), num_updates=2)
+    huge, h_huge = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e9)), num_updates=2)
+    tiny, h_tiny = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e-9)), num_updates=2)
+    for x, y in zip(jax.tree.leaves(off.params), jax.tree.leaves(huge.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    full = cfg.n_epochs * cfg.num_minibatches
+    assert [float(h["minibatch_steps"][0]) for h in h_off] == [full, full]
+    assert [float(h["minibatch_steps"][0]) for h in h_huge] == [full, full]
+    assert [float(h["minibatch_steps"][0]) for h in h_tiny] == [1.0, 1.0]
+    init = ppo.init([0], ENV, cfg).params
+    moved = lambda p: float(np.abs(np.asarray(p["log_std"]) - np.asarray(init["log_std"])).max())
+    assert 0 < moved(tiny.params) < 0.2 * moved(off.params)
+    assert float(h_tiny[0]["approx_kl"][0]) > 1.5e-9
+
+
 # --------------------------------------------------------------------------------------------
 # Bad inputs
 # --------------------------------------------------------------------------------------------
@@ -401,6 +421,8 @@ def test_seed_batch_independence(trained):
     (dict(hidden_sizes=()), "hidden_sizes"),
     (dict(hidden_sizes=(64, 0)), "hidden_sizes"),
     (dict(normalize_advantage=1), "normalize_advantage"),
+    (dict(target_kl=0.0), "target_kl"),
+    (dict(target_kl=float("inf")), "target_kl"),
 ])
 def test_config_errors_name_the_parameter(changes, name):
     with pytest.raises(ValueError, match=name):

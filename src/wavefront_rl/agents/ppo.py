@@ -27,7 +27,9 @@ linearly, ``gamma = 0``):
 
 Known differences from SB3: random numbers (JAX threefry, not numpy/torch); the learning rate
 of a last, partial update is clamped at 0 (SB3 would make it negative when ``total_timesteps`` is
-not a multiple of the buffer size); no ``target_kl`` early stopping (SB3's default is off).
+not a multiple of the buffer size). ``target_kl`` early stopping is available and, as in SB3, off
+by default; when on, a stopped update still computes the remaining minibatch gradients (and
+discards them), because a compiled scan has a fixed length.
 
 The environment is synchronous: every environment of every seed starts together and the
 episodes have a fixed length and never terminate, so all environments truncate on the same step.
@@ -123,6 +125,10 @@ class PPOConfig:
         Initial value of the learned ``log_std``. Default 0.
     normalize_advantage : bool
         Normalise advantages per minibatch (SB3 default True).
+    target_kl : float or None
+        SB3's early stopping: within an update, the first minibatch whose approximate KL to the
+        rollout policy exceeds ``1.5 * target_kl`` is not applied and the update ends there.
+        Default None (off, as in SB3 and the paper); an ablation knob, see docs/training.md.
     """
 
     num_envs: int = 800
@@ -142,6 +148,7 @@ class PPOConfig:
     hidden_sizes: tuple[int, ...] = (64, 64)
     log_std_init: float = 0.0
     normalize_advantage: bool = True
+    target_kl: Optional[float] = None
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):
@@ -214,6 +221,8 @@ def _validate_config(c: PPOConfig) -> None:
     _require(_is_real(c.log_std_init), "log_std_init", "a finite number", c.log_std_init)
     _require(isinstance(c.normalize_advantage, bool), "normalize_advantage", "a bool",
              c.normalize_advantage)
+    _require(c.target_kl is None or (_is_real(c.target_kl) and c.target_kl > 0), "target_kl",
+             "None (off) or a finite number > 0", c.target_kl)
 
 
 # --------------------------------------------------------------------------------------------
@@ -722,13 +731,27 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), aux
 
+    def minibatch_step_kl(carry, idx):
+        # SB3's target_kl: stop at the first minibatch whose KL (before its step) is too large.
+        params, opt_state, going = carry
+        (new_params, new_opt), aux = minibatch_step((params, opt_state), idx)
+        aux["evaluated"] = going.astype(jnp.float32)
+        going = going & (aux["approx_kl"] <= 1.5 * cfg.target_kl)
+        aux["applied"] = going.astype(jnp.float32)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(going, a, b), new, old)
+        return (keep(new_params, params), keep(new_opt, opt_state), going), aux
+
     def epoch(carry, k):  # a fresh permutation of the whole buffer every epoch
         perm = jax.random.permutation(k, cfg.batch_size)
-        return jax.lax.scan(minibatch_step, carry,
-                            perm.reshape(cfg.num_minibatches, cfg.minibatch_size))
+        step = minibatch_step if cfg.target_kl is None else minibatch_step_kl
+        return jax.lax.scan(step, carry, perm.reshape(cfg.num_minibatches, cfg.minibatch_size))
 
-    (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state),
-                                            jax.random.split(key, cfg.n_epochs))
+    keys = jax.random.split(key, cfg.n_epochs)
+    if cfg.target_kl is None:
+        (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state), keys)
+    else:
+        (params, opt_state, _), aux = jax.lax.scan(epoch, (params, opt_state, jnp.array(True)),
+                                                   keys)
     return params, opt_state, aux, returns
 
 
@@ -746,17 +769,26 @@ def _update_one(state: TrainState, t):
 
     y, v = returns.ravel(), traj.value.ravel()
     var_y = jnp.var(y)
+    if cfg.target_kl is None:
+        # Averaged over every minibatch of every epoch, except approx_kl: the last epoch (SB3).
+        losses = {k: aux[k].mean() for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
+        losses["approx_kl"] = aux["approx_kl"][-1].mean()
+        losses["minibatch_steps"] = jnp.float32(cfg.n_epochs * cfg.num_minibatches)
+    else:
+        # As SB3 logs an early-stopped update: every minibatch evaluated (the stopping one
+        # included); approx_kl over the last epoch that evaluated any.
+        w = aux["evaluated"]
+        losses = {k: (aux[k] * w).sum() / w.sum()
+                  for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
+        last = jnp.max(jnp.where(w.sum(axis=1) > 0, jnp.arange(cfg.n_epochs), 0))
+        losses["approx_kl"] = (aux["approx_kl"][last] * w[last]).sum() / w[last].sum()
+        losses["minibatch_steps"] = aux["applied"].sum()
     metrics = {
         "timesteps": (state.update + 1) * cfg.batch_size,
         "learning_rate": lr,
         "train_reward_mean": traj.raw_reward.mean(),
         "train_strehl_mean": traj.strehl.mean(),
-        # Averaged over every minibatch of every epoch, except approx_kl: the last epoch (SB3).
-        "policy_loss": aux["policy_loss"].mean(),
-        "value_loss": aux["value_loss"].mean(),
-        "entropy": aux["entropy"].mean(),
-        "approx_kl": aux["approx_kl"][-1].mean(),
-        "clip_fraction": aux["clip_fraction"].mean(),
+        **losses,
         "explained_variance": jnp.where(var_y == 0, jnp.nan, 1.0 - jnp.var(y - v) / var_y),
         "std": jnp.exp(params["log_std"]).mean(),
     }

@@ -43,7 +43,9 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         # TOML has no null: an absent optional value is written as the string "none"
         env = {k: ("none" if v is None else v) for k, v in dataclasses.asdict(self.env).items()}
-        ppo = dataclasses.asdict(self.ppo)
+        # optional algorithm keys that are off (None) are left out, so that adding one keeps
+        # the fingerprint of earlier runs
+        ppo = {k: v for k, v in dataclasses.asdict(self.ppo).items() if v is not None}
         ppo["hidden_sizes"] = list(ppo["hidden_sizes"])
         return {"seeds": list(self.seeds), "env": env, "ppo": ppo}
 
@@ -136,6 +138,7 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         section, key, value = parse_override(item)
         (env if section == "env" else ppo)[key] = value
     env = {k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in env.items()}
+    ppo = {k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in ppo.items()}
     if total_steps is not None:
         ppo["total_timesteps"] = total_steps
     if "hidden_sizes" in ppo:
@@ -145,7 +148,7 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         if isinstance(env.get(k), int) and not isinstance(env.get(k), bool):
             env[k] = float(env[k])
     for k in ("learning_rate", "gamma", "gae_lambda", "clip_range", "vf_coef", "ent_coef",
-              "max_grad_norm", "adam_eps", "log_std_init"):
+              "max_grad_norm", "adam_eps", "log_std_init", "target_kl"):
         if isinstance(ppo.get(k), int) and not isinstance(ppo.get(k), bool):
             ppo[k] = float(ppo[k])
     seeds = list(raw.get("seeds", [0]) if seeds is None else seeds)

@@ -42,6 +42,7 @@ CSV_COLUMNS = (
     "bench_strehl_mean", "bench_strehl_median", "bench_strehl_p25", "bench_strehl_p75",
     "bench_strehl_measured_mean", "train_reward_mean", "train_strehl_mean",
     "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "learning_rate", "std",
+    "minibatch_steps",
 )
 
 
