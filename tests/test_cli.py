@@ -36,6 +36,38 @@ def test_train_writes_a_complete_run(tmp_path):
         policy(np.zeros((8, 8)), np.zeros((16, 16)), np.zeros(3))
 
 
+def _tensorboard_scalars(log_dir):
+    """``{tag: {step: value}}`` read back from TFRecord event files (length, crc, proto, crc)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    out = {}
+    for path in sorted(log_dir.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        pos = 0
+        while pos < len(data):
+            (n,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = Event.FromString(data[pos + 12:pos + 12 + n])
+            pos += 12 + n + 4
+            for v in event.summary.value:
+                out.setdefault(v.tag, {})[event.step] = v.simple_value
+    return out
+
+
+def test_tensorboard_scalars_match_metrics_csv(tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", *TINY, "--seeds", "0,1", "--output", str(out), "--tensorboard"]) == 0
+    rows = read_metrics(out)
+    for seed in ("0", "1"):
+        tb = _tensorboard_scalars(out / "tensorboard" / f"seed_{seed}")
+        mine = [r for r in rows if r["seed"] == seed]
+        for tag in ("bench_strehl_mean", "approx_kl", "learning_rate", "minibatch_steps"):
+            assert set(tb[tag]) == {int(r["timesteps"]) for r in mine}
+            for r in mine:
+                assert tb[tag][int(r["timesteps"])] == pytest.approx(float(r[tag]), rel=1e-6)
+
+
 def test_resume_is_bitwise_and_metrics_identical(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["train", *TINY, "--seed", "3", "--output", str(a)]) == 0

@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override any [env] or [ppo] parameter, e.g. --set snr=30 --set ppo.gamma=0.5")
     t.add_argument("--checkpoint-every", type=int, default=25, help="updates between checkpoints (default 25)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--tensorboard", action="store_true",
+                   help="also log TensorBoard scalars to OUTPUT/tensorboard (needs tensorboardX)")
     e = sub.add_parser("evaluate", help="score a trained run on the benchmark or fresh screens")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
@@ -61,7 +63,7 @@ def _train(args) -> int:
             raise ConfigError("--resume continues a run as configured; it takes no overrides")
         cfg = run.load_run_config(args.resume)
         summary = run.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, tensorboard=args.tensorboard or None)
         out = args.resume
     else:
         seeds = [args.seed] if args.seed is not None else args.seeds
@@ -69,7 +71,8 @@ def _train(args) -> int:
         name = Path(args.config).stem if args.config.endswith(".toml") else args.config
         out = args.output or Path("runs") / name
         run.prepare_run_dir(out, cfg)
-        summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+        summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
+                                tensorboard=args.tensorboard)
     across = summary["final_benchmark_strehl_across_seeds"]
     if across:
         print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "

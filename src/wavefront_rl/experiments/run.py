@@ -10,7 +10,11 @@ A run directory holds
   environments, RNG key, update counter), written atomically (temporary file + rename) every
   ``checkpoint_every`` updates, at the end, and when the run is interrupted (Ctrl-C, SIGTERM);
   ``checkpoint.json`` beside it records its format, update and config fingerprint;
-* ``learning_curve.png``: mean benchmark Strehl across seeds against steps, with the 25-75 % band.
+* ``learning_curve.png``: mean benchmark Strehl across seeds against steps, with the 25-75 % band;
+* ``tensorboard/seed_<s>/`` (only with ``tensorboard=True``, needs the ``tensorboard`` extra):
+  the ``metrics.csv`` columns as TensorBoard scalars against timesteps, one run per seed
+  (``tensorboard --logdir RUN_DIR/tensorboard``). A resumed run keeps writing there; updates
+  between the last checkpoint and an interruption then appear twice.
 
 ``--resume DIR`` reloads the checkpoint and continues; rows of ``metrics.csv`` written after it
 are dropped first, so the file is the same as an uninterrupted run's (except wall time), and the
@@ -135,13 +139,41 @@ def prepare_run_dir(output: Path, cfg: RunConfig) -> None:
     (output / "config.toml").write_text(cfg.to_toml())
 
 
+class _TensorBoard:
+    """One TensorBoard writer per seed under ``run_dir/tensorboard``."""
+
+    def __init__(self, run_dir: Path, seeds):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise ConfigError("TensorBoard logging needs tensorboardX: "
+                              "pip install 'wavefront-rl[tensorboard]'") from None
+        self.writers = [SummaryWriter(str(run_dir / "tensorboard" / f"seed_{s}")) for s in seeds]
+
+    def write(self, rows: list[dict]) -> None:
+        for w, row in zip(self.writers, rows):
+            for k in CSV_COLUMNS[4:]:
+                w.add_scalar(k, float(row[k]), int(row["timesteps"]))
+            w.flush()
+
+    def close(self) -> None:
+        for w in self.writers:
+            w.close()
+
+
 def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_every: int = 25,
-              progress: bool = True, max_updates: int | None = None) -> dict:
+              progress: bool = True, max_updates: int | None = None,
+              tensorboard: bool | None = None) -> dict:
     """Train (or resume) a run in ``run_dir``; returns the summary dictionary.
 
     ``max_updates`` stops after that many updates in this call (the run stays resumable).
+    ``tensorboard``: also write TensorBoard scalars (default: only if ``run_dir/tensorboard``
+    exists, i.e. when resuming a run that logged them).
     """
     run_dir = Path(run_dir)
+    if tensorboard is None:
+        tensorboard = (run_dir / "tensorboard").is_dir()
+    tb = _TensorBoard(run_dir, cfg.seeds) if tensorboard else None
     if resume:
         state = load_checkpoint(run_dir, cfg)
         done = int(np.asarray(state.update).max())
@@ -174,8 +206,11 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     def on_update(state, metrics):
         u = int(np.asarray(state.update).max())
         wall = wall0 + time.perf_counter() - t_start
-        writer.writerows(metrics_rows(metrics, cfg.seeds, u, wall))
+        rows = metrics_rows(metrics, cfg.seeds, u, wall)
+        writer.writerows(rows)
         csv_file.flush()
+        if tb is not None:
+            tb.write(rows)
         last.update(state=state, update=u)
         if u % checkpoint_every == 0 or u == total:
             save_checkpoint(run_dir, state, cfg)
@@ -191,6 +226,8 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         interrupted = True
     finally:
         csv_file.close()
+        if tb is not None:
+            tb.close()
         signal.signal(signal.SIGTERM, old)
         if bar is not None:
             bar.close()
