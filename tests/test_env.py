@@ -158,6 +158,22 @@ def test_benchmark_is_deterministic():
     assert np.abs(a - np.asarray(benchmark_screens(EnvParams(), seed=1))).max() > 1.0
 
 
+def test_numpy_scalars_become_python_numbers():
+    """A value read from an array is accepted and stored as a Python number, so the parameters
+    hash, compare and serialise like the defaults; a numpy bool or a non-integral float is not."""
+    from wavefront_rl.agents.ppo import PPOConfig
+
+    p = EnvParams(n_modes=np.int64(21), rms_nm=np.float32(125.0), snr=np.float64(100.0))
+    assert p == EnvParams() and hash(p) == hash(EnvParams())
+    assert type(p.n_modes) is int and type(p.rms_nm) is float
+    c = PPOConfig(num_envs=np.int32(800), learning_rate=np.float64(1e-3))
+    assert c == PPOConfig() and type(c.num_envs) is int
+    with pytest.raises(ValueError, match="n_modes"):
+        EnvParams(n_modes=np.float64(2.5))
+    with pytest.raises(ValueError, match="episode_length"):
+        EnvParams(episode_length=np.bool_(True))
+
+
 @pytest.mark.parametrize("kwargs,name", [
     ({"n_actuators": 22}, "n_actuators"),
     ({"n_modes": 0}, "n_modes"),

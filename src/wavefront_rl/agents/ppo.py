@@ -66,6 +66,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from .._checks import is_int, is_real, require, to_python_scalars
 from ..env import core
 from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
 from ..env.params import EnvParams
@@ -153,6 +154,7 @@ class PPOConfig:
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):
             object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        to_python_scalars(self)
         _validate_config(self)
 
     def replace(self, **changes) -> "PPOConfig":
@@ -174,54 +176,40 @@ class PPOConfig:
         return -(-self.total_timesteps // self.batch_size)
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_real(v) -> bool:
-    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
-            and math.isfinite(v))
-
-
-def _require(ok: bool, name: str, allowed: str, value) -> None:
-    if not ok:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-
-
 def _validate_config(c: PPOConfig) -> None:
     """Raise ``ValueError`` naming the first bad parameter and its allowed range."""
     for name in ("num_envs", "num_steps", "n_epochs"):
         v = getattr(c, name)
-        _require(_is_int(v) and v >= 1, name, "an integer >= 1", v)
-    _require(_is_int(c.minibatch_size) and c.minibatch_size >= 2, "minibatch_size",
+        require(is_int(v) and v >= 1, name, "an integer >= 1", v)
+    require(is_int(c.minibatch_size) and c.minibatch_size >= 2, "minibatch_size",
              "an integer >= 2 (advantages are normalised with ddof=1)", c.minibatch_size)
-    _require(c.batch_size % c.minibatch_size == 0, "minibatch_size",
+    require(c.batch_size % c.minibatch_size == 0, "minibatch_size",
              f"a divisor of num_envs * num_steps = {c.batch_size}", c.minibatch_size)
-    _require(_is_real(c.learning_rate) and c.learning_rate > 0, "learning_rate",
+    require(is_real(c.learning_rate) and c.learning_rate > 0, "learning_rate",
              "a finite number > 0", c.learning_rate)
-    _require(c.lr_schedule in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}",
+    require(c.lr_schedule in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}",
              c.lr_schedule)
     for name in ("gamma", "gae_lambda"):
         v = getattr(c, name)
-        _require(_is_real(v) and 0 <= v <= 1, name, "a number in [0, 1]", v)
-    _require(_is_real(c.clip_range) and c.clip_range > 0, "clip_range", "a finite number > 0",
+        require(is_real(v) and 0 <= v <= 1, name, "a number in [0, 1]", v)
+    require(is_real(c.clip_range) and c.clip_range > 0, "clip_range", "a finite number > 0",
              c.clip_range)
     for name in ("vf_coef", "ent_coef"):
         v = getattr(c, name)
-        _require(_is_real(v) and v >= 0, name, "a finite number >= 0", v)
+        require(is_real(v) and v >= 0, name, "a finite number >= 0", v)
     for name in ("max_grad_norm", "adam_eps"):
         v = getattr(c, name)
-        _require(_is_real(v) and v > 0, name, "a finite number > 0", v)
-    _require(_is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
+        require(is_real(v) and v > 0, name, "a finite number > 0", v)
+    require(is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
              "total_timesteps", f"an integer in [num_envs * num_steps = {c.batch_size}, 2**31)",
              c.total_timesteps)
-    _require(isinstance(c.hidden_sizes, tuple) and len(c.hidden_sizes) >= 1
-             and all(_is_int(h) and h >= 1 for h in c.hidden_sizes), "hidden_sizes",
+    require(isinstance(c.hidden_sizes, tuple) and len(c.hidden_sizes) >= 1
+             and all(is_int(h) and h >= 1 for h in c.hidden_sizes), "hidden_sizes",
              "a non-empty tuple of integers >= 1", c.hidden_sizes)
-    _require(_is_real(c.log_std_init), "log_std_init", "a finite number", c.log_std_init)
-    _require(isinstance(c.normalize_advantage, bool), "normalize_advantage", "a bool",
+    require(is_real(c.log_std_init), "log_std_init", "a finite number", c.log_std_init)
+    require(isinstance(c.normalize_advantage, bool), "normalize_advantage", "a bool",
              c.normalize_advantage)
-    _require(c.target_kl is None or (_is_real(c.target_kl) and c.target_kl > 0), "target_kl",
+    require(c.target_kl is None or (is_real(c.target_kl) and c.target_kl > 0), "target_kl",
              "None (off) or a finite number > 0", c.target_kl)
 
 
@@ -528,11 +516,11 @@ def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
     cfg : PPOConfig
     """
     seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
-    _require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
+    require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
              seeds)
-    _require(all(_is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
+    require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
              "integers in [0, 2**32)", seeds)
-    _require(len(set(int(s) for s in seeds)) == len(seeds), "seeds", "distinct", seeds)
+    require(len(set(int(s) for s in seeds)) == len(seeds), "seeds", "distinct", seeds)
     if not isinstance(env_params, EnvParams):
         raise TypeError(f"env_params must be an EnvParams, got {type(env_params).__name__}")
     if not isinstance(cfg, PPOConfig):
@@ -845,7 +833,7 @@ def train(state: TrainState, num_updates: Optional[int] = None,
     done = int(np.asarray(state.update).max())
     remaining = max(state.cfg.num_updates - done, 0)
     if num_updates is not None:
-        _require(_is_int(num_updates) and num_updates >= 0, "num_updates", "an integer >= 0",
+        require(is_int(num_updates) and num_updates >= 0, "num_updates", "an integer >= 0",
                  num_updates)
         remaining = min(remaining, num_updates)
     history = []

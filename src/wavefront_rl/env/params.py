@@ -8,11 +8,11 @@ to one parameter set and recompiles (once) for another.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Optional
 
 import jax
 
+from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, Instrument, make_instrument
 
@@ -88,6 +88,7 @@ class EnvParams:
     reward_strehl: str = "measured"
 
     def __post_init__(self):
+        to_python_scalars(self)
         validate(self)
 
     def replace(self, **changes) -> "EnvParams":
@@ -133,52 +134,39 @@ class EnvParams:
         return tuple(f.name for f in dataclasses.fields(cls))
 
 
-def _require(ok: bool, name: str, allowed: str, value) -> None:
-    if not ok:
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_real(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def validate(p: EnvParams) -> None:
     """Raise ``ValueError`` naming the first out-of-range parameter and its allowed range."""
-    _require(_is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
-    _require(
-        _is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes,
+    require(is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
+    require(
+        is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes,
         "n_actuators", f"an integer in [1, n_modes={p.n_modes}]", p.n_actuators,
     )
-    _require(_is_real(p.rms_nm) and p.rms_nm >= 0, "rms_nm", "a finite number >= 0 (nm)", p.rms_nm)
-    _require(_is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
+    require(is_real(p.rms_nm) and p.rms_nm >= 0, "rms_nm", "a finite number >= 0 (nm)", p.rms_nm)
+    require(is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
              "a finite number > 0 (nm)", p.wavelength_nm)
-    _require(p.snr is None or (_is_real(p.snr) and p.snr > 0), "snr",
+    require(p.snr is None or (is_real(p.snr) and p.snr > 0), "snr",
              "None (noise-free) or a finite number > 0", p.snr)
-    _require(_is_real(p.read_noise_e) and p.read_noise_e >= 0, "read_noise_e",
+    require(is_real(p.read_noise_e) and p.read_noise_e >= 0, "read_noise_e",
              "a finite number >= 0 (electrons)", p.read_noise_e)
-    _require(_is_int(p.episode_length) and p.episode_length >= 1, "episode_length",
+    require(is_int(p.episode_length) and p.episode_length >= 1, "episode_length",
              "an integer >= 1", p.episode_length)
-    _require(_is_int(p.detector_pixels) and p.detector_pixels >= 2, "detector_pixels",
+    require(is_int(p.detector_pixels) and p.detector_pixels >= 2, "detector_pixels",
              "an integer >= 2", p.detector_pixels)
-    _require(_is_real(p.pixels_per_lambda_over_d) and p.pixels_per_lambda_over_d > 0,
+    require(is_real(p.pixels_per_lambda_over_d) and p.pixels_per_lambda_over_d > 0,
              "pixels_per_lambda_over_d", "a finite number > 0", p.pixels_per_lambda_over_d)
-    _require(_is_real(p.diversity_pv_waves), "diversity_pv_waves", "a finite number (waves)",
+    require(is_real(p.diversity_pv_waves), "diversity_pv_waves", "a finite number (waves)",
              p.diversity_pv_waves)
-    _require(_is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
+    require(is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
              p.n_pupil)
-    _require(_is_real(p.psd_exponent) and p.psd_exponent < 4, "psd_exponent",
+    require(is_real(p.psd_exponent) and p.psd_exponent < 4, "psd_exponent",
              "a finite number < 4 (tip/tilt variance diverges at 4)", p.psd_exponent)
-    _require(_is_real(p.tiptilt_cap_lambda_over_d) and p.tiptilt_cap_lambda_over_d >= 0,
+    require(is_real(p.tiptilt_cap_lambda_over_d) and p.tiptilt_cap_lambda_over_d >= 0,
              "tiptilt_cap_lambda_over_d", "a finite number >= 0", p.tiptilt_cap_lambda_over_d)
-    _require(p.action_scale_nm is None or (_is_real(p.action_scale_nm) and p.action_scale_nm > 0),
+    require(p.action_scale_nm is None or (is_real(p.action_scale_nm) and p.action_scale_nm > 0),
              "action_scale_nm", "None or a finite number > 0 (nm)", p.action_scale_nm)
-    _require(p.normalization in NORMALIZATIONS, "normalization", f"one of {NORMALIZATIONS}",
+    require(p.normalization in NORMALIZATIONS, "normalization", f"one of {NORMALIZATIONS}",
              p.normalization)
-    _require(p.reward_strehl in REWARD_STREHL, "reward_strehl", f"one of {REWARD_STREHL}",
+    require(p.reward_strehl in REWARD_STREHL, "reward_strehl", f"one of {REWARD_STREHL}",
              p.reward_strehl)
-    _require(p.action_scale_nm is not None or p.rms_nm > 0, "action_scale_nm",
+    require(p.action_scale_nm is not None or p.rms_nm > 0, "action_scale_nm",
              "set explicitly (> 0) when rms_nm is 0", p.action_scale_nm)
