@@ -698,7 +698,9 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
     params, opt_state
         After the update.
     aux : dict
-        :func:`ppo_loss_terms` statistics, each ``(n_epochs, num_minibatches)``.
+        :func:`ppo_loss_terms` statistics, each ``(n_epochs, num_minibatches)``; with
+        ``target_kl`` also ``evaluated`` and ``applied`` (1 where the minibatch was reached,
+        resp. its step applied).
     returns : array ``(num_steps, num_envs)``
         GAE returns (targets of the critic).
     """
