@@ -179,6 +179,8 @@ def test_numpy_scalars_become_python_numbers():
     ({"n_modes": 0}, "n_modes"),
     ({"n_modes": -3}, "n_modes"),
     ({"rms_nm": -1.0}, "rms_nm"),
+    ({"rms_nm": 6e4}, "rms_nm"),  # above 100 wavelengths
+    ({"action_scale_nm": 1e5}, "action_scale_nm"),
     ({"snr": 0.0}, "snr"),
     ({"snr": -5.0}, "snr"),
     ({"episode_length": 0}, "episode_length"),
@@ -208,6 +210,8 @@ def test_bad_actions_and_aberrations():
         env.reset(options={"aberration_nm": np.zeros(20)})
     with pytest.raises(ValueError, match="finite"):
         env.reset(options={"aberration_nm": np.full(21, np.nan)})
+    with pytest.raises(ValueError, match="at most 100 wavelengths"):
+        env.reset(options={"aberration_nm": np.full(21, 2e4)})  # 92 um RMS
     with pytest.raises(ValueError, match="unknown reset option"):
         env.reset(options={"screen": 1})
     venv = gym.make_vec(ENV_ID, 2, vectorization_mode="vector_entry_point")

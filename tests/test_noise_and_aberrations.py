@@ -10,7 +10,13 @@ from wavefront_rl.env.core import sample_screen
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.optics.aberrations import mode_bounds_nm, power_law_variance, sample_aberrations
 from wavefront_rl.optics.instrument import make_instrument, pupil_polar
-from wavefront_rl.optics.noise import GAUSSIAN_THRESHOLD, add_detector_noise, noisy_images, peak_photons
+from wavefront_rl.optics.noise import (
+    GAUSSIAN_THRESHOLD,
+    add_detector_noise,
+    noisy_images,
+    peak_photons,
+    poisson_inverse_cdf,
+)
 from wavefront_rl.optics.threefry import key_words, threefry2x32, uniform_and_normal
 from wavefront_rl.optics.zernike import radial_orders, zernike_basis
 
@@ -75,6 +81,17 @@ def test_small_counts_are_exactly_poisson(lam):
     keep = expected > 20
     chi2 = ((observed[keep] - expected[keep]) ** 2 / expected[keep]).sum()
     assert stats.chi2.sf(chi2, keep.sum() - 1) > 1e-4
+
+
+def test_poisson_search_never_returns_the_truncation_length():
+    """The float32 CDF levels off about 1e-7 below 1; a uniform in that gap must give a far-tail
+    count (below lam + 12 sqrt(lam) + 12), not the 55 of a search that ran off the end."""
+    lam = jnp.linspace(0.0, GAUSSIAN_THRESHOLD - 0.01, 20_000, dtype=jnp.float32)
+    top = jnp.full_like(lam, np.float32(1 - 2**-23))  # the largest uniform
+    k = np.asarray(poisson_inverse_cdf(top, lam))
+    assert np.all(k < np.asarray(lam) + 12 * np.sqrt(np.asarray(lam)) + 12)
+    # and at u = 0 the smallest count, 0
+    assert np.all(np.asarray(poisson_inverse_cdf(jnp.zeros_like(lam), lam)) == 0)
 
 
 def test_unaberrated_peak_reaches_configured_snr():

@@ -3,8 +3,8 @@
 and its allowed range, raised before any computation.
 
 Numpy scalars are accepted where a Python number is (a value read from an array is a natural
-thing to pass) and are converted to Python numbers first, so that a configuration hashes, compares
-and serialises the same whichever was given.
+thing to pass) and are converted to the Python number they hold (an ``np.float32`` keeps its
+float32 value), so that a configuration hashes, compares and serialises as plain Python values.
 """
 
 from __future__ import annotations
@@ -28,13 +28,20 @@ def is_int(v) -> bool:
 
 def is_real(v) -> bool:
     """A finite real number (Python or numpy int or float), not a bool."""
-    return (isinstance(v, (int, float, np.integer, np.floating))
-            and not isinstance(v, (bool, np.bool_)) and math.isfinite(v))
+    if not isinstance(v, (int, float, np.integer, np.floating)) or isinstance(v, (bool, np.bool_)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int too large for a float
+        return False
 
 
 def to_python_scalars(obj) -> None:
-    """Replace numpy scalar fields of a (frozen) dataclass instance by Python scalars, in place."""
+    """Replace numpy scalar fields (also inside tuple fields) of a (frozen) dataclass instance by
+    Python scalars, in place."""
+    item = lambda v: v.item() if isinstance(v, np.generic) else v
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
-        if isinstance(v, np.generic):
-            object.__setattr__(obj, f.name, v.item())
+        new = tuple(item(x) for x in v) if isinstance(v, tuple) else item(v)
+        if new is not v:
+            object.__setattr__(obj, f.name, new)

@@ -128,7 +128,8 @@ class PPOConfig:
         Normalise advantages per minibatch (SB3 default True).
     target_kl : float or None
         SB3's early stopping: within an update, the first minibatch whose approximate KL to the
-        rollout policy exceeds ``1.5 * target_kl`` is not applied and the update ends there.
+        rollout policy exceeds ``1.5 * target_kl`` is not applied and the update ends there
+        (a NaN KL also ends it; SB3 would go on).
         Default None (off, as in SB3 and the paper); an ablation knob, see docs/training.md.
     """
 

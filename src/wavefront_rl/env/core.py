@@ -32,7 +32,7 @@ from flax import struct
 from ..optics.aberrations import sample_aberrations
 from ..optics.instrument import images_peak_units, normalize_channels, strehl_from_images
 from ..optics.noise import noisy_images
-from .params import EnvParams
+from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
 #: Declared image bounds, in units of each channel's normalisation peak.
 IMAGE_LOW, IMAGE_HIGH = -1.0, 3.0
@@ -186,4 +186,9 @@ def validate_aberration(aberration_nm, params: EnvParams, batch: tuple[int, ...]
         )
     if not np.all(np.isfinite(c)):
         raise ValueError("aberration_nm must be finite (no NaN or inf)")
+    max_nm = MAX_WAVEFRONT_WAVES * params.wavelength_nm
+    rms = np.sqrt(np.sum(np.square(c, dtype=np.float64), axis=-1))
+    if np.any(rms > max_nm):
+        raise ValueError(f"aberration_nm must have an RMS (norm) of at most {MAX_WAVEFRONT_WAVES} "
+                         f"wavelengths = {max_nm:g} nm, got {rms.max():g} nm")
     return c

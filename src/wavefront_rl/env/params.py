@@ -134,6 +134,12 @@ class EnvParams:
         return tuple(f.name for f in dataclasses.fields(cls))
 
 
+#: Largest wavefront (RMS of an aberration, action scale) accepted, in wavelengths. Far beyond
+#: anything the sampled pupil can represent; it keeps pupil phases inside the range where the
+#: fast sine and cosine are accurate (:mod:`wavefront_rl.optics.trig`).
+MAX_WAVEFRONT_WAVES = 100
+
+
 def validate(p: EnvParams) -> None:
     """Raise ``ValueError`` naming the first out-of-range parameter and its allowed range."""
     require(is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
@@ -141,9 +147,11 @@ def validate(p: EnvParams) -> None:
         is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes,
         "n_actuators", f"an integer in [1, n_modes={p.n_modes}]", p.n_actuators,
     )
-    require(is_real(p.rms_nm) and p.rms_nm >= 0, "rms_nm", "a finite number >= 0 (nm)", p.rms_nm)
     require(is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
              "a finite number > 0 (nm)", p.wavelength_nm)
+    max_nm = MAX_WAVEFRONT_WAVES * p.wavelength_nm
+    require(is_real(p.rms_nm) and 0 <= p.rms_nm <= max_nm, "rms_nm",
+             f"a number in [0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)", p.rms_nm)
     require(p.snr is None or (is_real(p.snr) and p.snr > 0), "snr",
              "None (noise-free) or a finite number > 0", p.snr)
     require(is_real(p.read_noise_e) and p.read_noise_e >= 0, "read_noise_e",
@@ -162,8 +170,11 @@ def validate(p: EnvParams) -> None:
              "a finite number < 4 (tip/tilt variance diverges at 4)", p.psd_exponent)
     require(is_real(p.tiptilt_cap_lambda_over_d) and p.tiptilt_cap_lambda_over_d >= 0,
              "tiptilt_cap_lambda_over_d", "a finite number >= 0", p.tiptilt_cap_lambda_over_d)
-    require(p.action_scale_nm is None or (is_real(p.action_scale_nm) and p.action_scale_nm > 0),
-             "action_scale_nm", "None or a finite number > 0 (nm)", p.action_scale_nm)
+    require(p.action_scale_nm is None
+             or (is_real(p.action_scale_nm) and 0 < p.action_scale_nm <= max_nm),
+             "action_scale_nm",
+             f"None or a number in (0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)",
+             p.action_scale_nm)
     require(p.normalization in NORMALIZATIONS, "normalization", f"one of {NORMALIZATIONS}",
              p.normalization)
     require(p.reward_strehl in REWARD_STREHL, "reward_strehl", f"one of {REWARD_STREHL}",

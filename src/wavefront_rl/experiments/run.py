@@ -13,8 +13,8 @@ A run directory holds
 * ``learning_curve.png``: mean benchmark Strehl across seeds against steps, with the 25-75 % band;
 * ``tensorboard/seed_<s>/`` (only with ``tensorboard=True``, needs the ``tensorboard`` extra):
   the ``metrics.csv`` columns as TensorBoard scalars against timesteps, one run per seed
-  (``tensorboard --logdir RUN_DIR/tensorboard``). A resumed run keeps writing there; updates
-  between the last checkpoint and an interruption then appear twice.
+  (``tensorboard --logdir RUN_DIR/tensorboard``). A resumed run keeps writing there, purging the
+  events written after the checkpoint it resumes from (as it drops those rows of the CSV).
 
 ``--resume DIR`` reloads the checkpoint and continues; rows of ``metrics.csv`` written after it
 are dropped first, so the file is the same as an uninterrupted run's (except wall time), and the
@@ -142,17 +142,17 @@ def prepare_run_dir(output: Path, cfg: RunConfig) -> None:
 class _TensorBoard:
     """One TensorBoard writer per seed under ``run_dir/tensorboard``."""
 
-    def __init__(self, run_dir: Path, seeds):
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            raise ConfigError("TensorBoard logging needs tensorboardX: "
-                              "pip install 'wavefront-rl[tensorboard]'") from None
-        self.writers = [SummaryWriter(str(run_dir / "tensorboard" / f"seed_{s}")) for s in seeds]
+    SCALARS = tuple(c for c in CSV_COLUMNS if c not in ("update", "seed", "timesteps", "wall_s"))
+
+    def __init__(self, run_dir: Path, seeds, purge_step: int | None = None):
+        from tensorboardX import SummaryWriter
+
+        self.writers = [SummaryWriter(str(run_dir / "tensorboard" / f"seed_{s}"), purge_step=purge_step)
+                        for s in seeds]
 
     def write(self, rows: list[dict]) -> None:
         for w, row in zip(self.writers, rows):
-            for k in CSV_COLUMNS[4:]:
+            for k in self.SCALARS:
                 w.add_scalar(k, float(row[k]), int(row["timesteps"]))
             w.flush()
 
@@ -173,7 +173,12 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     run_dir = Path(run_dir)
     if tensorboard is None:
         tensorboard = (run_dir / "tensorboard").is_dir()
-    tb = _TensorBoard(run_dir, cfg.seeds) if tensorboard else None
+    if tensorboard:
+        try:
+            import tensorboardX  # noqa: F401
+        except ImportError:
+            raise ConfigError("TensorBoard logging needs tensorboardX: "
+                              "pip install 'wavefront-rl[tensorboard]'") from None
     if resume:
         state = load_checkpoint(run_dir, cfg)
         done = int(np.asarray(state.update).max())
@@ -203,6 +208,8 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     csv_file = open(run_dir / "metrics.csv", "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_COLUMNS)
     interrupted = False
+    tb = None
+
     def on_update(state, metrics):
         u = int(np.asarray(state.update).max())
         wall = wall0 + time.perf_counter() - t_start
@@ -219,6 +226,8 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
             bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
 
     try:
+        if tensorboard:  # events after the checkpoint are purged, like the CSV rows
+            tb = _TensorBoard(run_dir, cfg.seeds, purge_step=done * cfg.ppo.batch_size + 1 if done else None)
         todo = total - done if max_updates is None else min(total - done, max_updates)
         # ppo.train keeps the next update in flight while this host-side callback runs
         ppo.train(state, num_updates=todo, callback=on_update)

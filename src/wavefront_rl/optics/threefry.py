@@ -10,8 +10,9 @@ faster per number here (``benchmarks/simulator_throughput.py`` measures the whol
 
 The hash is bit-for-bit JAX's (``jax.extend.random.threefry_2x32``, pinned by
 ``tests/test_noise_and_aberrations.py::test_threefry_matches_jax``), so its statistical quality
-is the one JAX documents; the streams differ from ``jax.random.uniform`` / ``normal`` only in how
-counters are assigned.
+is the one JAX documents. The streams differ from ``jax.random.uniform`` / ``normal``, which (in
+JAX's default partitionable mode) hash the counter pair ``(0, i)`` and XOR the two output words
+into one number; here the pair is ``(i, 0)`` and each word is used.
 """
 
 from __future__ import annotations
@@ -67,7 +68,11 @@ def uniform_and_normal(key, shape: tuple[int, ...]):
     Element ``i`` (row-major) of both comes from the Threefry block of counter ``(i, 0)``: word 0
     gives the uniform, word 1 the normal (by the inverse error function, as ``jax.random.normal``).
     """
-    k0, k1 = key_words(jnp.asarray(key) if not hasattr(key, "dtype") else key)
+    key = jnp.asarray(key)
+    k0, k1 = key_words(key)
+    if k0.ndim:
+        raise ValueError(f"uniform_and_normal takes one key (jax.vmap it over a batch of keys), "
+                         f"got keys of shape {k0.shape}")
     size = int(np.prod(shape))
     counter = jnp.arange(size, dtype=jnp.uint32).reshape(shape)
     w0, w1 = threefry2x32(k0, k1, counter, jnp.zeros_like(counter))

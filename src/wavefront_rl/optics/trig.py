@@ -9,8 +9,11 @@ it fuses into the surrounding element-wise work: 10-15x faster here
 (``benchmarks/simulator_throughput.py`` measures the whole step).
 
 Accuracy (``tests/test_optics.py::test_sincos_accuracy``): the absolute error is below 6e-7
-(measured 2.9e-7 for sin, 5.6e-7 for cos) for ``|x| <= 1000`` rad, well under the 1e-4 image tolerance against HCIPy and far below the
-photon noise, and it grows with ``|x|`` only through float32's own spacing of ``x``.
+for ``|x| <= 1000`` rad (measured 2.9e-7 for sin, 3.5e-7 for cos; 4.4e-7 at ``|x| <= 1e5``),
+well under the 1e-4 image tolerance against HCIPy and far below the photon noise. Beyond about
+``4e5`` rad the reduction loses exactness (``n * _C1`` needs ``|n| < 2^16``); the environment
+never gets there, because it rejects wavefronts above 100 waves RMS
+(:data:`wavefront_rl.env.params.MAX_WAVEFRONT_WAVES`).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 _TWO_PI = 2.0 * np.pi
-# 2 pi split into a part with few mantissa bits (so n * _C1 is exact for |n| < 2^15) and the rest.
+# 2 pi split into a part with 8 significant bits (so n * _C1 is exact for |n| < 2^16) and the rest.
 _C1 = np.float32(6.28125)
 _C2 = np.float32(_TWO_PI - 6.28125)
 _INV_TWO_PI = np.float32(1.0 / _TWO_PI)
@@ -40,7 +43,9 @@ def sincos(x):
 
     ``x`` is reduced to ``r`` in ``[-pi, pi]``; ``sin`` and ``cos`` of ``h = r / 2`` come from
     their Taylor series (degree 13 and 12, truncation error < 7e-9 on ``|h| <= pi/2``) and the
-    double-angle formulas give ``sin r = 2 sin h cos h`` and ``cos r = 1 - 2 sin^2 h``.
+    double-angle formulas give ``sin r = 2 sin h cos h`` and ``cos r = (cos h - sin h)(cos h + sin h)``
+    (more accurate in float32 than ``1 - 2 sin^2 h``). Valid for ``|x| <= 1e5`` rad (see the
+    module docstring); NaN and infinities give NaN.
     """
     x = jnp.asarray(x, jnp.float32)
     n = jnp.round(x * _INV_TWO_PI)
@@ -49,4 +54,4 @@ def sincos(x):
     h2 = h * h
     s = h * _horner(_SIN, h2)
     c = _horner(_COS, h2)
-    return 2.0 * s * c, 1.0 - 2.0 * s * s
+    return 2.0 * s * c, (c - s) * (c + s)
