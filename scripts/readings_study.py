@@ -47,12 +47,20 @@ def main():
     ap.add_argument("--schedule-steps", type=int, default=10_000_000,
                     help="total_timesteps of the learning-rate schedule (default: the paper's 10 M)")
     ap.add_argument("--output", type=Path, default=Path("docs/readings_study.csv"))
+    ap.add_argument("--curves", type=Path, default=None,
+                    help="CSV of the whole curve per variant (default: OUTPUT with _curves before .csv)")
     args = ap.parse_args()
+    curves_path = args.curves or args.output.with_name(args.output.stem + "_curves.csv")
     seeds = [int(s) for s in args.seeds.split(",")]
     names = list(VARIANTS) if args.variants == "all" else args.variants.split(",")
     marks = sorted({m for m in (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, args.steps) if m <= args.steps})
     new = not args.output.exists()
-    with open(args.output, "a", newline="") as f:
+    new_curves = not curves_path.exists()
+    with open(args.output, "a", newline="") as f, open(curves_path, "a", newline="") as fc:
+        wc = csv.writer(fc)
+        if new_curves:
+            wc.writerow(["variant", "seeds", "timesteps", "bench_strehl_mean", "approx_kl", "std",
+                         "minibatch_steps"])
         w = csv.writer(f)
         if new:
             w.writerow(["variant", "seeds", "timesteps", "bench_strehl_mean", "bench_strehl_p25_seeds",
@@ -75,6 +83,11 @@ def main():
                 w.writerow([name, args.seeds, int(h["timesteps"][0]), f"{sr.mean():.4f}",
                             f"{np.percentile(sr, 25):.4f}", f"{np.percentile(sr, 75):.4f}", f"{wall:.0f}"])
             f.flush()
+            for h in history:
+                wc.writerow([name, args.seeds, int(h["timesteps"][0])] + [
+                    f"{np.asarray(h[k]).mean():.5g}"
+                    for k in ("bench_strehl_mean", "approx_kl", "std", "minibatch_steps")])
+            fc.flush()
             print(f"{name:26s}  " + "  ".join(f"{c:>6s}" for c in cells) + f"  {wall:5.0f}s", flush=True)
 
 
