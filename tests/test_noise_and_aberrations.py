@@ -85,11 +85,14 @@ def test_small_counts_are_exactly_poisson(lam):
 
 def test_poisson_search_never_returns_the_truncation_length():
     """The float32 CDF levels off about 1e-7 below 1; a uniform in that gap must give a far-tail
-    count (below lam + 12 sqrt(lam) + 12), not the 55 of a search that ran off the end."""
+    count (the cap floor(lam + 6 sqrt(lam) + 6), whose Poisson tail is < 1e-9), not the 55 of a
+    search that ran off the end."""
     lam = jnp.linspace(0.0, GAUSSIAN_THRESHOLD - 0.01, 20_000, dtype=jnp.float32)
     top = jnp.full_like(lam, np.float32(1 - 2**-23))  # the largest uniform
     k = np.asarray(poisson_inverse_cdf(top, lam))
-    assert np.all(k < np.asarray(lam) + 12 * np.sqrt(np.asarray(lam)) + 12)
+    cap = np.floor(np.asarray(lam) + 6 * np.sqrt(np.asarray(lam)) + 6)
+    assert np.all(k <= cap) and k.max() < 55
+    assert stats.poisson.sf(cap, np.asarray(lam, np.float64)).max() < 1e-9
     # and at u = 0 the smallest count, 0
     assert np.all(np.asarray(poisson_inverse_cdf(jnp.zeros_like(lam), lam)) == 0)
 
