@@ -32,6 +32,10 @@ VARIANTS = {
     # The two readings that helped at 480 k steps, together.
     "psd2_scale_x0.75": ({"psd_exponent": 2.0,
                           "action_scale_nm": 0.75 * EnvParams().resolved_action_scale_nm}, {}),
+    # The action scale read as the largest amplitude a coefficient can reach once tip and tilt
+    # are capped at 0.5 lambda/D (lambda/8 RMS = 62.5 nm), rather than the largest bound.
+    "scale_tiptilt_cap": ({"action_scale_nm": EnvParams().wavelength_nm / 8}, {}),
+    "psd2_scale_tiptilt_cap": ({"psd_exponent": 2.0, "action_scale_nm": EnvParams().wavelength_nm / 8}, {}),
     # Algorithm ablations (not readings of the paper: they depart from its stated settings).
     "target_kl_0.03": ({}, {"target_kl": 0.03}),
     "target_kl_0.01": ({}, {"target_kl": 0.01}),
