@@ -137,8 +137,9 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
     for item in overrides:
         section, key, value = parse_override(item)
         (env if section == "env" else ppo)[key] = value
-    env = {k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in env.items()}
-    ppo = {k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in ppo.items()}
+    # TOML has no null: "none" (any case) in either section means an absent optional value
+    env, ppo = ({k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in d.items()}
+                for d in (env, ppo))
     if total_steps is not None:
         ppo["total_timesteps"] = total_steps
     if "hidden_sizes" in ppo:
