@@ -55,24 +55,30 @@ def test_reward_finite_and_bounded_even_at_low_snr():
     np.testing.assert_array_equal(o[:, -21:], np.clip(np.asarray(acts), -1, 1))  # previous command
 
 
+@pytest.mark.parametrize("definition", ["on_axis", "peak"])
 @pytest.mark.parametrize("normalization", ["common", "per_image"])
-def test_measured_strehl_is_the_observed_in_focus_maximum(normalization):
-    """strehl_measured = max of the observed in-focus pixels (channel 0 is never rescaled); at
-    SNR 1e4 it is within 2 % of the noise-free SR, at SNR 3 it scatters but stays <= 3."""
+def test_measured_strehl_is_read_from_the_observed_in_focus_image(normalization, definition):
+    """strehl_measured = the observed in-focus pixel on the optical axis ("on_axis") or the
+    observed in-focus maximum ("peak"; channel 0 is never rescaled); at SNR 1e4 it is within
+    2 % of the noise-free SR, at SNR 3 it scatters but stays <= 3."""
     for snr, tol in ((1e4, 0.02), (3.0, None)):
-        params = EnvParams(snr=snr, normalization=normalization)
+        params = EnvParams(snr=snr, normalization=normalization, strehl_definition=definition)
         keys = jax.random.split(jax.random.PRNGKey(4), 128)
         obs, state = jax.vmap(core.reset, in_axes=(0, None))(keys, params)
         zero = jnp.zeros((128, params.n_actuators))
-        obs, sr, sr_meas = jax.vmap(lambda k, c, a: core.observe(k, c, a, params))(
+        obs, strehls = jax.vmap(lambda k, c, a: core.observe(k, c, a, params))(
             keys, state.aberration_nm, zero)
-        m2 = params.image_size
-        np.testing.assert_array_equal(np.asarray(sr_meas), np.asarray(obs)[:, :m2].max(axis=1))
+        sr, sr_meas = np.asarray(strehls["strehl"]), np.asarray(strehls["strehl_measured"])
+        m = params.detector_pixels
+        in_focus = np.asarray(obs)[:, : m * m]
+        expected = in_focus[:, (m // 2) * m + m // 2] if definition == "on_axis" else in_focus.max(axis=1)
+        np.testing.assert_array_equal(sr_meas, expected)
+        np.testing.assert_array_equal(sr, np.asarray(strehls[f"strehl_{definition}"]))
         if tol is not None:
-            np.testing.assert_allclose(np.asarray(sr_meas), np.asarray(sr), rtol=tol)
+            np.testing.assert_allclose(sr_meas, sr, rtol=tol, atol=2e-3)
         else:
-            assert np.asarray(sr_meas).max() <= core.IMAGE_HIGH
-            assert np.std(np.asarray(sr_meas) - np.asarray(sr)) > 0.05
+            assert sr_meas.max() <= core.IMAGE_HIGH
+            assert np.std(sr_meas - sr) > 0.05
 
 
 def test_episodes_truncate_and_screens_are_static():

@@ -40,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any [env] or [ppo] parameter, e.g. --set snr=30 --set ppo.gamma=0.5")
+    t.add_argument("--stop-at-steps", type=int, metavar="N",
+                   help="stop (resumable) once N steps per seed are done; the learning-rate "
+                        "schedule still runs to --total-steps")
     t.add_argument("--checkpoint-every", type=int, default=25, help="updates between checkpoints (default 25)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--tensorboard", action="store_true",
@@ -58,12 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _train(args) -> int:
     from .experiments import run
 
+    if args.stop_at_steps is not None and args.stop_at_steps < 1:
+        raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
+    if args.checkpoint_every < 1:
+        raise ConfigError(f"--checkpoint-every must be an integer >= 1, got {args.checkpoint_every}")
     if args.resume is not None:
         if args.overrides or args.total_steps or args.seed is not None or args.seeds:
             raise ConfigError("--resume continues a run as configured; it takes no overrides")
         cfg = run.load_run_config(args.resume)
         summary = run.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
-                                progress=not args.no_progress, tensorboard=args.tensorboard or None)
+                                progress=not args.no_progress, tensorboard=args.tensorboard or None,
+                                stop_at_timesteps=args.stop_at_steps)
         out = args.resume
     else:
         seeds = [args.seed] if args.seed is not None else args.seeds
@@ -72,7 +80,7 @@ def _train(args) -> int:
         out = args.output or Path("runs") / name
         run.prepare_run_dir(out, cfg)
         summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
-                                tensorboard=args.tensorboard)
+                                tensorboard=args.tensorboard, stop_at_timesteps=args.stop_at_steps)
     across = summary["final_benchmark_strehl_across_seeds"]
     if across:
         print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "

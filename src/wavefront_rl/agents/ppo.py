@@ -68,7 +68,7 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
+from ..env.benchmark import benchmark_keys, benchmark_screens, correction_diagnostics, run_episode
 from ..env.params import EnvParams
 
 LR_SCHEDULES = ("linear", "constant")
@@ -552,6 +552,7 @@ class Transition(NamedTuple):
     obs: jax.Array         # observation the action was taken from
     action: jax.Array      # UNCLIPPED sampled action
     log_prob: jax.Array    # its log-probability
+    log_prob_tiptilt: jax.Array  # the tip/tilt part of it (Noll 2, 3), for the KL diagnostics
     value: jax.Array       # V(obs)
     reward: jax.Array      # reward, + gamma * V(terminal obs) on truncation
     raw_reward: jax.Array  # the environment's reward
@@ -583,6 +584,7 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
         v = value(params, obs)
         action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, mean.dtype)
         log_prob = gaussian_log_prob(action, mean, log_std)
+        log_prob_tt = gaussian_log_prob(action[..., :2], mean[..., :2], log_std[:2])
         next_obs, next_state, reward, terminated, truncated, info = step_envs(
             jax.random.split(k_step, n), env_state, jnp.clip(action, -1.0, 1.0))
         done = terminated | truncated
@@ -604,7 +606,8 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
         next_obs, next_state, boot_reward = jax.lax.cond(episode_over, with_reset,
                                                          without_reset, None)
         t_next = jnp.where(episode_over, 0, t_next)
-        tr = Transition(obs, action, log_prob, v, boot_reward, reward, done, info["strehl"])
+        tr = Transition(obs, action, log_prob, log_prob_tt, v, boot_reward, reward, done,
+                        info["strehl"])
         return (next_state, next_obs, t_next), tr
 
     keys = jax.random.split(key, cfg.num_steps)
@@ -636,22 +639,35 @@ def benchmark_metrics(params, env_params: EnvParams):
     Returns
     -------
     dict
-        ``bench_strehl_{mean,median,p25,p75}`` (noise-free end-of-episode Strehl, the paper's
-        score), ``bench_strehl_measured_{...}`` (from the noisy image) and
+        ``bench_strehl_{mean,median,p25,p75}``: noise-free end-of-episode Strehl under
+        ``env_params.strehl_definition``, the paper's score; ``bench_strehl_measured_{...}``:
+        the same from the noisy image; ``bench_strehl_on_axis_mean`` and
+        ``bench_strehl_peak_mean``: noise-free, under each definition;
         ``bench_strehl_per_step`` ``(episode_length + 1,)``: mean noise-free Strehl after the
-        reset (index 0, before any correction) and after each step.
+        reset (index 0, before any correction) and after each step; and the means over screens
+        of :func:`~wavefront_rl.env.benchmark.correction_diagnostics`:
+        ``bench_residual_rms_nm``, ``bench_residual_rms_nm_no_tiptilt``,
+        ``bench_image_offset_px``, ``bench_clip_fraction_tiptilt``,
+        ``bench_clip_fraction_higher``.
     """
     screens, noise_key = _benchmark_constants(env_params)
-    info0, infos = run_episode(lambda obs: deterministic_action(params, obs), env_params,
-                               jnp.asarray(screens), jnp.asarray(noise_key))
+    screens = jnp.asarray(screens)
+    # the unclipped mean, so that the diagnostics see commands beyond the clip (the
+    # environment clips them exactly as deterministic_action would)
+    info0, infos = run_episode(lambda obs: policy_mean(params, obs), env_params, screens,
+                               jnp.asarray(noise_key))
     sr, sr_meas = infos["strehl"], infos["strehl_measured"]
     out = {}
     for name, x in (("bench_strehl", sr[-1]), ("bench_strehl_measured", sr_meas[-1])):
         p25, p50, p75 = jnp.percentile(x, jnp.array([25.0, 50.0, 75.0]))
         out.update({f"{name}_mean": x.mean(), f"{name}_median": p50, f"{name}_p25": p25,
                     f"{name}_p75": p75})
+    out["bench_strehl_on_axis_mean"] = infos["strehl_on_axis"][-1].mean()
+    out["bench_strehl_peak_mean"] = infos["strehl_peak"][-1].mean()
     out["bench_strehl_per_step"] = jnp.concatenate([info0["strehl"].mean()[None],
                                                     sr.mean(axis=1)])
+    diag = correction_diagnostics(screens, infos["action"], env_params)
+    out.update({f"bench_{k}": jnp.mean(v) for k, v in diag.items()})
     return out
 
 
@@ -667,15 +683,24 @@ def evaluate(state: TrainState):
 
 
 def _loss(params, batch, cfg: PPOConfig):
-    obs, action, old_log_prob, advantages, returns = batch
+    obs, action, old_log_prob, old_log_prob_tt, advantages, returns = batch
     mean = policy_mean(params, obs)
     log_std = params["log_std"]
     log_prob = gaussian_log_prob(action, mean, log_std)
     entropy = jnp.broadcast_to(gaussian_entropy(log_std), log_prob.shape)
     if cfg.normalize_advantage:
         advantages = normalize_advantages(advantages)
-    return ppo_loss_terms(log_prob, old_log_prob, advantages, value(params, obs), returns,
-                          entropy, cfg.clip_range, cfg.vf_coef, cfg.ent_coef)
+    loss, aux = ppo_loss_terms(log_prob, old_log_prob, advantages, value(params, obs), returns,
+                               entropy, cfg.clip_range, cfg.vf_coef, cfg.ent_coef)
+    # The diagonal Gaussian factorises, so the log-ratio splits into a tip/tilt part and the
+    # rest; SB3's approximate KL of each part says which modes the update moves most.
+    log_prob_tt = jax.lax.stop_gradient(
+        gaussian_log_prob(action[..., :2], mean[..., :2], log_std[:2]))
+    r_tt = log_prob_tt - old_log_prob_tt
+    r_hi = jax.lax.stop_gradient(log_prob - old_log_prob) - r_tt
+    aux["approx_kl_tiptilt"] = jnp.mean(jnp.expm1(r_tt) - r_tt)
+    aux["approx_kl_higher"] = jnp.mean(jnp.expm1(r_hi) - r_hi)
+    return loss, aux
 
 
 def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, cfg: PPOConfig):
@@ -712,8 +737,8 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
     tx = make_optimizer(cfg)
 
     flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])
-    data = (flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(advantages),
-            flat(returns))
+    data = (flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.log_prob_tiptilt),
+            flat(advantages), flat(returns))
 
     def minibatch_step(carry, idx):
         params, opt_state = carry
@@ -763,7 +788,8 @@ def _update_one(state: TrainState, t):
     if cfg.target_kl is None:
         # Averaged over every minibatch of every epoch, except approx_kl: the last epoch (SB3).
         losses = {k: aux[k].mean() for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
-        losses["approx_kl"] = aux["approx_kl"][-1].mean()
+        for k in ("approx_kl", "approx_kl_tiptilt", "approx_kl_higher"):
+            losses[k] = aux[k][-1].mean()
         losses["minibatch_steps"] = jnp.float32(cfg.n_epochs * cfg.num_minibatches)
     else:
         # As SB3 logs an early-stopped update: every minibatch evaluated (the stopping one
@@ -772,7 +798,8 @@ def _update_one(state: TrainState, t):
         losses = {k: (aux[k] * w).sum() / w.sum()
                   for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
         last = jnp.max(jnp.where(w.sum(axis=1) > 0, jnp.arange(cfg.n_epochs), 0))
-        losses["approx_kl"] = (aux["approx_kl"][last] * w[last]).sum() / w[last].sum()
+        for k in ("approx_kl", "approx_kl_tiptilt", "approx_kl_higher"):
+            losses[k] = (aux[k][last] * w[last]).sum() / w[last].sum()
         losses["minibatch_steps"] = aux["applied"].sum()
     metrics = {
         "timesteps": (state.update + 1) * cfg.batch_size,
@@ -782,6 +809,9 @@ def _update_one(state: TrainState, t):
         **losses,
         "explained_variance": jnp.where(var_y == 0, jnp.nan, 1.0 - jnp.var(y - v) / var_y),
         "std": jnp.exp(params["log_std"]).mean(),
+        "std_tiptilt": jnp.exp(params["log_std"][:2]).mean(),
+        "std_higher": (jnp.exp(params["log_std"][2:]).mean() if env_params.n_actuators > 2
+                       else jnp.float32(jnp.nan)),
     }
     metrics.update(benchmark_metrics(params, env_params))
     new_state = state.replace(params=params, opt_state=opt_state, env_state=env_state, obs=obs,
@@ -803,8 +833,10 @@ def update(state: TrainState):
     state : TrainState
     metrics : dict of arrays, leading axis seeds
         ``timesteps``, ``learning_rate``, ``train_reward_mean``, ``train_strehl_mean``,
-        ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl``, ``clip_fraction``,
-        ``explained_variance``, ``std`` and the :func:`benchmark_metrics` entries.
+        ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl`` (and its tip/tilt and
+        higher-order parts ``approx_kl_tiptilt``, ``approx_kl_higher``), ``clip_fraction``,
+        ``explained_variance``, ``std`` (the mean policy std, action units; ``std_tiptilt`` and
+        ``std_higher`` per group) and the :func:`benchmark_metrics` entries.
     """
     # All environments of all seeds are at the same in-episode step (synchronous episodes).
     t = state.env_state.time[0, 0]

@@ -61,21 +61,62 @@ def run_episode(act, params: EnvParams, screens, noise_key):
     Returns
     -------
     info0 : dict
-        ``strehl``, ``strehl_measured``, ``residual_rms_nm`` after the reset, each ``(n,)``.
+        The step ``info`` entries (:func:`~wavefront_rl.env.core.step`) after the reset, each
+        ``(n,)``.
     infos : dict
-        The same after each step, each ``(episode_length, n)``.
+        The same after each step, each ``(episode_length, n)``, plus ``action``
+        ``(episode_length, n, n_actuators)``: what ``act`` returned (before the environment's
+        clip to [-1, 1]).
     """
     keys = episode_noise_keys(noise_key, screens.shape[0], params.episode_length)
     obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, params))(keys[0], screens)
 
     def one_step(carry, k):
         obs, state = carry
+        action = act(obs)
         obs, state, _, _, _, info = jax.vmap(lambda kk, s, a: core.step(kk, s, a, params))(
-            k, state, act(obs))
-        return (obs, state), info
+            k, state, action)
+        return (obs, state), {**info, "action": action}
 
     _, infos = jax.lax.scan(one_step, (obs, state), keys[1:])
     return info0, infos
+
+
+def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
+    """What an episode's commands did, mode group by mode group (pure JAX; any batch shape).
+
+    Parameters
+    ----------
+    screens : array ``(n, n_modes)``
+        Entrance aberrations, nm.
+    actions : array ``(episode_length, n, n_actuators)``
+        The commands of each step, before the environment's clip (``infos["action"]`` of
+        :func:`run_episode`).
+    params : EnvParams
+
+    Returns
+    -------
+    dict of arrays
+        Per screen, ``(n,)``, at the end of the episode: ``residual_rms_nm`` (all modes),
+        ``residual_rms_nm_no_tiptilt`` (Noll 4 onwards), ``image_offset_px`` (the shift of the
+        in-focus image that the tip/tilt residual causes: a Noll 2 coefficient ``a`` nm tilts
+        the wavefront by ``4 a / lambda`` lambda/D, times ``pixels_per_lambda_over_d``); and,
+        as scalars over every step and screen, ``clip_fraction_tiptilt`` and
+        ``clip_fraction_higher``: the fraction of commands beyond ``|1|`` for tip/tilt and the
+        other modes (NaN when the DM has no such mode).
+    """
+    residual = screens + core.dm_shape_nm(jnp.clip(actions[-1], -1.0, 1.0), params)
+    tiptilt = residual[..., :2]
+    beyond = jnp.abs(actions) > 1.0
+    nan = jnp.float32(jnp.nan)
+    return {
+        "residual_rms_nm": jnp.sqrt(jnp.sum(residual ** 2, axis=-1)),
+        "residual_rms_nm_no_tiptilt": jnp.sqrt(jnp.sum(residual[..., 2:] ** 2, axis=-1)),
+        "image_offset_px": 4.0 * params.pixels_per_lambda_over_d / params.wavelength_nm
+        * jnp.sqrt(jnp.sum(tiptilt ** 2, axis=-1)),
+        "clip_fraction_tiptilt": beyond[..., :2].mean(),
+        "clip_fraction_higher": beyond[..., 2:].mean() if params.n_actuators > 2 else nan,
+    }
 
 
 @functools.lru_cache(maxsize=16)
@@ -105,8 +146,10 @@ def evaluate_policy(act, params: EnvParams, screens=None, seed: int = BENCHMARK_
     Returns
     -------
     dict
-        ``strehl`` (noise-free, end of episode, per screen), ``strehl_measured``,
-        ``residual_rms_nm`` and ``strehl_per_step`` (``(episode_length, n)``), numpy arrays.
+        The step ``info`` entries at the end of the episode, per screen (``strehl`` noise-free
+        and ``strehl_measured`` under ``params.strehl_definition``, ``strehl_on_axis``,
+        ``strehl_peak``, ``residual_rms_nm``) and ``strehl_per_step`` (``(episode_length, n)``),
+        numpy arrays.
     """
     if screens is None:
         screens = benchmark_screens(params, seed=seed)
@@ -119,9 +162,6 @@ def evaluate_policy(act, params: EnvParams, screens=None, seed: int = BENCHMARK_
         action = core.validate_action(act(np.array(obs)), params)
         obs, state, _, _, _, info = step(k, state, jnp.asarray(action))
         per_step.append(np.asarray(info["strehl"]))
-    return {
-        "strehl": np.asarray(info["strehl"]),
-        "strehl_measured": np.asarray(info["strehl_measured"]),
-        "residual_rms_nm": np.asarray(info["residual_rms_nm"]),
-        "strehl_per_step": np.stack(per_step),
-    }
+    out = {k: np.asarray(v) for k, v in info.items()}
+    out["strehl_per_step"] = np.stack(per_step)
+    return out

@@ -16,8 +16,9 @@ out-of-range values are clipped. NaN checks live in the Gymnasium wrappers (a ji
 function cannot raise); see :func:`validate_action`.
 
 Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
-measured on the noisy image and clipped to [0, 1] (or the noise-free SR with
-``reward_strehl="noise_free"``), so it always lies in [-1, 0].
+read under ``params.strehl_definition`` (default: the optical-axis pixel), measured on the noisy
+image and clipped to [0, 1] (or the noise-free SR with ``reward_strehl="noise_free"``), so it
+always lies in [-1, 0].
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import numpy as np
 from flax import struct
 
 from ..optics.aberrations import sample_aberrations
-from ..optics.instrument import images_peak_units, normalize_channels, strehl_from_images
+from ..optics.instrument import images_peak_units, normalize_channels, strehl_on_axis, strehl_peak
 from ..optics.noise import noisy_images
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
@@ -87,28 +88,42 @@ def residual_rms_nm(aberration_nm, action, params: EnvParams):
 
 
 def observe(key, aberration_nm, action, params: EnvParams):
-    """Images of the pupil ``aberration + DM(action)``: ``(obs, strehl, strehl_measured)``.
+    """Images of the pupil ``aberration + DM(action)``: ``(obs, strehls)``.
 
-    ``action`` must already be clipped. Works for any leading batch shape. ``strehl_measured``
-    is the maximum of the in-focus image *as observed* (noisy, clipped to the declared bounds,
-    so at most ``IMAGE_HIGH`` = 3); ``strehl`` is the noise-free value.
+    ``action`` must already be clipped. Works for any leading batch shape. ``strehls`` is a dict
+    of arrays of the batch shape:
+
+    * ``strehl``: noise-free Strehl under ``params.strehl_definition``;
+    * ``strehl_measured``: the same read from the in-focus image *as observed* (noisy, clipped
+      to the declared bounds, so at most ``IMAGE_HIGH`` = 3);
+    * ``strehl_on_axis``, ``strehl_peak``: the noise-free value under each definition.
     """
     clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     noisy = noisy_images(key, clean, params.snr, params.read_noise_e)
-    strehl = strehl_from_images(clean)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
     img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
     batch = img.shape[:-3]
     obs = jnp.concatenate([img.reshape(batch + (-1,)), action.astype(jnp.float32)], axis=-1)
-    # The measured Strehl is read back from the observation through a mask rather than taken
-    # from ``noisy`` directly: a second consumer of ``noisy`` makes XLA's CPU fusion recompute
-    # the whole noise model (hash, Poisson search) for it and split out its exp/sqrt/log terms,
-    # which measured 1.5-2x slower for the whole step. Channel 0 is never rescaled, so this is
-    # the in-focus maximum in in-focus peak units.
-    in_focus = jnp.arange(obs.shape[-1]) < params.image_size
-    strehl_measured = jnp.max(jnp.where(in_focus, obs, -jnp.inf), axis=-1)
-    return obs, strehl, strehl_measured
+    # The measured Strehl is read back from the observation rather than taken from ``noisy``
+    # directly: a second consumer of ``noisy`` makes XLA's CPU fusion recompute the whole noise
+    # model (hash, Poisson search) for it and split out its exp/sqrt/log terms, which measured
+    # 1.5-2x slower for the whole step. Channel 0 is never rescaled, so these are in in-focus
+    # peak units. Row-major pixels: the optical axis (M/2, M/2) is index M/2 * M + M/2.
+    m = params.detector_pixels
+    if params.strehl_definition == "on_axis":
+        strehl_measured = obs[..., (m // 2) * m + m // 2]
+    else:
+        in_focus = jnp.arange(obs.shape[-1]) < params.image_size
+        strehl_measured = jnp.max(jnp.where(in_focus, obs, -jnp.inf), axis=-1)
+    on_axis, peak = strehl_on_axis(clean), strehl_peak(clean)
+    strehls = {
+        "strehl": on_axis if params.strehl_definition == "on_axis" else peak,
+        "strehl_measured": strehl_measured,
+        "strehl_on_axis": on_axis,
+        "strehl_peak": peak,
+    }
+    return obs, strehls
 
 
 def reward_from_strehl(strehl):
@@ -128,9 +143,9 @@ def reset_to(key, aberration_nm, params: EnvParams):
     """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``."""
     aberration_nm = jnp.asarray(aberration_nm, jnp.float32)
     zero = jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32)
-    obs, sr, sr_meas = observe(key, aberration_nm, zero, params)
+    obs, strehls = observe(key, aberration_nm, zero, params)
     state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32))
-    info = _info(state, sr, sr_meas, params)
+    info = _info(state, strehls, params)
     return obs, state, info
 
 
@@ -145,23 +160,23 @@ def step(key, state: EnvState, action, params: EnvParams):
     """Apply the DM command ``action`` and observe.
 
     Returns ``(obs, state, reward, terminated, truncated, info)``; ``info`` holds ``strehl``
-    (noise-free), ``strehl_measured`` and ``residual_rms_nm``. No automatic reset.
+    (noise-free) and ``strehl_measured`` under ``params.strehl_definition``, the noise-free
+    ``strehl_on_axis`` and ``strehl_peak`` (both definitions, always) and ``residual_rms_nm``.
+    No automatic reset.
     """
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    obs, sr, sr_meas = observe(key, state.aberration_nm, action, params)
+    obs, strehls = observe(key, state.aberration_nm, action, params)
     state = EnvState(state.aberration_nm, action, state.time + 1)
-    reward = reward_from_strehl(sr if params.reward_strehl == "noise_free" else sr_meas)
+    reward = reward_from_strehl(
+        strehls["strehl" if params.reward_strehl == "noise_free" else "strehl_measured"])
     truncated = state.time >= params.episode_length
     terminated = jnp.zeros_like(truncated)
-    return obs, state, reward, terminated, truncated, _info(state, sr, sr_meas, params)
+    return obs, state, reward, terminated, truncated, _info(state, strehls, params)
 
 
-def _info(state: EnvState, sr, sr_meas, params: EnvParams) -> dict[str, Any]:
-    return {
-        "strehl": sr,
-        "strehl_measured": sr_meas,
-        "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params),
-    }
+def _info(state: EnvState, strehls, params: EnvParams) -> dict[str, Any]:
+    return {**strehls,
+            "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params)}
 
 
 def validate_action(action, params: EnvParams) -> np.ndarray:

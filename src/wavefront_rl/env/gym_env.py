@@ -123,8 +123,9 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
     Observation: ``Box`` of ``2 M^2 + n_actuators`` float32 (in-focus image, diversity image,
     previous DM command). Action: ``Box(-1, 1, (n_actuators,))``, the absolute DM shape in
     units of ``params.resolved_action_scale_nm``; finite out-of-range values are clipped, NaN,
-    infinite or wrongly shaped actions raise ``ValueError``. ``info``: ``strehl`` (noise-free),
-    ``strehl_measured``, ``residual_rms_nm``, and after a reset ``aberration_nm``.
+    infinite or wrongly shaped actions raise ``ValueError``. ``info``: ``strehl`` (noise-free) and
+    ``strehl_measured`` under ``strehl_definition``, ``strehl_on_axis`` and ``strehl_peak``
+    (noise-free, both definitions), ``residual_rms_nm``, and after a reset ``aberration_nm``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -199,7 +200,8 @@ class PhaseDiversityVectorEnv(_JaxKeyed, gym.vector.VectorEnv):
     same ``step`` call, the returned observation is the first of the new episode, and the last
     observation of the finished episode is in ``infos["final_obs"]`` (an object array, ``None``
     where no episode ended; mask ``infos["_final_obs"]``). ``infos["final_info"]`` holds the
-    finished episodes' ``strehl``, ``strehl_measured`` and ``residual_rms_nm``, and
+    finished episodes' ``strehl``, ``strehl_measured``, ``strehl_on_axis``, ``strehl_peak`` and
+    ``residual_rms_nm``, and
     ``infos["aberration_nm"]`` the new screens.
     """
 

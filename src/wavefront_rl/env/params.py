@@ -14,7 +14,7 @@ import jax
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics.aberrations import mode_bounds_nm
-from ..optics.instrument import NORMALIZATIONS, Instrument, make_instrument
+from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
 
 REWARD_STREHL = ("measured", "noise_free")
 
@@ -68,6 +68,17 @@ class EnvParams:
     reward_strehl : {"measured", "noise_free"}
         Strehl used in the reward ``-(1 - SR)^(2/5)``: from the noisy in-focus image (clipped to
         [0, 1]) or the noise-free one.
+    strehl_definition : {"on_axis", "peak"}
+        How a Strehl ratio is read from an in-focus image, everywhere one is read: the reward,
+        ``info["strehl"]`` / ``info["strehl_measured"]``, the benchmark and evaluation.
+        ``"on_axis"`` (default): the pixel on the optical axis ``(M/2, M/2)`` over the
+        unaberrated peak; noise-free it is ``|<exp(i phi)>|^2``, the Strehl of the residual
+        phase *including* tip and tilt, as the paper's residual ``sigma_phi`` (summed from
+        Noll 2) and Mahajan's law assume. ``"peak"``: the brightest pixel, which a whole-pixel
+        image shift hardly lowers; an agent rewarded with it leaves tip and tilt uncorrected
+        (reference run: 0.814 benchmark SR at 10 M steps read as peak, 0.094 read on axis;
+        the same training with ``"on_axis"`` reached 0.92-0.93 at 2 M steps). Kept for
+        comparison and for runs written before this parameter existed (see ``docs/physics.md``).
     """
 
     n_modes: int = 21
@@ -86,6 +97,7 @@ class EnvParams:
     action_scale_nm: Optional[float] = None
     normalization: str = "common"
     reward_strehl: str = "measured"
+    strehl_definition: str = "on_axis"
 
     def __post_init__(self):
         to_python_scalars(self)
@@ -158,8 +170,10 @@ def validate(p: EnvParams) -> None:
              "a finite number >= 0 (electrons)", p.read_noise_e)
     require(is_int(p.episode_length) and p.episode_length >= 1, "episode_length",
              "an integer >= 1", p.episode_length)
-    require(is_int(p.detector_pixels) and p.detector_pixels >= 2, "detector_pixels",
-             "an integer >= 2", p.detector_pixels)
+    # even M: the optical axis is then the centre of pixel (M/2, M/2) (odd M would put it on a
+    # pixel corner, where an unaberrated image peaks at 0.73)
+    require(is_int(p.detector_pixels) and p.detector_pixels >= 2 and p.detector_pixels % 2 == 0,
+             "detector_pixels", "an even integer >= 2", p.detector_pixels)
     require(is_real(p.pixels_per_lambda_over_d) and p.pixels_per_lambda_over_d > 0,
              "pixels_per_lambda_over_d", "a finite number > 0", p.pixels_per_lambda_over_d)
     require(is_real(p.diversity_pv_waves), "diversity_pv_waves", "a finite number (waves)",
@@ -179,5 +193,7 @@ def validate(p: EnvParams) -> None:
              p.normalization)
     require(p.reward_strehl in REWARD_STREHL, "reward_strehl", f"one of {REWARD_STREHL}",
              p.reward_strehl)
+    require(p.strehl_definition in STREHL_DEFINITIONS, "strehl_definition",
+             f"one of {STREHL_DEFINITIONS}", p.strehl_definition)
     require(p.action_scale_nm is not None or p.rms_nm > 0, "action_scale_nm",
              "set explicitly (> 0) when rms_nm is 0", p.action_scale_nm)

@@ -51,7 +51,7 @@ class SB3VecEnv(VecEnv):
     def step_wait(self):
         obs, rewards, term, trunc, infos = self.venv.step(self._actions)
         dones = term | trunc
-        keys = ("strehl", "strehl_measured", "residual_rms_nm")
+        keys = ("strehl", "strehl_measured", "strehl_on_axis", "strehl_peak", "residual_rms_nm")
         out = [{k: float(infos[k][i]) for k in keys} for i in range(self.num_envs)]
         for i in np.flatnonzero(dones):
             out[i]["terminal_observation"] = infos["final_obs"][i]

@@ -98,11 +98,14 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     """Score a policy for one episode per screen: the benchmark (default) or ``n_screens`` fresh ones.
 
     ``env_params`` defaults to the training ones; the agent's trained action scale is always kept
-    (paper, section 5.4), whatever ``rms_nm`` is evaluated. Returns per-screen arrays and summary
-    statistics of the end-of-episode Strehl (noise-free and measured).
+    (paper, section 5.4), whatever ``rms_nm`` is evaluated, and so is its Strehl definition
+    (``strehl`` and ``strehl_measured`` are read as the run was trained; ``strehl_on_axis`` and
+    ``strehl_peak`` give both definitions, noise-free). Returns summary statistics (mean,
+    median, 25 and 75 %) of these end-of-episode values and of ``residual_rms_nm``.
     """
     p = env_params or policy.env_params
-    p = p.replace(action_scale_nm=policy.action_scale_nm)
+    p = p.replace(action_scale_nm=policy.action_scale_nm,
+                  strehl_definition=policy.env_params.strehl_definition)
     if p.n_actuators != policy.env_params.n_actuators or p.observation_size != policy.env_params.observation_size:
         raise ConfigError("evaluation parameters must keep the trained n_actuators and detector size")
     if n_screens is None:
@@ -122,8 +125,10 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
         "strehl_initial_mean": float(np.asarray(info0["strehl"]).mean()),
         "strehl_per_step_mean": [float(x) for x in sr.mean(axis=1)],
     }
-    for name, x in (("strehl", sr[-1]), ("strehl_measured", np.asarray(infos["strehl_measured"])[-1]),
-                    ("residual_rms_nm", np.asarray(infos["residual_rms_nm"])[-1])):
+    last = {k: np.asarray(infos[k])[-1] for k in ("strehl", "strehl_measured", "strehl_on_axis",
+                                                  "strehl_peak", "residual_rms_nm")}
+    out["strehl_definition"] = p.strehl_definition
+    for name, x in last.items():
         out[name] = {"mean": float(x.mean()), "median": float(np.median(x)),
                      "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
     return out

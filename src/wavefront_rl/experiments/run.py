@@ -41,11 +41,19 @@ from ..agents import ppo
 from .config import ConfigError, RunConfig, read_config_file, resolve
 
 CHECKPOINT_FORMAT = "wavefront-rl/ppo-checkpoint/1"
+#: Columns of ``metrics.csv``. ``bench_*``: the deterministic policy on the 100 benchmark
+#: screens (:func:`wavefront_rl.agents.ppo.benchmark_metrics`), the Strehl under the run's
+#: ``strehl_definition`` and, as ``bench_strehl_on_axis_mean`` / ``bench_strehl_peak_mean``,
+#: under both; ``*_tiptilt`` / ``*_higher``: Noll 2-3 and the other modes apart.
 CSV_COLUMNS = (
     "update", "seed", "timesteps", "wall_s",
     "bench_strehl_mean", "bench_strehl_median", "bench_strehl_p25", "bench_strehl_p75",
-    "bench_strehl_measured_mean", "train_reward_mean", "train_strehl_mean",
-    "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "learning_rate", "std",
+    "bench_strehl_measured_mean", "bench_strehl_on_axis_mean", "bench_strehl_peak_mean",
+    "bench_residual_rms_nm", "bench_residual_rms_nm_no_tiptilt", "bench_image_offset_px",
+    "bench_clip_fraction_tiptilt", "bench_clip_fraction_higher",
+    "train_reward_mean", "train_strehl_mean",
+    "policy_loss", "value_loss", "entropy", "approx_kl", "approx_kl_tiptilt", "approx_kl_higher",
+    "clip_fraction", "learning_rate", "std", "std_tiptilt", "std_higher",
     "minibatch_steps",
 )
 
@@ -72,10 +80,29 @@ def save_checkpoint(run_dir: Path, state: ppo.TrainState, cfg: RunConfig) -> Non
     _atomic_write(run_dir / "checkpoint.json", json.dumps(meta, indent=1).encode())
 
 
+#: Environment fields added after runs were first written, with the value those runs used.
+#: A ``config.toml`` without one of them is read with that value (so an old run keeps its own
+#: definitions), and its checkpoint fingerprint is checked without it.
+LEGACY_ENV_DEFAULTS = {"strehl_definition": "peak"}
+
+
 def load_run_config(run_dir: Path) -> RunConfig:
+    """The resolved configuration of a run directory (older runs: see :data:`LEGACY_ENV_DEFAULTS`)."""
     if not (run_dir / "config.toml").is_file():
         raise ConfigError(f"{run_dir} is not a wavefront-rl run directory (no config.toml)")
-    return resolve(read_config_file(str(run_dir / "config.toml")))
+    raw = read_config_file(str(run_dir / "config.toml"))
+    env = dict(raw.get("env", {}))
+    for k, v in LEGACY_ENV_DEFAULTS.items():
+        env.setdefault(k, v)
+    return resolve({**raw, "env": env})
+
+
+def _legacy_fingerprints(cfg: RunConfig) -> set[str]:
+    """Fingerprints the same run had when written before the fields of LEGACY_ENV_DEFAULTS."""
+    text = cfg.to_toml()
+    legacy = "".join(line for line in text.splitlines(keepends=True)
+                     if not any(line == f'{k} = "{v}"\n' for k, v in LEGACY_ENV_DEFAULTS.items()))
+    return {hashlib.sha256(legacy.encode()).hexdigest()[:16]} if legacy != text else set()
 
 
 def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
@@ -89,7 +116,7 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
         raise ConfigError(f"{meta_path} is corrupt") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{ckpt} is not a wavefront-rl PPO checkpoint (format {meta.get('format')!r})")
-    if meta.get("fingerprint") != fingerprint(cfg):
+    if meta.get("fingerprint") not in {fingerprint(cfg)} | _legacy_fingerprints(cfg):
         raise ConfigError(f"{ckpt} was written by a different configuration than {run_dir}/config.toml")
     template = ppo.init(list(cfg.seeds), cfg.env, cfg.ppo)
     try:
@@ -163,10 +190,12 @@ class _TensorBoard:
 
 def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_every: int = 25,
               progress: bool = True, max_updates: int | None = None,
-              tensorboard: bool | None = None) -> dict:
+              tensorboard: bool | None = None, stop_at_timesteps: int | None = None) -> dict:
     """Train (or resume) a run in ``run_dir``; returns the summary dictionary.
 
-    ``max_updates`` stops after that many updates in this call (the run stays resumable).
+    ``max_updates`` stops after that many updates in this call, ``stop_at_timesteps`` once the
+    run has done that many steps per seed (rounded up to whole updates); either way the run
+    stays resumable and its learning-rate schedule is still that of ``total_timesteps``.
     ``tensorboard``: also write TensorBoard scalars (default: only if ``run_dir/tensorboard``
     exists, i.e. when resuming a run that logged them).
     """
@@ -229,6 +258,8 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         if tensorboard:  # events after the checkpoint are purged, like the CSV rows
             tb = _TensorBoard(run_dir, cfg.seeds, purge_step=done * cfg.ppo.batch_size + 1 if done else None)
         todo = total - done if max_updates is None else min(total - done, max_updates)
+        if stop_at_timesteps is not None:
+            todo = min(todo, max(-(-stop_at_timesteps // cfg.ppo.batch_size) - done, 0))
         # ppo.train keeps the next update in flight while this host-side callback runs
         ppo.train(state, num_updates=todo, callback=on_update)
     except (KeyboardInterrupt, _Interrupted):

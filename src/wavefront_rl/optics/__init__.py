@@ -2,6 +2,7 @@
 
 from .aberrations import mode_bounds_nm, power_law_variance, sample_aberrations, tiptilt_cap_nm
 from .instrument import (
+    STREHL_DEFINITIONS,
     Instrument,
     images_peak_units,
     make_instrument,
@@ -9,11 +10,14 @@ from .instrument import (
     pupil_phase,
     strehl_exact,
     strehl_from_images,
+    strehl_on_axis,
+    strehl_peak,
 )
 from .noise import add_detector_noise, noisy_images, peak_photons
 
 __all__ = [
     "Instrument", "make_instrument", "images_peak_units", "normalize_channels", "pupil_phase",
-    "strehl_exact", "strehl_from_images", "add_detector_noise", "noisy_images", "peak_photons",
+    "strehl_exact", "strehl_from_images", "strehl_on_axis", "strehl_peak",
+    "STREHL_DEFINITIONS", "add_detector_noise", "noisy_images", "peak_photons",
     "mode_bounds_nm", "power_law_variance", "sample_aberrations", "tiptilt_cap_nm",
 ]

@@ -177,13 +177,43 @@ def normalize_channels(inst: Instrument, images_peak):
     return images_peak * jnp.asarray(inst.channel_scale)[:, None, None]
 
 
-def strehl_from_images(images_peak):
-    """Strehl ratio: maximum of the in-focus channel over the unaberrated peak.
+#: Strehl-ratio definitions read from an in-focus image (see :func:`strehl_from_images`).
+STREHL_DEFINITIONS = ("on_axis", "peak")
 
-    ``images_peak`` has shape ``(..., 2, M, M)`` in in-focus peak units (noisy or not); the
-    result has shape ``(...)``. Noise-free it never exceeds 1; measured on a noisy image it can.
+
+def strehl_on_axis(images_peak):
+    """Strehl ratio read on the optical axis: the in-focus pixel ``(M/2, M/2)`` over the unaberrated peak.
+
+    ``images_peak`` has shape ``(..., 2, M, M)`` in in-focus peak units (noisy or not; ``M`` even,
+    so that the optical axis is the centre of that pixel); the result has shape ``(...)``.
+    Noise-free it equals ``|<exp(i phi)>|^2`` over the pupil (:func:`strehl_exact`), the
+    classical definition, which drops with *every* aberration, tip and tilt included.
+    """
+    m = images_peak.shape[-1]
+    return images_peak[..., 0, m // 2, m // 2]
+
+
+def strehl_peak(images_peak):
+    """Strehl ratio read as the brightest in-focus pixel over the unaberrated peak.
+
+    Shape ``(..., 2, M, M)`` to ``(...)``. Blind to image motion: a PSF moved by a whole number
+    of pixels keeps almost all of its peak, so this reading hardly penalises tip and tilt
+    (see ``docs/physics.md``). Kept for comparison and for runs made with it.
     """
     return jnp.max(images_peak[..., 0, :, :], axis=(-2, -1))
+
+
+def strehl_from_images(images_peak, definition: str = "on_axis"):
+    """Strehl ratio of in-focus images under one of :data:`STREHL_DEFINITIONS`.
+
+    ``"on_axis"`` (default): :func:`strehl_on_axis`; ``"peak"``: :func:`strehl_peak`.
+    Noise-free neither exceeds 1; measured on a noisy image either can.
+    """
+    if definition == "on_axis":
+        return strehl_on_axis(images_peak)
+    if definition == "peak":
+        return strehl_peak(images_peak)
+    raise ValueError(f"strehl_definition must be one of {STREHL_DEFINITIONS}, got {definition!r}")
 
 
 def strehl_exact(inst: Instrument, coeffs_nm):
