@@ -3,11 +3,17 @@
 Importing the package registers the Gymnasium environment ``"wavefront_rl/PhaseDiversity-v0"``.
 """
 
+from importlib.metadata import PackageNotFoundError as _NotFound
+from importlib.metadata import version as _version
+
 import gymnasium as _gym
 
 from .env.params import EnvParams
 
-__version__ = "0.1.0"
+try:  # the one version string is pyproject.toml's, read from the installed metadata
+    __version__ = _version("wavefront-rl")
+except _NotFound:  # running from a source tree that was never installed
+    __version__ = "0+unknown"
 __all__ = ["EnvParams", "load_policy", "__version__"]
 
 

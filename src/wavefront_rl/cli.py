@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wavefront-rl", description="Focal-plane wavefront correction with RL.")
     sub = ap.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train PPO agents (default: the paper's reference case)")
-    t.add_argument("--config", default="reference",
+    t.add_argument("--config",
                    help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
     t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides ppo.total_timesteps)")
     g = t.add_mutually_exclusive_group()
@@ -43,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--stop-at-steps", type=int, metavar="N",
                    help="stop (resumable) once N steps per seed are done; the learning-rate "
                         "schedule still runs to --total-steps")
-    t.add_argument("--checkpoint-every", type=int, default=25, help="updates between checkpoints (default 25)")
+    t.add_argument("--checkpoint-every", type=int,
+                   help="updates between checkpoints (default 25; on --resume the run's own value); "
+                        "a checkpoint is also written every minute")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--tensorboard", action="store_true",
                    help="also log TensorBoard scalars to OUTPUT/tensorboard (needs tensorboardX)")
@@ -63,11 +65,15 @@ def _train(args) -> int:
 
     if args.stop_at_steps is not None and args.stop_at_steps < 1:
         raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
-    if args.checkpoint_every < 1:
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise ConfigError(f"--checkpoint-every must be an integer >= 1, got {args.checkpoint_every}")
     if args.resume is not None:
-        if args.overrides or args.total_steps or args.seed is not None or args.seeds:
-            raise ConfigError("--resume continues a run as configured; it takes no overrides")
+        given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
+                                      ("--seed", args.seed), ("--seeds", args.seeds),
+                                      ("--config", args.config), ("--output", args.output))
+                 if v not in (None, [])]
+        if given:
+            raise ConfigError(f"--resume continues a run as configured; it takes no {', '.join(given)}")
         cfg = run.load_run_config(args.resume)
         summary = run.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
                                 progress=not args.no_progress, tensorboard=args.tensorboard or None,
@@ -75,8 +81,9 @@ def _train(args) -> int:
         out = args.resume
     else:
         seeds = [args.seed] if args.seed is not None else args.seeds
-        cfg = resolve(read_config_file(args.config), args.overrides, seeds, args.total_steps)
-        name = Path(args.config).stem if args.config.endswith(".toml") else args.config
+        config = args.config or "reference"
+        cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps)
+        name = Path(config).stem if config.endswith(".toml") else config
         out = args.output or Path("runs") / name
         run.prepare_run_dir(out, cfg)
         summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
@@ -88,31 +95,53 @@ def _train(args) -> int:
     return 130 if summary["interrupted"] else 0
 
 
+def _writable_file(path: Path) -> None:
+    """Fail now, with one line, if ``path`` cannot be written (before any work is done)."""
+    if path.is_dir():
+        raise ConfigError(f"--output {path} is a directory; give a .json file path")
+    existed = path.exists()
+    try:
+        with open(path, "a"):
+            pass
+    except OSError as e:
+        raise ConfigError(f"cannot write --output {path}: {e.strerror or e}") from None
+    if not existed:
+        path.unlink()
+
+
 def _evaluate(args) -> int:
-    from .experiments.policy import evaluate_policy, load_policy
+    from .experiments.policy import evaluate_policy, load_policies
     from .experiments.run import load_run_config
 
     cfg = load_run_config(args.run_dir)
+    if args.screens is not None and args.screens < 1:
+        raise ConfigError(f"--screens must be an integer >= 1, got {args.screens}")
     changes = {}
     if args.rms_nm is not None:
         changes["rms_nm"] = args.rms_nm
     if args.snr is not None:
-        changes["snr"] = None if args.snr.lower() == "none" else float(args.snr)
+        if args.snr.lower() == "none":
+            changes["snr"] = None
+        else:
+            try:
+                changes["snr"] = float(args.snr)
+            except ValueError:
+                raise ConfigError(f"--snr must be a number > 0 or 'none' (noise-free), got {args.snr!r}") from None
     if args.episode_length is not None:
         changes["episode_length"] = args.episode_length
-    results = []
-    for i, seed in enumerate(cfg.seeds):
-        policy = load_policy(args.run_dir, i)
-        try:
-            p = policy.env_params.replace(**changes)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        r = evaluate_policy(policy, p, args.screens, args.seed)
-        r["seed"] = seed
-        results.append(r)
-        print(f"seed {seed}: SR mean {r['strehl']['mean']:.4f} median {r['strehl']['median']:.4f} "
-              f"(p25 {r['strehl']['p25']:.4f}, p75 {r['strehl']['p75']:.4f}) on {r['screens']}")
+    try:
+        p = cfg.env.replace(**changes)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     out = args.output or args.run_dir / "evaluation.json"
+    _writable_file(out)
+    results = []
+    for policy in load_policies(args.run_dir):  # one read of the checkpoint for every seed
+        r = evaluate_policy(policy, p, args.screens, args.seed)
+        r["seed"] = policy.seed
+        results.append(r)
+        print(f"seed {policy.seed}: SR mean {r['strehl']['mean']:.4f} median {r['strehl']['median']:.4f} "
+              f"(p25 {r['strehl']['p25']:.4f}, p75 {r['strehl']['p75']:.4f}) on {r['screens']}")
     out.write_text(json.dumps({"run": str(args.run_dir), "results": results}, indent=2, default=str))
     print(f"wrote {out}")
     return 0

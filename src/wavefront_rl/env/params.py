@@ -180,6 +180,14 @@ def validate(p: EnvParams) -> None:
              p.diversity_pv_waves)
     require(is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
              p.n_pupil)
+    # A Zernike mode of radial order n oscillates about n/2 times along a pupil radius; with
+    # fewer than two pupil samples per oscillation across the diameter the sampled modes are
+    # no longer what they claim to be (and far enough beyond, the images become NaN).
+    max_order = p.n_pupil // 2
+    max_modes = (max_order + 1) * (max_order + 2) // 2 - 1  # Noll 2 .. up to radial order max_order
+    require(p.n_modes <= max_modes, "n_modes",
+             f"at most {max_modes} for n_pupil={p.n_pupil} (radial order <= n_pupil/2 = "
+             f"{max_order}; raise n_pupil for more modes)", p.n_modes)
     require(is_real(p.psd_exponent) and p.psd_exponent < 4, "psd_exponent",
              "a finite number < 4 (tip/tilt variance diverges at 4)", p.psd_exponent)
     require(is_real(p.tiptilt_cap_lambda_over_d) and p.tiptilt_cap_lambda_over_d >= 0,

@@ -17,15 +17,32 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from ..agents.ppo import PPOConfig
 from ..env.params import EnvParams
 
 ENV_FIELDS = EnvParams.field_names()
 PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
+
+
+def _float_fields(cls) -> frozenset[str]:
+    """Fields annotated ``float`` or ``Optional[float]``: an integer written there (``snr = 30``)
+    is read as a float, so that ``30`` and ``30.0`` give the same run."""
+    out = set()
+    for name, hint in typing.get_type_hints(cls).items():
+        args = typing.get_args(hint)
+        if hint is float or (float in args and int not in args):
+            out.add(name)
+    return frozenset(out)
+
+
+FLOAT_FIELDS = {"env": _float_fields(EnvParams), "ppo": _float_fields(PPOConfig)}
 
 
 class ConfigError(ValueError):
@@ -50,24 +67,9 @@ class RunConfig:
         return {"seeds": list(self.seeds), "env": env, "ppo": ppo}
 
     def to_toml(self) -> str:
-        d = self.to_dict()
-        lines = ["# Fully resolved wavefront-rl run configuration (absent optional keys are None).",
-                 f"seeds = {_toml_value(d['seeds'])}", "", "[env]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in d["env"].items()]
-        lines += ["", "[ppo]"] + [f"{k} = {_toml_value(v)}" for k, v in d["ppo"].items()]
-        return "\n".join(lines) + "\n"
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
+        header = ("# Fully resolved wavefront-rl run configuration (absent optional keys are None;\n"
+                  "# action_scale_nm is the DM gain this run used, resolved when it was built).\n")
+        return header + tomli_w.dumps(self.to_dict())
 
 
 def named_configs() -> list[str]:
@@ -80,6 +82,8 @@ def read_config_file(name_or_path: str) -> dict[str, Any]:
     """Raw dictionary of a named configuration or a ``.toml`` path."""
     path = Path(name_or_path)
     if name_or_path.endswith(".toml") or path.exists():
+        if path.is_dir():
+            raise ConfigError(f"config {name_or_path!r} is a directory, not a .toml file")
         if not path.is_file():
             raise ConfigError(f"config file {name_or_path!r} does not exist")
         text = path.read_text()
@@ -109,6 +113,10 @@ def parse_override(item: str) -> tuple[str, str, Any]:
     if section is None or key not in allowed:
         import difflib
 
+        other = "ppo" if section == "env" else "env"
+        if section is not None and key in (PPO_FIELDS if other == "ppo" else ENV_FIELDS):
+            raise ConfigError(f"{key!r} is a [{other}] parameter, not [{section}]: "
+                              f"write {other}.{key}=... or just {key}=...")
         close = difflib.get_close_matches(key, ENV_FIELDS + PPO_FIELDS, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ConfigError(f"unknown parameter {key!r}{hint}")
@@ -143,19 +151,26 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
     if total_steps is not None:
         ppo["total_timesteps"] = total_steps
     if "hidden_sizes" in ppo:
-        ppo["hidden_sizes"] = tuple(ppo["hidden_sizes"])
-    for k in ("rms_nm", "wavelength_nm", "snr", "read_noise_e", "pixels_per_lambda_over_d",
-              "diversity_pv_waves", "psd_exponent", "tiptilt_cap_lambda_over_d", "action_scale_nm"):
-        if isinstance(env.get(k), int) and not isinstance(env.get(k), bool):
-            env[k] = float(env[k])
-    for k in ("learning_rate", "gamma", "gae_lambda", "clip_range", "vf_coef", "ent_coef",
-              "max_grad_norm", "adam_eps", "log_std_init", "target_kl"):
-        if isinstance(ppo.get(k), int) and not isinstance(ppo.get(k), bool):
-            ppo[k] = float(ppo[k])
+        h = ppo["hidden_sizes"]
+        if not isinstance(h, (list, tuple)) or not h or not all(
+                isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in h):
+            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, e.g. "
+                              f"[64, 64], got {h!r}")
+        ppo["hidden_sizes"] = tuple(h)
+    for section, d in (("env", env), ("ppo", ppo)):
+        for k in FLOAT_FIELDS[section]:
+            if isinstance(d.get(k), int) and not isinstance(d.get(k), bool):
+                d[k] = float(d[k])
     seeds = list(raw.get("seeds", [0]) if seeds is None else seeds)
     if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise ConfigError(f"seeds must be distinct non-negative integers, got {seeds}")
     try:
-        return RunConfig(tuple(seeds), EnvParams(**env), PPOConfig(**ppo))
+        env_params = EnvParams(**env)
+        # The DM gain is part of the run, not something derived behind its back: a config that
+        # leaves it to the aberration law (None) gets the number now, so that changing rms_nm
+        # or psd_exponent later cannot silently change it, and config.toml shows it.
+        if env_params.action_scale_nm is None:
+            env_params = env_params.replace(action_scale_nm=env_params.resolved_action_scale_nm)
+        return RunConfig(tuple(seeds), env_params, PPOConfig(**ppo))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -22,7 +22,7 @@ from ..agents import ppo
 from ..env import core
 from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
 from ..env.params import EnvParams
-from .config import ConfigError, RunConfig
+from .config import ConfigError
 
 
 class Policy:
@@ -76,16 +76,29 @@ class Policy:
         return self(in_focus, diversity, previous_command) * self.action_scale_nm
 
 
-def load_policy(run_dir, seed_index: int = 0) -> Policy:
-    """Load the policy of seed number ``seed_index`` of a run directory's latest checkpoint."""
-    from .run import load_checkpoint, load_run_config
+def load_policies(run_dir) -> list[Policy]:
+    """Every seed's policy of a run directory's latest checkpoint, from one read of it.
+
+    Only the policy parameters are read (:func:`~wavefront_rl.experiments.run.load_policy_params`):
+    no train state, environments or compilation are built.
+    """
+    from .run import load_policy_params, load_run_config
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
-    if not 0 <= seed_index < len(cfg.seeds):
+    params = load_policy_params(run_dir, cfg)
+    return [Policy(jax.tree.map(lambda x: x[i], params), cfg.env, seed)
+            for i, seed in enumerate(cfg.seeds)]
+
+
+def load_policy(run_dir, seed_index: int = 0) -> Policy:
+    """Load the policy of seed number ``seed_index`` of a run directory's latest checkpoint."""
+    from .run import load_run_config
+
+    cfg = load_run_config(Path(run_dir))
+    if not (isinstance(seed_index, int) and 0 <= seed_index < len(cfg.seeds)):
         raise ConfigError(f"seed_index must be in [0, {len(cfg.seeds) - 1}], got {seed_index}")
-    state = load_checkpoint(run_dir, cfg)
-    return Policy(ppo.seed_params(state, seed_index), cfg.env, cfg.seeds[seed_index])
+    return load_policies(run_dir)[seed_index]
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -112,8 +125,8 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
         screens = benchmark_screens(p)
         noise_key = benchmark_keys()[1]
     else:
-        if n_screens < 1:
-            raise ValueError(f"n_screens must be >= 1, got {n_screens}")
+        if not (isinstance(n_screens, int) and n_screens >= 1):
+            raise ConfigError(f"screens must be an integer >= 1, got {n_screens!r}")
         k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
         screens = core.sample_screen(k_screen, p, (n_screens,))
     info0, infos = _episode(policy.params, p, screens, noise_key)

@@ -29,6 +29,7 @@ import json
 import os
 import platform
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -72,17 +73,22 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: Path, state: ppo.TrainState, cfg: RunConfig) -> None:
-    """Write the train state atomically, then its description."""
+def save_checkpoint(run_dir: Path, state: ppo.TrainState, cfg: RunConfig,
+                    checkpoint_every: int | None = None) -> None:
+    """Write the train state atomically, then its description (``checkpoint.json``)."""
     _atomic_write(run_dir / "checkpoint.msgpack", flax.serialization.to_bytes(state))
     meta = {"format": CHECKPOINT_FORMAT, "update": int(np.asarray(state.update).max()),
-            "fingerprint": fingerprint(cfg), "version": __version__}
+            "fingerprint": _file_fingerprint(run_dir) or fingerprint(cfg), "version": __version__,
+            "action_scale_nm": cfg.env.resolved_action_scale_nm,
+            "strehl_definition": cfg.env.strehl_definition}
+    if checkpoint_every is not None:
+        meta["checkpoint_every"] = checkpoint_every
     _atomic_write(run_dir / "checkpoint.json", json.dumps(meta, indent=1).encode())
 
 
 #: Environment fields added after runs were first written, with the value those runs used.
-#: A ``config.toml`` without one of them is read with that value (so an old run keeps its own
-#: definitions), and its checkpoint fingerprint is checked without it.
+#: A ``config.toml`` without one of them is read with that value, so an old run keeps its own
+#: definitions (its checkpoint still matches: fingerprints are those of the file on disk).
 LEGACY_ENV_DEFAULTS = {"strehl_definition": "peak"}
 
 
@@ -97,55 +103,125 @@ def load_run_config(run_dir: Path) -> RunConfig:
     return resolve({**raw, "env": env})
 
 
-def _legacy_fingerprints(cfg: RunConfig) -> set[str]:
-    """Fingerprints the same run had when written before the fields of LEGACY_ENV_DEFAULTS."""
-    text = cfg.to_toml()
-    legacy = "".join(line for line in text.splitlines(keepends=True)
-                     if not any(line == f'{k} = "{v}"\n' for k, v in LEGACY_ENV_DEFAULTS.items()))
-    return {hashlib.sha256(legacy.encode()).hexdigest()[:16]} if legacy != text else set()
+def _file_fingerprint(run_dir: Path) -> str | None:
+    """Fingerprint of the ``config.toml`` text on disk (what the run wrote when it started)."""
+    path = run_dir / "config.toml"
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
 
 
-def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
-    """Restore a checkpoint, checking that it belongs to this run; :class:`ConfigError` if not."""
+def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
+    """``checkpoint.json`` of a run, checked against the run; :class:`ConfigError` if it is
+    missing, corrupt, foreign or written by another configuration."""
     meta_path, ckpt = run_dir / "checkpoint.json", run_dir / "checkpoint.msgpack"
     if not ckpt.is_file() or not meta_path.is_file():
-        raise ConfigError(f"{run_dir} has no checkpoint to resume from")
+        raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint.msgpack + checkpoint.json)")
     try:
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ConfigError(f"{meta_path} is corrupt") from None
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{ckpt} is not a wavefront-rl PPO checkpoint (format {meta.get('format')!r})")
-    if meta.get("fingerprint") not in {fingerprint(cfg)} | _legacy_fingerprints(cfg):
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        fmt = meta.get("format") if isinstance(meta, dict) else None
+        raise ConfigError(f"{ckpt} is not a wavefront-rl PPO checkpoint (format {fmt!r})")
+    # A checkpoint belongs to the config.toml beside it: the fingerprint is that of the file as
+    # the run wrote it, which also holds for runs written by an older version of to_toml.
+    if meta.get("fingerprint") not in {fingerprint(cfg), _file_fingerprint(run_dir)}:
         raise ConfigError(f"{ckpt} was written by a different configuration than {run_dir}/config.toml")
+    if not isinstance(meta.get("update"), int):
+        raise ConfigError(f"{meta_path} is corrupt (no update counter)")
+    return meta
+
+
+def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
+    """Restore the whole train state, checking that it belongs to this run (to resume it)."""
+    meta = read_checkpoint_meta(run_dir, cfg)
+    ckpt = run_dir / "checkpoint.msgpack"
     template = ppo.init(list(cfg.seeds), cfg.env, cfg.ppo)
     try:
         state = flax.serialization.from_bytes(template, ckpt.read_bytes())
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
         raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
     if int(np.asarray(state.update).max()) != meta["update"]:
-        raise ConfigError(f"{ckpt} does not match {meta_path} (update counter differs)")
+        raise ConfigError(f"{ckpt} does not match checkpoint.json (update counter differs)")
     return state
 
 
+def load_policy_params(run_dir: Path, cfg: RunConfig):
+    """The policy parameters of every seed (leading axis seeds), read without building a train
+    state: the checkpoint's ``params`` entry, its shapes checked against the configuration.
+
+    This is what loading a trained policy needs; it costs a file read, no environment resets
+    and no compilation.
+    """
+    meta = read_checkpoint_meta(run_dir, cfg)
+    ckpt = run_dir / "checkpoint.msgpack"
+    try:
+        raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
+        params, update = raw["params"], np.asarray(raw["update"])
+        n, obs, act = len(cfg.seeds), cfg.env.observation_size, cfg.env.n_actuators
+        sizes = (obs, *cfg.ppo.hidden_sizes)
+        for net, out in (("actor", act), ("critic", 1)):
+            layers = [params[net][f"Dense_{i}"] for i in range(len(sizes))]
+            for i, layer in enumerate(layers):
+                width = sizes[i + 1] if i + 1 < len(sizes) else out
+                ok = (np.shape(layer["kernel"]) == (n, sizes[i], width)
+                      and np.shape(layer["bias"]) == (n, width))
+                if not ok:
+                    raise ValueError(f"{net} layer {i} shape")
+        if np.shape(params["log_std"]) != (n, act):
+            raise ValueError("log_std shape")
+    except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
+        raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__}: {e})") from None
+    if int(update.max()) != meta["update"]:
+        raise ConfigError(f"{ckpt} does not match checkpoint.json (update counter differs)")
+    return jax.tree.map(np.asarray, params)
+
+
+#: Metrics that are legitimately undefined for some configurations (no mode beyond tip/tilt);
+#: written as an empty field rather than NaN.
+OPTIONAL_COLUMNS = frozenset({"bench_clip_fraction_higher", "std_higher", "approx_kl_higher"})
+
+
+class TrainingDiverged(ConfigError):
+    """A metric became NaN or infinite: the run stops, keeping its last finite checkpoint."""
+
+
 def metrics_rows(metrics: dict, seeds, update: int, wall_s: float) -> list[dict]:
+    """One ``metrics.csv`` row per seed; :class:`TrainingDiverged` on a non-finite metric."""
     rows = []
     for i, seed in enumerate(seeds):
         row = {"update": update, "seed": seed, "wall_s": f"{wall_s:.3f}"}
         for k in CSV_COLUMNS[3:]:
             if k != "wall_s":
-                row[k] = repr(float(np.asarray(metrics[k])[i]))
+                x = float(np.asarray(metrics[k])[i])
+                if not np.isfinite(x):
+                    if k in OPTIONAL_COLUMNS and np.isnan(x):
+                        x = ""
+                    else:
+                        raise TrainingDiverged(
+                            f"{k} of seed {seed} is {x} at update {update}: training diverged "
+                            "(the last checkpoint before it is kept)")
+                row[k] = x if x == "" else repr(x)
         row["timesteps"] = int(np.asarray(metrics["timesteps"])[i])
         rows.append(row)
     return rows
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
+    """Rows of ``metrics.csv`` (a damaged, half-written last line is dropped)."""
     path = Path(run_dir) / "metrics.csv"
     if not path.is_file():
         return []
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        rows = list(csv.DictReader(f))
+
+    def whole(r):
+        try:
+            int(r["update"]), int(r["timesteps"]), float(r["wall_s"]), float(r["bench_strehl_mean"])
+        except (TypeError, ValueError, KeyError):
+            return False
+        return None not in r and all(v is not None for v in r.values())
+
+    return [r for r in rows if whole(r)]
 
 
 class _Interrupted(Exception):
@@ -154,6 +230,8 @@ class _Interrupted(Exception):
 
 def prepare_run_dir(output: Path, cfg: RunConfig) -> None:
     """Create a new run directory, or refuse one that already holds a different run."""
+    if output.exists() and not output.is_dir():
+        raise ConfigError(f"output {output} is a file, not a directory")
     if output.exists() and any(output.iterdir()):
         existing = output / "config.toml"
         if not existing.is_file():
@@ -162,8 +240,11 @@ def prepare_run_dir(output: Path, cfg: RunConfig) -> None:
             raise ConfigError(f"output directory {output} already holds a different run; "
                               "choose another --output or --resume it")
         raise ConfigError(f"output directory {output} already holds this run; use --resume {output}")
-    output.mkdir(parents=True, exist_ok=True)
-    (output / "config.toml").write_text(cfg.to_toml())
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+        (output / "config.toml").write_text(cfg.to_toml())
+    except OSError as e:
+        raise ConfigError(f"cannot write the run directory {output}: {e.strerror or e}") from None
 
 
 class _TensorBoard:
@@ -188,16 +269,25 @@ class _TensorBoard:
             w.close()
 
 
-def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_every: int = 25,
+#: A checkpoint is also written when this many seconds passed since the last one, so that a
+#: SIGKILL loses at most about a minute of training whatever ``checkpoint_every`` is.
+CHECKPOINT_SECONDS = 60.0
+
+
+def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_every: int | None = None,
               progress: bool = True, max_updates: int | None = None,
               tensorboard: bool | None = None, stop_at_timesteps: int | None = None) -> dict:
     """Train (or resume) a run in ``run_dir``; returns the summary dictionary.
 
-    ``max_updates`` stops after that many updates in this call, ``stop_at_timesteps`` once the
-    run has done that many steps per seed (rounded up to whole updates); either way the run
-    stays resumable and its learning-rate schedule is still that of ``total_timesteps``.
-    ``tensorboard``: also write TensorBoard scalars (default: only if ``run_dir/tensorboard``
-    exists, i.e. when resuming a run that logged them).
+    ``checkpoint_every``: updates between checkpoints (default 25; on resume, the run's own
+    value); a checkpoint is also written every :data:`CHECKPOINT_SECONDS`, at the end and on
+    Ctrl-C / SIGTERM. ``max_updates`` stops after that many updates in this call,
+    ``stop_at_timesteps`` once the run has done that many steps per seed (rounded up to whole
+    updates); either way the run stays resumable and its learning-rate schedule is still that
+    of ``total_timesteps``. ``tensorboard``: also write TensorBoard scalars (default: only if
+    ``run_dir/tensorboard`` exists, i.e. when resuming a run that logged them). Resuming a
+    directory that has a configuration but no checkpoint yet (killed before its first one)
+    starts it from update 0.
     """
     run_dir = Path(run_dir)
     if tensorboard is None:
@@ -208,27 +298,36 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         except ImportError:
             raise ConfigError("TensorBoard logging needs tensorboardX: "
                               "pip install 'wavefront-rl[tensorboard]'") from None
-    if resume:
+    has_checkpoint = (run_dir / "checkpoint.msgpack").is_file() or (run_dir / "checkpoint.json").is_file()
+    if resume and has_checkpoint:
+        meta = read_checkpoint_meta(run_dir, cfg)
+        if checkpoint_every is None:
+            checkpoint_every = meta.get("checkpoint_every")
         state = load_checkpoint(run_dir, cfg)
         done = int(np.asarray(state.update).max())
         rows = [r for r in read_metrics(run_dir) if int(r["update"]) <= done]
         wall0 = float(rows[-1]["wall_s"]) if rows else 0.0
     else:
+        if resume:
+            print(f"{run_dir} has no checkpoint yet: starting it from update 0", file=sys.stderr)
         state = ppo.init(list(cfg.seeds), cfg.env, cfg.ppo)
         done, rows, wall0 = 0, [], 0.0
-    with open(run_dir / "metrics.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, CSV_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    checkpoint_every = 25 if checkpoint_every is None else checkpoint_every
+    if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
+        raise ConfigError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
+    try:
+        with open(run_dir / "metrics.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, CSV_COLUMNS)
+            writer.writeheader()
+            writer.writerows(rows)
+    except OSError as e:
+        raise ConfigError(f"cannot write {run_dir / 'metrics.csv'}: {e.strerror or e}") from None
     total = cfg.ppo.num_updates
+    print(f"{run_dir}: {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
+          f"per unit, Strehl {cfg.env.strehl_definition}, from update {done} of {total}", file=sys.stderr)
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.ppo.total_timesteps, initial=min(done * cfg.ppo.batch_size, cfg.ppo.total_timesteps),
-                   unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
     t_start = time.perf_counter()
-    last = {"state": state, "update": done}
+    last = {"state": state, "update": done, "saved_at": time.perf_counter()}
 
     def on_signal(signum, frame):
         raise _Interrupted()
@@ -238,8 +337,13 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     writer = csv.DictWriter(csv_file, CSV_COLUMNS)
     interrupted = False
     tb = None
+    if progress:
+        # the first update includes XLA's compilation: say so, and start the bar (and its rate
+        # estimate) only when it has arrived
+        print("compiling the training program (first update)...", file=sys.stderr, flush=True)
 
     def on_update(state, metrics):
+        nonlocal bar
         u = int(np.asarray(state.update).max())
         wall = wall0 + time.perf_counter() - t_start
         rows = metrics_rows(metrics, cfg.seeds, u, wall)
@@ -248,12 +352,21 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         if tb is not None:
             tb.write(rows)
         last.update(state=state, update=u)
-        if u % checkpoint_every == 0 or u == total:
-            save_checkpoint(run_dir, state, cfg)
-        if bar is not None:
+        if (u % checkpoint_every == 0 or u == total
+                or time.perf_counter() - last["saved_at"] >= CHECKPOINT_SECONDS):
+            save_checkpoint(run_dir, state, cfg, checkpoint_every)
+            last["saved_at"] = time.perf_counter()
+        if progress:
+            if bar is None:
+                from tqdm import tqdm
+
+                bar = tqdm(total=cfg.ppo.total_timesteps,
+                           initial=min((u - 1) * cfg.ppo.batch_size, cfg.ppo.total_timesteps),
+                           unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
             bar.update(min(cfg.ppo.batch_size, cfg.ppo.total_timesteps - bar.n))
             bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
 
+    failure = None
     try:
         if tensorboard:  # events after the checkpoint are purged, like the CSV rows
             tb = _TensorBoard(run_dir, cfg.seeds, purge_step=done * cfg.ppo.batch_size + 1 if done else None)
@@ -264,18 +377,30 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         ppo.train(state, num_updates=todo, callback=on_update)
     except (KeyboardInterrupt, _Interrupted):
         interrupted = True
+    except TrainingDiverged as e:
+        failure = e
     finally:
-        csv_file.close()
-        if tb is not None:
-            tb.close()
-        signal.signal(signal.SIGTERM, old)
-        if bar is not None:
-            bar.close()
-        # the last completed update is a consistent state: keep it
-        save_checkpoint(run_dir, last["state"], cfg)
-    summary = write_summary(run_dir, cfg, wall0 + time.perf_counter() - t_start, interrupted)
-    if read_metrics(run_dir):
-        plot_learning_curve(run_dir)
+        # a second Ctrl-C (or SIGTERM) while the results are being saved must not leave them
+        # half-written: ignore both until the checkpoint and the summary are on disk
+        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            csv_file.close()
+            if tb is not None:
+                tb.close()
+            if bar is not None:
+                bar.close()
+            # the last completed update is a consistent state: keep it
+            save_checkpoint(run_dir, last["state"], cfg, checkpoint_every)
+            summary = write_summary(run_dir, cfg, wall0 + time.perf_counter() - t_start,
+                                    interrupted)
+            if read_metrics(run_dir):
+                plot_learning_curve(run_dir)
+        finally:
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, old)
+    if failure is not None:
+        raise failure
     if interrupted:
         print(f"interrupted after update {last['update']}; resume with: wavefront-rl train --resume {run_dir}")
     return summary
@@ -302,6 +427,8 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "complete": last_update >= cfg.ppo.num_updates,
         "interrupted": interrupted,
         "wall_s": wall_s,
+        "action_scale_nm": cfg.env.resolved_action_scale_nm,
+        "strehl_definition": cfg.env.strehl_definition,
         "final_benchmark_strehl_per_seed": per_seed,
         "final_benchmark_strehl_across_seeds": _stats(means) if means else None,
         "wavefront_rl_version": __version__,
@@ -309,7 +436,8 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "device": str(jax.devices()[0]),
         "platform": platform.platform(),
     }
-    _atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2).encode())
+    # allow_nan=False: a non-finite number would make the file invalid JSON
+    _atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2, allow_nan=False).encode())
     return summary
 
 
