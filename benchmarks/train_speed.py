@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from wavefront_rl.agents import ppo
+from wavefront_rl.env.benchmark import benchmark_evaluator
 from wavefront_rl.env.params import EnvParams
 
 
@@ -69,7 +70,8 @@ def main(argv=None):
           f"minibatch {cfg.minibatch_size}, {cfg.n_epochs} epochs; {cfg.num_updates} updates")
 
     t0 = time.perf_counter()
-    state = jax.block_until_ready(ppo.init([args.seed], env_params, cfg))
+    state = jax.block_until_ready(ppo.init([args.seed], env_params, cfg,
+                                             evaluate=benchmark_evaluator(ppo.policy_mean, env_params)))
     t_init = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(ppo.update(state))  # compiles (result discarded)

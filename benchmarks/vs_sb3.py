@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import wavefront_rl  # noqa: F401
 from wavefront_rl.agents import ppo
-from wavefront_rl.env.benchmark import evaluate_policy
+from wavefront_rl.env.benchmark import benchmark_evaluator, evaluate_host_policy
 from wavefront_rl.env.gym_env import ENV_ID
 from wavefront_rl.env.params import EnvParams
 
@@ -39,7 +39,7 @@ def main():
     # --- ours
     cfg = ppo.PPOConfig(total_timesteps=args.steps)
     t0 = time.perf_counter()
-    state = ppo.init([args.seed], params, cfg)
+    state = ppo.init([args.seed], params, cfg, evaluate=benchmark_evaluator(ppo.policy_mean, params))
     state, history = ppo.train(state)
     ours_s = time.perf_counter() - t0
     ours_sr = float(history[-1]["bench_strehl_mean"][0])
@@ -58,7 +58,7 @@ def main():
     t0 = time.perf_counter()
     model.learn(ours_steps)
     sb3_s = time.perf_counter() - t0
-    sb3_sr = float(evaluate_policy(lambda o: model.predict(o, deterministic=True)[0], params)["strehl"].mean())
+    sb3_sr = float(evaluate_host_policy(lambda o: model.predict(o, deterministic=True)[0], params)["strehl"].mean())
 
     print(f"{ours_steps:,} steps, reference case (21 modes, 125 nm, SNR 100), seed {args.seed}")
     print(f"ours (JAX, {cfg.num_envs} envs x {cfg.num_steps} steps, incl. compile): {ours_s:8.1f} s  {ours_steps / ours_s:9,.0f} steps/s  benchmark SR {ours_sr:.4f}")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from wavefront_rl.agents import ppo
+from wavefront_rl.env.benchmark import benchmark_evaluator
 from wavefront_rl.env.params import EnvParams
 
 VARIANTS = {
@@ -76,7 +77,7 @@ def main():
             cfg = ppo.PPOConfig(total_timesteps=args.schedule_steps, **ppo_changes)
             n_updates = -(-args.steps // cfg.batch_size)
             t0 = time.perf_counter()
-            state = ppo.init(seeds, params, cfg)
+            state = ppo.init(seeds, params, cfg, evaluate=benchmark_evaluator(ppo.policy_mean, params))
             state, history = ppo.train(state, num_updates=n_updates)
             wall = time.perf_counter() - t0
             cells = []

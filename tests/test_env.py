@@ -228,14 +228,14 @@ def test_bad_actions_and_aberrations():
 
 def test_host_and_jax_evaluators_see_the_same_episode():
     """The SB3-style host evaluator and the in-training JAX evaluator share screens and noise."""
-    from wavefront_rl.env.benchmark import benchmark_keys, evaluate_policy, run_episode
+    from wavefront_rl.env.benchmark import benchmark_keys, evaluate_host_policy, run_episode
 
     params = EnvParams(n_modes=6, n_actuators=6)
     w = jnp.asarray(np.random.default_rng(0).normal(size=(params.observation_size, 6)) * 0.05, jnp.float32)
     act = lambda obs: jnp.tanh(obs @ w)
     screens = benchmark_screens(params)
     _, infos = jax.jit(lambda s, k: run_episode(act, params, s, k))(screens, benchmark_keys()[1])
-    host = evaluate_policy(lambda o: np.asarray(act(jnp.asarray(o))), params)
+    host = evaluate_host_policy(lambda o: np.asarray(act(jnp.asarray(o))), params)
     np.testing.assert_allclose(host["strehl"], np.asarray(infos["strehl"][-1]), atol=1e-5)
     np.testing.assert_allclose(host["strehl_measured"], np.asarray(infos["strehl_measured"][-1]), atol=1e-5)
     assert host["strehl_per_step"].shape == (4, 100)

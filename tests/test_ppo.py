@@ -11,18 +11,20 @@ import pytest
 
 from wavefront_rl.agents import ppo
 from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import benchmark_keys, benchmark_screens
+from wavefront_rl.env.benchmark import benchmark_evaluator, benchmark_keys, benchmark_screens
 from wavefront_rl.env.params import EnvParams
+from wavefront_rl.experiments.policy import Policy
 
 ENV = EnvParams(n_modes=3, n_actuators=3)  # SNR 100, episode length 4
 UPDATES = 40
 CFG = ppo.PPOConfig(num_envs=8, num_steps=50, minibatch_size=100, total_timesteps=400 * UPDATES)
+EVAL = benchmark_evaluator(ppo.policy_mean, ENV)  # what a training run scores itself with
 
 
 @pytest.fixture(scope="module")
 def trained():
     """Two seeds trained for the full CFG (40 updates of 400 steps), with their history."""
-    state0 = ppo.init([0, 1], ENV, CFG)
+    state0 = ppo.init([0, 1], ENV, CFG, evaluate=EVAL)
     state, history = ppo.train(state0)
     return state0, state, history
 
@@ -157,7 +159,9 @@ def test_policy_and_loss_gradient_match_sb3():
     loss_t.backward()
 
     cfg = cfg.replace(ent_coef=0.01)
-    batch = tuple(map(jnp.asarray, (obs, act, old_lp, adv, ret)))
+    # the old log-prob's tip/tilt part (only for the KL diagnostics; no gradient): with two
+    # actuators, all of it
+    batch = tuple(map(jnp.asarray, (obs, act, old_lp, old_lp, adv, ret)))
     (loss, _), grads = jax.value_and_grad(ppo._loss, has_aux=True)(params, batch, cfg)
     assert float(loss) == pytest.approx(float(loss_t.detach()), rel=1e-5)
     for net, mods in layers.items():
@@ -341,14 +345,27 @@ def test_evaluation_is_fixed_and_uses_the_mean_action(trained):
         float(np.median(np.asarray(measured))), rel=1e-5)
 
 
-def test_act_matches_deterministic_action(trained):
+def test_testbed_policy_matches_deterministic_action(trained):
+    """The testbed controller (numpy, one frame at a time) is the training's evaluation action."""
     _, state, _ = trained
     params = ppo.seed_params(state, 0)
-    obs = np.asarray(state.obs[0])
+    obs = np.asarray(state.obs[0])[:8]
     m = ENV.detector_pixels
     images = obs[:, : 2 * m * m].reshape(-1, 2, m, m)
-    np.testing.assert_array_equal(np.asarray(ppo.act(params, images, obs[:, -ENV.n_actuators:])),
-                                  np.asarray(ppo.deterministic_action(params, obs)))
+    policy = Policy(params, ENV)
+    ours = np.stack([policy(im[0], im[1], o[-ENV.n_actuators:]) for im, o in zip(images, obs)])
+    np.testing.assert_allclose(ours, np.asarray(ppo.deterministic_action(params, obs)), atol=1e-5)
+
+
+def test_evaluation_is_what_the_caller_passes():
+    """Without an evaluate function an update reports no benchmark metrics (and the trainer
+    does not import the benchmark); ppo.evaluate then says what is missing."""
+    state = ppo.init([0], ENV, CFG)
+    _, history = ppo.train(state, num_updates=1)
+    assert "bench_strehl_mean" not in history[0] and "policy_loss" in history[0]
+    with pytest.raises(ValueError, match="no evaluate function"):
+        ppo.evaluate(state)
+    assert "benchmark" not in ppo.__dict__ and not hasattr(ppo, "benchmark_metrics")
 
 
 def test_resume_is_bitwise(trained):
@@ -356,7 +373,7 @@ def test_resume_is_bitwise(trained):
     straight, _ = ppo.train(state0, num_updates=3)
     first, _ = ppo.train(state0, num_updates=2)
     blob = flax.serialization.to_bytes(first)
-    restored = flax.serialization.from_bytes(ppo.init([0, 1], ENV, CFG), blob)
+    restored = flax.serialization.from_bytes(ppo.init([0, 1], ENV, CFG, evaluate=EVAL), blob)
     resumed, hist = ppo.train(restored, num_updates=1)
     assert len(hist) == 1 and int(hist[0]["timesteps"][0]) == 1200
     a, b = jax.tree.leaves(straight), jax.tree.leaves(resumed)
@@ -371,7 +388,7 @@ def test_seed_batch_independence(trained):
     """Seed 1 trained alongside seed 0 equals seed 1 trained alone (up to float rounding)."""
     state0, _, _ = trained
     both, _ = ppo.train(state0, num_updates=2)
-    alone, _ = ppo.train(ppo.init([1], ENV, CFG), num_updates=2)
+    alone, _ = ppo.train(ppo.init([1], ENV, CFG, evaluate=EVAL), num_updates=2)
     for x, y in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params)):
         np.testing.assert_allclose(np.asarray(x)[1], np.asarray(y)[0], rtol=1e-4, atol=1e-6)
 
@@ -380,7 +397,7 @@ def test_target_kl_early_stopping():
     """SB3's target_kl: a huge target changes nothing (same parameters up to float rounding, as
     it is a different compiled program; every minibatch applied); a tiny one applies only the first minibatch of each update (its KL is 0 before
     the step, the next one's is not), so the parameters move far less."""
-    cfg = CFG.replace(total_timesteps=400 * 4)  # lr stays > 0 over the 2 updates trained
+    cfg = CFG  # one seed of CFG: the same compiled update as test_seed_batch_independence's
     off, h_off = ppo.train(ppo.init([0], ENV, cfg), num_updates=2)
     huge, h_huge = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e9)), num_updates=2)
     tiny, h_tiny = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e-9)), num_updates=2)

@@ -1,10 +1,14 @@
 """Proximal Policy Optimisation in one file (PureJaxRL style), matching Stable-Baselines3 2.x.
 
 The whole algorithm is here, top to bottom: configuration, networks, the Gaussian policy, the
-pure loss / GAE pieces, the rollout with auto-reset, the PPO epochs, the benchmark evaluation and
-the host-side training loop. One call of :func:`update` is one SB3 iteration (``collect_rollouts``
-then ``train``) followed by the paper's benchmark evaluation, jit-compiled as a single XLA
-program (``lax.scan`` over rollout steps, epochs and minibatches) and ``vmap``-ed over seeds.
+pure loss / GAE pieces, the rollout with auto-reset and the PPO epochs. One call of
+:func:`update` is one SB3 iteration (``collect_rollouts`` then ``train``) followed by the
+evaluation the caller passed to :func:`init` (the paper's benchmark, in a training run),
+jit-compiled as a single XLA program (``lax.scan`` over rollout steps, epochs and minibatches)
+and ``vmap``-ed over seeds. What is not the algorithm lives elsewhere: the benchmark in
+:mod:`wavefront_rl.env.benchmark`, the host loop in :mod:`wavefront_rl.agents.loop`, run
+directories in :mod:`wavefront_rl.experiments.run` and the testbed controller in
+:mod:`wavefront_rl.experiments.policy`.
 
 Behaviour reproduced from SB3 ``PPO`` (``MlpPolicy``, defaults except those of the paper,
 section 3.3: ``n_steps * n_envs = 8000``, ``batch_size = 500``, ``learning_rate`` 1e-3 decayed
@@ -45,11 +49,14 @@ compiled program here contains one. The XLA flag
 Typical use::
 
     from wavefront_rl.agents import ppo
+    from wavefront_rl.env.benchmark import benchmark_evaluator
     from wavefront_rl.env.params import EnvParams
 
-    state = ppo.init([0, 1, 2], EnvParams(), ppo.PPOConfig())
+    env = EnvParams()
+    state = ppo.init([0, 1, 2], env, ppo.PPOConfig(),
+                     evaluate=benchmark_evaluator(ppo.policy_mean, env))
     state, history = ppo.train(state, callback=lambda s, m: print(m["bench_strehl_mean"]))
-    action = ppo.act(ppo.seed_params(state, 0), images, previous_command)
+    action = ppo.deterministic_action(ppo.seed_params(state, 0), observations)
 """
 
 from __future__ import annotations
@@ -67,8 +74,8 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
+from .loop import run_updates
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens, correction_diagnostics, run_episode
 from ..env.params import EnvParams
 
 LR_SCHEDULES = ("linear", "constant")
@@ -293,25 +300,6 @@ def deterministic_action(params, obs):
     return jnp.clip(policy_mean(params, obs), -1.0, 1.0)
 
 
-def act(params, images, previous_command):
-    """Testbed-style controller: DM command in ``[-1, 1]`` from two images and the last command.
-
-    Parameters
-    ----------
-    params : dict
-        One seed's policy parameters (see :func:`seed_params`).
-    images : array, shape ``(..., 2, M, M)``
-        In-focus then diversity image, already normalised (and clipped) like the environment's
-        observation (:func:`wavefront_rl.env.core.observe`).
-    previous_command : array, shape ``(..., n_actuators)``
-        Last DM command in action units (zeros at the start of an episode).
-    """
-    images = jnp.asarray(images, jnp.float32)
-    flat = images.reshape(images.shape[:-3] + (-1,))
-    obs = jnp.concatenate([flat, jnp.asarray(previous_command, jnp.float32)], axis=-1)
-    return deterministic_action(params, obs)
-
-
 def gaussian_log_prob(action, mean, log_std):
     """Log-density of a diagonal Gaussian, summed over the last axis."""
     z = (action - mean) * jnp.exp(-log_std)
@@ -460,6 +448,10 @@ class TrainState:
         Updates done so far; ``timesteps = update * batch_size``.
     env_params, cfg
         Static configuration (part of the pytree structure, not leaves).
+    evaluate : callable or None
+        Static: ``evaluate(params) -> dict`` of scalar metrics for one seed's parameters, run
+        after every update inside the compiled program (the caller chooses it, e.g.
+        :func:`wavefront_rl.env.benchmark.benchmark_evaluator`); ``None``: none.
     """
 
     params: Any
@@ -470,6 +462,7 @@ class TrainState:
     update: jax.Array
     env_params: EnvParams = struct.field(pytree_node=False)
     cfg: PPOConfig = struct.field(pytree_node=False)
+    evaluate: Optional[Callable[[Any], dict]] = struct.field(pytree_node=False, default=None)
 
     @property
     def num_seeds(self) -> int:
@@ -505,7 +498,8 @@ def _init_envs(keys, env_params: EnvParams, cfg: PPOConfig):
 
 
 def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
-         cfg: PPOConfig = PPOConfig()) -> TrainState:
+         cfg: PPOConfig = PPOConfig(),
+         evaluate: Optional[Callable[[Any], dict]] = None) -> TrainState:
     """Initial train state of several seeds (leading axis ``len(seeds)``).
 
     Parameters
@@ -515,6 +509,12 @@ def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
         network init, the environments and the training randomness.
     env_params : EnvParams
     cfg : PPOConfig
+    evaluate : callable, optional
+        ``evaluate(params) -> dict`` for one seed's parameters, traceable, run after every
+        update (its entries join the update's metrics), e.g.
+        ``benchmark_evaluator(ppo.policy_mean, env_params)`` for the paper's benchmark. It must
+        be hashable and the same object for the same evaluation, since it is part of the
+        compiled program's static structure.
     """
     seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
     require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
@@ -526,14 +526,14 @@ def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
         raise TypeError(f"env_params must be an EnvParams, got {type(env_params).__name__}")
     if not isinstance(cfg, PPOConfig):
         raise TypeError(f"cfg must be a PPOConfig, got {type(cfg).__name__}")
+    if evaluate is not None and not callable(evaluate):
+        raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    # Compute the benchmark screens eagerly now, outside any trace (they are cached).
-    _benchmark_constants(env_params)
     nets = [_init_networks(k, env_params, cfg) for k in keys]
     params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *nets)
     env_state, obs, key = _init_envs(keys, env_params, cfg)
     update = jnp.zeros((len(seeds),), jnp.int32)
-    return TrainState(params, opt_state, env_state, obs, key, update, env_params, cfg)
+    return TrainState(params, opt_state, env_state, obs, key, update, env_params, cfg, evaluate)
 
 
 def seed_params(state: TrainState, i: int):
@@ -615,70 +615,16 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
     return traj, env_state, obs, t, traj.done[-1]
 
 
-# --------------------------------------------------------------------------------------------
-# Benchmark evaluation
-# --------------------------------------------------------------------------------------------
-
-
-@functools.lru_cache(maxsize=16)
-def _benchmark_constants(env_params: EnvParams):
-    """The 100 benchmark screens and noise key as numpy (computed eagerly, even while tracing)."""
-    with jax.ensure_compile_time_eval():
-        screens = np.asarray(benchmark_screens(env_params))
-        noise_key = np.asarray(benchmark_keys()[1])
-    return screens, noise_key
-
-
-def benchmark_metrics(params, env_params: EnvParams):
-    """Deterministic policy on the fixed benchmark screens for one full episode (one seed).
-
-    Noise (at ``env_params.snr``) comes from keys derived from the benchmark noise key, so every
-    call sees the same realisation: step ``i`` (0 = reset) uses ``fold_in(noise_key, i)`` split
-    over the screens.
-
-    Returns
-    -------
-    dict
-        ``bench_strehl_{mean,median,p25,p75}``: noise-free end-of-episode Strehl under
-        ``env_params.strehl_definition``, the paper's score; ``bench_strehl_measured_{...}``:
-        the same from the noisy image; ``bench_strehl_on_axis_mean`` and
-        ``bench_strehl_peak_mean``: noise-free, under each definition;
-        ``bench_strehl_per_step`` ``(episode_length + 1,)``: mean noise-free Strehl after the
-        reset (index 0, before any correction) and after each step; and the means over screens
-        of :func:`~wavefront_rl.env.benchmark.correction_diagnostics`:
-        ``bench_residual_rms_nm``, ``bench_residual_rms_nm_no_tiptilt``,
-        ``bench_image_offset_px``, ``bench_clip_fraction_tiptilt``,
-        ``bench_clip_fraction_higher``.
-    """
-    screens, noise_key = _benchmark_constants(env_params)
-    screens = jnp.asarray(screens)
-    # the unclipped mean, so that the diagnostics see commands beyond the clip (the
-    # environment clips them exactly as deterministic_action would)
-    info0, infos = run_episode(lambda obs: policy_mean(params, obs), env_params, screens,
-                               jnp.asarray(noise_key))
-    sr, sr_meas = infos["strehl"], infos["strehl_measured"]
-    out = {}
-    for name, x in (("bench_strehl", sr[-1]), ("bench_strehl_measured", sr_meas[-1])):
-        p25, p50, p75 = jnp.percentile(x, jnp.array([25.0, 50.0, 75.0]))
-        out.update({f"{name}_mean": x.mean(), f"{name}_median": p50, f"{name}_p25": p25,
-                    f"{name}_p75": p75})
-    out["bench_strehl_on_axis_mean"] = infos["strehl_on_axis"][-1].mean()
-    out["bench_strehl_peak_mean"] = infos["strehl_peak"][-1].mean()
-    out["bench_strehl_per_step"] = jnp.concatenate([info0["strehl"].mean()[None],
-                                                    sr.mean(axis=1)])
-    diag = correction_diagnostics(screens, infos["action"], env_params)
-    out.update({f"bench_{k}": jnp.mean(v) for k, v in diag.items()})
-    return out
-
-
 @jax.jit
 def evaluate(state: TrainState):
-    """:func:`benchmark_metrics` of every seed of a batched state (leading axis: seeds)."""
-    return jax.vmap(lambda p: benchmark_metrics(p, state.env_params))(state.params)
+    """``state.evaluate`` of every seed of a batched state (leading axis: seeds)."""
+    if state.evaluate is None:
+        raise ValueError("this TrainState has no evaluate function (pass evaluate= to ppo.init)")
+    return jax.vmap(state.evaluate)(state.params)
 
 
 # --------------------------------------------------------------------------------------------
-# One update: rollout, GAE, epochs of minibatch Adam steps, benchmark
+# One update: rollout, GAE, epochs of minibatch Adam steps, evaluation
 # --------------------------------------------------------------------------------------------
 
 
@@ -813,7 +759,8 @@ def _update_one(state: TrainState, t):
         "std_higher": (jnp.exp(params["log_std"][2:]).mean() if env_params.n_actuators > 2
                        else jnp.float32(jnp.nan)),
     }
-    metrics.update(benchmark_metrics(params, env_params))
+    if state.evaluate is not None:
+        metrics.update(state.evaluate(params))
     new_state = state.replace(params=params, opt_state=opt_state, env_state=env_state, obs=obs,
                               key=key, update=state.update + 1)
     return new_state, metrics
@@ -821,7 +768,7 @@ def _update_one(state: TrainState, t):
 
 @jax.jit
 def update(state: TrainState):
-    """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, benchmark evaluation.
+    """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, ``state.evaluate``.
 
     Parameters
     ----------
@@ -836,7 +783,7 @@ def update(state: TrainState):
         ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl`` (and its tip/tilt and
         higher-order parts ``approx_kl_tiptilt``, ``approx_kl_higher``), ``clip_fraction``,
         ``explained_variance``, ``std`` (the mean policy std, action units; ``std_tiptilt`` and
-        ``std_higher`` per group) and the :func:`benchmark_metrics` entries.
+        ``std_higher`` per group) and the entries of ``state.evaluate``, if any.
     """
     # All environments of all seeds are at the same in-episode step (synchronous episodes).
     t = state.env_state.time[0, 0]
@@ -845,43 +792,8 @@ def update(state: TrainState):
 
 def train(state: TrainState, num_updates: Optional[int] = None,
           callback: Optional[Callable[[TrainState, dict], Optional[bool]]] = None):
-    """Run :func:`update` repeatedly on the host, with a callback after each update.
-
-    Parameters
-    ----------
-    state : TrainState
-        From :func:`init` or a checkpoint; training continues from ``state.update``.
-    num_updates : int, optional
-        Updates to run now (default: until ``cfg.num_updates``; never beyond it).
-    callback : callable, optional
-        ``callback(state, metrics)`` after each update, with ``metrics`` as numpy arrays
-        (leading axis seeds); return ``False`` to stop early (the update already dispatched
-        ahead is then discarded). Use it for progress, logs and checkpoints
-        (``flax.serialization.to_bytes(state)``); it runs while the next update computes.
-
-    Returns
-    -------
-    state : TrainState
-    history : list of dict
-        The metrics of each update run, as numpy.
-    """
+    """Run :func:`update` from ``state.update`` until ``cfg.num_updates`` (or ``num_updates``
+    more), on the host, with one update in flight ahead: see
+    :func:`wavefront_rl.agents.loop.run_updates` for ``callback`` and the return values."""
     done = int(np.asarray(state.update).max())
-    remaining = max(state.cfg.num_updates - done, 0)
-    if num_updates is not None:
-        require(is_int(num_updates) and num_updates >= 0, "num_updates", "an integer >= 0",
-                 num_updates)
-        remaining = min(remaining, num_updates)
-    history = []
-    # One update in flight ahead: update k+1 is dispatched (asynchronously) before the metrics of
-    # update k are fetched and the callback runs, so host work overlaps the next computation.
-    # States are never donated, so the callback may keep or serialise the one it receives.
-    pending = update(state) if remaining else None
-    for i in range(remaining):
-        new_state, metrics = pending
-        pending = update(new_state) if i + 1 < remaining else None
-        metrics = jax.device_get(metrics)
-        history.append(metrics)
-        state = new_state
-        if callback is not None and callback(state, metrics) is False:
-            break
-    return state, history
+    return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)

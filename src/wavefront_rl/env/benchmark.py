@@ -119,6 +119,80 @@ def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
     }
 
 
+def summary_stats(x, axis=-1) -> dict:
+    """``{"mean", "median", "p25", "p75"}`` of ``x`` along ``axis`` (JAX; works inside a jit).
+
+    The one place these statistics are computed: the training benchmark, evaluation and the
+    run summaries all use it. Call ``float`` on the values for host-side use.
+    """
+    x = jnp.asarray(x)
+    p25, p50, p75 = jnp.percentile(x, jnp.array([25.0, 50.0, 75.0]), axis=axis)
+    return {"mean": jnp.mean(x, axis=axis), "median": p50, "p25": p25, "p75": p75}
+
+
+@functools.lru_cache(maxsize=16)
+def benchmark_constants(params: EnvParams):
+    """The benchmark screens and noise key as numpy, computed eagerly (even while tracing) and
+    cached, so that a compiled program holds them as constants."""
+    with jax.ensure_compile_time_eval():
+        screens = np.asarray(benchmark_screens(params))
+        noise_key = np.asarray(benchmark_keys()[1])
+    return screens, noise_key
+
+
+def benchmark_metrics(act, params: EnvParams) -> dict:
+    """A deterministic policy on the fixed benchmark for one full episode (pure; jit it).
+
+    ``act(obs) -> actions`` on a batch ``(100, obs_size)``, traceable; it may return commands
+    beyond [-1, 1] (the environment clips them), which the clip-fraction diagnostics count.
+    Every call sees the same noise realisation (:func:`episode_noise_keys` of the benchmark
+    noise key).
+
+    Returns
+    -------
+    dict of scalars
+        ``bench_strehl_{mean,median,p25,p75}``: noise-free end-of-episode Strehl under
+        ``params.strehl_definition``, the paper's score; ``bench_strehl_measured_{...}``: the
+        same from the noisy image; ``bench_strehl_on_axis_mean`` and
+        ``bench_strehl_peak_mean``: noise-free, under each definition;
+        ``bench_strehl_per_step`` ``(episode_length + 1,)``: mean noise-free Strehl after the
+        reset (index 0, before any correction) and after each step; and the means over screens
+        of :func:`correction_diagnostics`: ``bench_residual_rms_nm``,
+        ``bench_residual_rms_nm_no_tiptilt``, ``bench_image_offset_px``,
+        ``bench_clip_fraction_tiptilt``, ``bench_clip_fraction_higher``.
+    """
+    screens, noise_key = benchmark_constants(params)
+    screens = jnp.asarray(screens)
+    info0, infos = run_episode(act, params, screens, jnp.asarray(noise_key))
+    out = {}
+    for name, key in (("bench_strehl", "strehl"), ("bench_strehl_measured", "strehl_measured")):
+        out.update({f"{name}_{k}": v for k, v in summary_stats(infos[key][-1]).items()})
+    out["bench_strehl_on_axis_mean"] = infos["strehl_on_axis"][-1].mean()
+    out["bench_strehl_peak_mean"] = infos["strehl_peak"][-1].mean()
+    out["bench_strehl_per_step"] = jnp.concatenate([info0["strehl"].mean()[None],
+                                                    infos["strehl"].mean(axis=1)])
+    diag = correction_diagnostics(screens, infos["action"], params)
+    out.update({f"bench_{k}": jnp.mean(v) for k, v in diag.items()})
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def benchmark_evaluator(policy_fn, params: EnvParams):
+    """``evaluate(agent_params) -> benchmark_metrics(lambda obs: policy_fn(agent_params, obs))``.
+
+    What a trainer receives to score itself after every update (for PPO,
+    ``benchmark_evaluator(ppo.policy_mean, env_params)``: the unclipped mean, which the
+    environment clips). Cached, so that the same arguments give the same (hashable) function
+    and a compiled update is reused.
+    """
+    benchmark_constants(params)  # eagerly, outside any trace
+
+    def evaluate(agent_params):
+        return benchmark_metrics(lambda obs: policy_fn(agent_params, obs), params)
+
+    return evaluate
+
+
 @functools.lru_cache(maxsize=16)
 def _host_episode_fns(params: EnvParams):
     reset = jax.jit(jax.vmap(lambda k, c: core.reset_to(k, c, params)))
@@ -126,7 +200,7 @@ def _host_episode_fns(params: EnvParams):
     return reset, step
 
 
-def evaluate_policy(act, params: EnvParams, screens=None, seed: int = BENCHMARK_SEED) -> dict:
+def evaluate_host_policy(act, params: EnvParams, screens=None, seed: int = BENCHMARK_SEED) -> dict:
     """Run a host-side policy (numpy in, array out) for one full episode on each benchmark screen.
 
     Same screens and noise realisation as :func:`run_episode` with the benchmark keys, so an SB3

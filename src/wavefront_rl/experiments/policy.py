@@ -20,7 +20,7 @@ import numpy as np
 
 from ..agents import ppo
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode
+from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
 from ..env.params import EnvParams
 from .config import ConfigError
 
@@ -142,6 +142,5 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
                                                   "strehl_peak", "residual_rms_nm")}
     out["strehl_definition"] = p.strehl_definition
     for name, x in last.items():
-        out[name] = {"mean": float(x.mean()), "median": float(np.median(x)),
-                     "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+        out[name] = {k: float(v) for k, v in summary_stats(x).items()}
     return out

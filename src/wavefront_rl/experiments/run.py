@@ -39,11 +39,12 @@ import numpy as np
 
 from .. import __version__
 from ..agents import ppo
+from ..env.benchmark import benchmark_evaluator, summary_stats
 from .config import ConfigError, RunConfig, read_config_file, resolve
 
 CHECKPOINT_FORMAT = "wavefront-rl/ppo-checkpoint/1"
 #: Columns of ``metrics.csv``. ``bench_*``: the deterministic policy on the 100 benchmark
-#: screens (:func:`wavefront_rl.agents.ppo.benchmark_metrics`), the Strehl under the run's
+#: screens (:func:`wavefront_rl.env.benchmark.benchmark_metrics`), the Strehl under the run's
 #: ``strehl_definition`` and, as ``bench_strehl_on_axis_mean`` / ``bench_strehl_peak_mean``,
 #: under both; ``*_tiptilt`` / ``*_higher``: Noll 2-3 and the other modes apart.
 CSV_COLUMNS = (
@@ -109,6 +110,12 @@ def _file_fingerprint(run_dir: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
 
 
+def init_state(cfg: RunConfig) -> ppo.TrainState:
+    """A fresh train state of a run, scored on the paper's benchmark after every update."""
+    return ppo.init(list(cfg.seeds), cfg.env, cfg.ppo,
+                    evaluate=benchmark_evaluator(ppo.policy_mean, cfg.env))
+
+
 def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
     """``checkpoint.json`` of a run, checked against the run; :class:`ConfigError` if it is
     missing, corrupt, foreign or written by another configuration."""
@@ -135,7 +142,7 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
     """Restore the whole train state, checking that it belongs to this run (to resume it)."""
     meta = read_checkpoint_meta(run_dir, cfg)
     ckpt = run_dir / "checkpoint.msgpack"
-    template = ppo.init(list(cfg.seeds), cfg.env, cfg.ppo)
+    template = init_state(cfg)
     try:
         state = flax.serialization.from_bytes(template, ckpt.read_bytes())
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
@@ -310,7 +317,7 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     else:
         if resume:
             print(f"{run_dir} has no checkpoint yet: starting it from update 0", file=sys.stderr)
-        state = ppo.init(list(cfg.seeds), cfg.env, cfg.ppo)
+        state = init_state(cfg)
         done, rows, wall0 = 0, [], 0.0
     checkpoint_every = 25 if checkpoint_every is None else checkpoint_every
     if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
@@ -407,9 +414,7 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
 
 
 def _stats(x) -> dict:
-    x = np.asarray(x, float)
-    return {"mean": float(x.mean()), "median": float(np.median(x)),
-            "p25": float(np.percentile(x, 25)), "p75": float(np.percentile(x, 75))}
+    return {k: float(v) for k, v in summary_stats(np.asarray(x, np.float64)).items()}
 
 
 def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: bool = False) -> dict:
