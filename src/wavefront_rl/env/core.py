@@ -142,7 +142,12 @@ def sample_screen(key, params: EnvParams, shape: tuple[int, ...] = ()):
 def reset_to(key, aberration_nm, params: EnvParams):
     """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``."""
     aberration_nm = jnp.asarray(aberration_nm, jnp.float32)
-    zero = jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32)
+    # The zero DM command goes behind an optimization barrier: compiled as a literal constant,
+    # XLA:CPU folds it into the image computation and builds a batched reset that measured
+    # 1.6-2.3x the time of a step (130-175 against 65-95 ms at batch 1024, 2 cores); behind the
+    # barrier a reset costs about one step. Values are those of the same step with a zero action.
+    zero = jax.lax.optimization_barrier(
+        jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32))
     obs, strehls = observe(key, aberration_nm, zero, params)
     state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32))
     info = _info(state, strehls, params)

@@ -48,8 +48,7 @@ def _compiled(params: EnvParams):
     """Jit-compiled single and batched functions for one parameter set."""
 
     def reset_to_single(key, aberration):
-        obs, state, info = core.reset_to(key, aberration, params)
-        return obs, state, info
+        return core.reset_to(key, aberration, params)
 
     def reset_single(key):
         k_screen, k_noise = jax.random.split(key)
@@ -64,7 +63,10 @@ def _compiled(params: EnvParams):
     def vec_reset_to(key, aberrations):
         return jax.vmap(reset_to_single)(jax.random.split(key, aberrations.shape[0]), aberrations)
 
-    def vec_step(key, state, action):
+    def vec_step(wrapper_key, state, action):
+        # the wrapper's key split (``_JaxKeyed._next_key``) is done here rather than as a
+        # separate eager dispatch before every step
+        wrapper_key, key = jax.random.split(wrapper_key)
         k_step, k_reset = jax.random.split(key)
         n = action.shape[0]
         obs, state, reward, term, trunc, info = jax.vmap(step_single)(
@@ -75,14 +77,13 @@ def _compiled(params: EnvParams):
         def autoreset(_):
             r_obs, r_state, r_info = vec_reset(k_reset, n)
             pick = lambda new, old: jnp.where(done.reshape((n,) + (1,) * (old.ndim - 1)), new, old)
-            return (jax.tree.map(pick, r_obs, obs), jax.tree.map(pick, r_state, state),
-                    r_state.aberration_nm)
+            return jax.tree.map(pick, r_obs, obs), jax.tree.map(pick, r_state, state)
 
         # the reset images are only computed when some episode ended
-        new_obs, new_state, new_aberr = jax.lax.cond(
-            jnp.any(done), autoreset, lambda _: (obs, state, state.aberration_nm), None
-        )
-        return new_obs, new_state, reward, term, trunc, info, obs, new_aberr
+        new_obs, new_state = jax.lax.cond(jnp.any(done), autoreset, lambda _: (obs, state), None)
+        # everything the wrapper hands back, fetched in one transfer
+        host = (new_obs, reward, term, trunc, info, obs, new_state.aberration_nm)
+        return wrapper_key, new_state, host
 
     return {
         "reset": jax.jit(reset_single),
@@ -251,23 +252,25 @@ class PhaseDiversityVectorEnv(_JaxKeyed, gym.vector.VectorEnv):
                 f"actions must have shape (num_envs={self.num_envs}, n_actuators="
                 f"{self.params.n_actuators}), got {a.shape}"
             )
-        obs, self._state, reward, term, trunc, info, final_obs, aberr = self._fns["vec_step"](
-            self._next_key(), self._state, a
-        )
-        term, trunc = np.asarray(term), np.asarray(trunc)
+        self._key, self._state, host = self._fns["vec_step"](self._key, self._state, a)
+        # one device_get for everything the step returns, rather than one np.asarray per array
+        # (on the CPU the results are views of the device buffers, not copies)
+        obs, reward, term, trunc, infos, final_obs, aberr = jax.device_get(host)
         done = term | trunc
-        infos = _host(info)
         if done.any():
-            final = np.full(self.num_envs, None, dtype=object)
-            final_obs = np.asarray(final_obs)
-            for i in np.flatnonzero(done):
-                final[i] = final_obs[i]
+            # the episodes run in lockstep, so on such a step every environment is done: the
+            # rows are taken in one pass (np.fromiter) rather than assigned one by one
+            if done.all():
+                final = np.fromiter(final_obs, dtype=object, count=self.num_envs)
+            else:
+                final = np.full(self.num_envs, None, dtype=object)
+                for i in np.flatnonzero(done):
+                    final[i] = final_obs[i]
+            final_info = {**infos, **{f"_{k}": done for k in infos}}
             infos["final_obs"], infos["_final_obs"] = final, done
-            infos["final_info"] = {k: v for k, v in infos.items() if not k.startswith(("_", "final"))}
-            infos["final_info"].update({f"_{k}": done for k in list(infos["final_info"])})
-            infos["_final_info"] = done
-            infos["aberration_nm"], infos["_aberration_nm"] = np.asarray(aberr), done
-        return np.asarray(obs), np.asarray(reward), term, trunc, infos
+            infos["final_info"], infos["_final_info"] = final_info, done
+            infos["aberration_nm"], infos["_aberration_nm"] = aberr, done
+        return obs, reward, term, trunc, infos
 
     @property
     def state(self) -> core.EnvState:
