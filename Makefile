@@ -12,10 +12,15 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install -e '.[sb3,test]'
 	touch $(STAMP)
 
-.PHONY: setup test train
+.PHONY: setup test test-all train
 setup: $(STAMP)
 
+# The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow.
 test: $(STAMP)
+	$(VENV)/bin/python -m pytest tests -m "not slow"
+
+# Everything, the long trainings marked slow included.
+test-all: $(STAMP)
 	$(VENV)/bin/python -m pytest tests
 
 train: $(STAMP)

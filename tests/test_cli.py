@@ -1,35 +1,45 @@
-"""Command line, run directories, checkpoints, resume and the loaded policy."""
+"""Command line, run directories, checkpoints, resume and the loaded policy.
+
+The tests that only read a finished run share one training (the session fixture ``tiny_run`` of
+``tests/conftest.py``); those that write into a run copy it first; the tests of training itself
+(resume) train their own runs.
+"""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
+from conftest import TINY, TINY_SEEDS
 
 from wavefront_rl import load_policy
 from wavefront_rl.cli import main
 from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
 from wavefront_rl.experiments.run import read_metrics
 
-TINY = ["--config", "quick", "--total-steps", "4000", "--no-progress",
-        "--set", "ppo.num_envs=8", "--set", "ppo.num_steps=50", "--set", "ppo.minibatch_size=100"]
 
-
-def test_train_writes_a_complete_run(tmp_path):
-    out = tmp_path / "run"
-    assert main(["train", *TINY, "--seeds", "0,1", "--output", str(out)]) == 0
+def test_train_writes_a_complete_run(tiny_run):
     for name in ("config.toml", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png"):
-        assert (out / name).is_file(), name
-    rows = read_metrics(out)
+        assert (tiny_run / name).is_file(), name
+    rows = read_metrics(tiny_run)
     assert len(rows) == 10 * 2 and {r["seed"] for r in rows} == {"0", "1"}
-    summary = json.loads((out / "summary.json").read_text())
+    summary = json.loads((tiny_run / "summary.json").read_text())
     assert summary["complete"] and summary["timesteps"] == 4000
     assert set(summary["final_benchmark_strehl_per_seed"]) == {"0", "1"}
+
+
+def test_evaluate_on_fresh_screens_keeps_the_action_scale(tiny_run, tmp_path):
+    out = shutil.copytree(tiny_run, tmp_path / "run")  # evaluate writes into the run directory
     # evaluate on fresh screens at another RMS, keeping the trained action scale
     assert main(["evaluate", str(out), "--screens", "20", "--rms-nm", "50"]) == 0
     ev = json.loads((out / "evaluation.json").read_text())
+    assert len(ev["results"]) == 2
     assert ev["results"][0]["n_screens"] == 20 and ev["results"][0]["env"]["rms_nm"] == 50.0
+
+
+def test_loaded_policy_is_the_testbed_call(tiny_run):
     # the testbed call: two images and the previous command -> next command
-    policy = load_policy(out)
+    policy = load_policy(tiny_run)
     cmd = policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3))
     assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
     with pytest.raises(ValueError, match="in_focus"):
@@ -55,12 +65,10 @@ def _tensorboard_scalars(log_dir):
     return out
 
 
-def test_tensorboard_scalars_match_metrics_csv(tmp_path):
-    out = tmp_path / "run"
-    assert main(["train", *TINY, "--seeds", "0,1", "--output", str(out), "--tensorboard"]) == 0
-    rows = read_metrics(out)
+def test_tensorboard_scalars_match_metrics_csv(tiny_run):
+    rows = read_metrics(tiny_run)
     for seed in ("0", "1"):
-        tb = _tensorboard_scalars(out / "tensorboard" / f"seed_{seed}")
+        tb = _tensorboard_scalars(tiny_run / "tensorboard" / f"seed_{seed}")
         mine = [r for r in rows if r["seed"] == seed]
         for tag in ("bench_strehl_mean", "approx_kl", "learning_rate", "minibatch_steps"):
             assert set(tb[tag]) == {int(r["timesteps"]) for r in mine}
@@ -69,12 +77,14 @@ def test_tensorboard_scalars_match_metrics_csv(tmp_path):
 
 
 def test_resume_is_bitwise_and_metrics_identical(tmp_path):
+    # its own runs (it tests training), of seeds other than the shared run's but as many of
+    # them, so that the compiled update of the shared run is reused
     a, b = tmp_path / "a", tmp_path / "b"
-    assert main(["train", *TINY, "--seed", "3", "--output", str(a)]) == 0
+    assert main(["train", *TINY, "--seeds", "3,4", "--output", str(a)]) == 0
     from wavefront_rl.experiments import run
 
     cfg = resolve(read_config_file("quick"), ["ppo.num_envs=8", "ppo.num_steps=50", "ppo.minibatch_size=100"],
-                  [3], 4000)
+                  [3, 4], 4000)
     run.prepare_run_dir(b, cfg)
     run.train_run(cfg, b, progress=False, max_updates=4, checkpoint_every=2)
     # pretend a crash after update 4 left extra rows behind the checkpoint: resume must drop them
@@ -86,17 +96,16 @@ def test_resume_is_bitwise_and_metrics_identical(tmp_path):
     assert strip(read_metrics(a)) == strip(read_metrics(b))
 
 
-def test_bad_input_one_line_errors(tmp_path, capsys):
+def test_bad_input_one_line_errors(tiny_run, tmp_path, capsys):
     assert main(["train", "--config", "nonexistent", "--no-progress"]) == 2
     assert "unknown config 'nonexistent'" in capsys.readouterr().err
     assert main(["train", *TINY, "--set", "snrr=3", "--output", str(tmp_path / "x")]) == 2
     assert "did you mean 'snr'" in capsys.readouterr().err
     assert main(["train", *TINY, "--set", "snr=-1", "--output", str(tmp_path / "x")]) == 2
     assert "snr must be" in capsys.readouterr().err
-    out = tmp_path / "r"
-    assert main(["train", *TINY, "--output", str(out)]) == 0
+    out = shutil.copytree(tiny_run, tmp_path / "r")  # corrupted below
     before = (out / "metrics.csv").read_bytes()
-    assert main(["train", *TINY, "--set", "gamma=0.5", "--output", str(out)]) == 2
+    assert main(["train", *TINY, "--seeds", TINY_SEEDS, "--set", "gamma=0.5", "--output", str(out)]) == 2
     assert "different run" in capsys.readouterr().err
     assert (out / "metrics.csv").read_bytes() == before  # nothing overwritten
     (out / "checkpoint.msgpack").write_bytes(b"not a checkpoint")

@@ -388,16 +388,19 @@ def test_seed_batch_independence(trained):
     """Seed 1 trained alongside seed 0 equals seed 1 trained alone (up to float rounding)."""
     state0, _, _ = trained
     both, _ = ppo.train(state0, num_updates=2)
-    alone, _ = ppo.train(ppo.init([1], ENV, CFG, evaluate=EVAL), num_updates=2)
+    # alone and without the benchmark evaluation, which does not touch training: the compiled
+    # update of test_evaluation_is_what_the_caller_passes (one compilation fewer)
+    alone, _ = ppo.train(ppo.init([1], ENV, CFG), num_updates=2)
     for x, y in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params)):
         np.testing.assert_allclose(np.asarray(x)[1], np.asarray(y)[0], rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow  # two more compiled programs (target_kl is static): about 40 s of CPU on 2 cores
 def test_target_kl_early_stopping():
     """SB3's target_kl: a huge target changes nothing (same parameters up to float rounding, as
     it is a different compiled program; every minibatch applied); a tiny one applies only the first minibatch of each update (its KL is 0 before
     the step, the next one's is not), so the parameters move far less."""
-    cfg = CFG  # one seed of CFG: the same compiled update as test_seed_batch_independence's
+    cfg = CFG  # (one seed, no evaluate: the compiled update of test_seed_batch_independence)
     off, h_off = ppo.train(ppo.init([0], ENV, cfg), num_updates=2)
     huge, h_huge = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e9)), num_updates=2)
     tiny, h_tiny = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e-9)), num_updates=2)
