@@ -1,8 +1,10 @@
 """The paper's fixed benchmark: 100 screens drawn deterministically from a seed.
 
 Every run is scored on the same screens (paper, section 5.1). The screens depend only on the
-seed and on the aberration parameters of ``EnvParams`` (modes, RMS, exponent, wavelength, cap);
-JAX's threefry generator makes them identical on every machine and backend.
+seed and on the aberration parameters of ``EnvParams`` (modes, RMS, exponent, wavelength, cap).
+JAX's threefry generator makes the random draws identical on every machine and JAX >= 0.5;
+the screens computed from them may differ in the last float32 bits (1-3 ulp between JAX 0.5
+and 0.10). ``tests/test_golden.py`` pins both.
 """
 
 from __future__ import annotations
