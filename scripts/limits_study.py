@@ -24,8 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wavefront_rl.agents import ppo
 from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import benchmark_screens, correction_diagnostics, run_episode
+from wavefront_rl.env.benchmark import benchmark_metrics
 from wavefront_rl.experiments.policy import evaluate_policy, load_policies
 from wavefront_rl.experiments.run import read_metrics
 
@@ -51,15 +52,15 @@ def main():
     p = policies[0].env_params
     out = {"run": str(args.run_dir), "reward_noise_floor": reward_noise_floor(p), "seeds": []}
     last_rows = {r["seed"]: r for r in read_metrics(args.run_dir)}
-    screens = benchmark_screens(p)
     for policy in policies:
         bench = evaluate_policy(policy)
         fresh = evaluate_policy(policy, n_screens=args.screens, seed=1)
         noise_free = evaluate_policy(policy, p.replace(snr=None))
-        _, infos = jax.jit(lambda s, k: run_episode(lambda o: jnp.clip(
-            policy._act(policy.params, o), -1, 1), p, s, k))(screens, jax.random.PRNGKey(2024))
-        diag = {k: float(np.mean(v)) for k, v in
-                correction_diagnostics(screens, infos["action"], p).items()}
+        # the training's own benchmark diagnostics (same screens and noise as bench above)
+        bench_diag = jax.jit(benchmark_metrics, static_argnums=(0, 1))(
+            lambda o: ppo.policy_mean(policy.params, o), p)
+        diag = {k: float(bench_diag[f"bench_{k}"]) for k in
+                ("residual_rms_nm", "residual_rms_nm_no_tiptilt", "image_offset_px")}
         row = last_rows[str(policy.seed)]
         scale = p.resolved_action_scale_nm
         res = diag["residual_rms_nm"]

@@ -93,12 +93,10 @@ def load_policies(run_dir) -> list[Policy]:
 
 def load_policy(run_dir, seed_index: int = 0) -> Policy:
     """Load the policy of seed number ``seed_index`` of a run directory's latest checkpoint."""
-    from .run import load_run_config
-
-    cfg = load_run_config(Path(run_dir))
-    if not (isinstance(seed_index, int) and 0 <= seed_index < len(cfg.seeds)):
-        raise ConfigError(f"seed_index must be in [0, {len(cfg.seeds) - 1}], got {seed_index}")
-    return load_policies(run_dir)[seed_index]
+    policies = load_policies(run_dir)
+    if not (isinstance(seed_index, int) and 0 <= seed_index < len(policies)):
+        raise ConfigError(f"seed_index must be in [0, {len(policies) - 1}], got {seed_index}")
+    return policies[seed_index]
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
