@@ -1,4 +1,4 @@
-"""Command line: ``wavefront-rl train`` and ``wavefront-rl evaluate``.
+"""Command line: ``wavefront-rl train``, ``wavefront-rl evaluate`` and ``wavefront-rl compare``.
 
 Examples::
 
@@ -7,6 +7,7 @@ Examples::
     wavefront-rl train --seeds 0,1,2,3,4 --total-steps 2000000 --set snr=30 --set ppo.gamma=0.5
     wavefront-rl train --resume runs/reference
     wavefront-rl evaluate runs/reference --rms-nm 166 --screens 1000 --output eval.json
+    wavefront-rl compare results/reference --estimators pd,linear,supervised,oracle --output comparison
 """
 
 from __future__ import annotations
@@ -57,6 +58,24 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--snr", type=str, help="evaluate at another SNR ('none' for noise-free)")
     e.add_argument("--episode-length", type=int, help="evaluate with another episode length")
     e.add_argument("--output", type=Path, help="JSON file to write (default RUN_DIR/evaluation.json)")
+    c = sub.add_parser("compare", help="agents and baselines (phase diversity, linear, supervised, oracle) "
+                                       "on the same screens and noise")
+    c.add_argument("run_dirs", type=Path, nargs="*", metavar="RUN_DIR", help="trained runs to include")
+    c.add_argument("--estimators", default="pd,linear,oracle",
+                   help="comma-separated subset of pd,linear,supervised,supervised_cnn,oracle "
+                        "(default pd,linear,oracle; 'none' for agents only)")
+    c.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
+    c.add_argument("--seed", type=int, default=0, help="seed of the fresh screens and their noise")
+    c.add_argument("--rms-nm", type=float, help="aberration RMS (agents keep their trained action scale)")
+    c.add_argument("--snr", type=str, help="SNR of the comparison ('none' for noise-free)")
+    c.add_argument("--n-modes", type=int, help="aberrated modes (>= the controlled ones)")
+    c.add_argument("--snr-sweep", type=str, metavar="S1,S2,..",
+                   help="also evaluate every method at these SNRs (e.g. 10,30,100,300,1000) for snr_sweep.png")
+    c.add_argument("--supervised-samples", type=int, default=10_000_000,
+                   help="environment samples of the supervised networks (default 10 M, as the agent)")
+    c.add_argument("--pd-starts", type=int, help="starting points of phase diversity (default 32)")
+    c.add_argument("--output", type=Path, default=Path("comparison"), help="output folder (default comparison/)")
+    c.add_argument("--no-progress", action="store_true")
     return ap
 
 
@@ -109,6 +128,52 @@ def _writable_file(path: Path) -> None:
         path.unlink()
 
 
+def _snr_value(text: str, option: str = "--snr"):
+    if text.strip().lower() == "none":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise ConfigError(f"{option} must be a number > 0 or 'none' (noise-free), got {text!r}") from None
+    if not v > 0:
+        raise ConfigError(f"{option} must be a number > 0 or 'none' (noise-free), got {text!r}")
+    return v
+
+
+def _compare(args) -> int:
+    from .estimators import PhaseDiversityConfig
+    from .experiments.compare import ESTIMATORS, compare
+
+    names = [] if args.estimators.strip().lower() == "none" else \
+        [e.strip() for e in args.estimators.split(",") if e.strip()]
+    unknown = [e for e in names if e not in ESTIMATORS]
+    if unknown:
+        raise ConfigError(f"--estimators must be a comma-separated subset of {','.join(ESTIMATORS)} "
+                          f"(or 'none'), got {', '.join(unknown)}")
+    if args.screens is not None and args.screens < 1:
+        raise ConfigError(f"--screens must be an integer >= 1, got {args.screens}")
+    if args.supervised_samples < 1:
+        raise ConfigError(f"--supervised-samples must be an integer >= 1, got {args.supervised_samples}")
+    changes = {}
+    if args.rms_nm is not None:
+        changes["rms_nm"] = args.rms_nm
+    if args.snr is not None:
+        changes["snr"] = _snr_value(args.snr)
+    if args.n_modes is not None:
+        changes["n_modes"] = args.n_modes
+    sweep = [_snr_value(s, "--snr-sweep") for s in args.snr_sweep.split(",")] if args.snr_sweep else []
+    try:
+        pd_config = PhaseDiversityConfig() if args.pd_starts is None else PhaseDiversityConfig(n_starts=args.pd_starts)
+    except ValueError as e:
+        raise ConfigError(f"--pd-starts: {e}") from None
+    if args.output.exists() and not args.output.is_dir():
+        raise ConfigError(f"--output {args.output} is a file; give a folder")
+    compare(args.run_dirs, names, args.screens, args.seed, changes, args.output, sweep,
+            args.supervised_samples, pd_config, progress=not args.no_progress)
+    print(f"wrote {args.output / 'comparison.md'}")
+    return 0
+
+
 def _evaluate(args) -> int:
     from .experiments.policy import evaluate_policy, load_policies
     from .experiments.run import load_run_config
@@ -120,13 +185,7 @@ def _evaluate(args) -> int:
     if args.rms_nm is not None:
         changes["rms_nm"] = args.rms_nm
     if args.snr is not None:
-        if args.snr.lower() == "none":
-            changes["snr"] = None
-        else:
-            try:
-                changes["snr"] = float(args.snr)
-            except ValueError:
-                raise ConfigError(f"--snr must be a number > 0 or 'none' (noise-free), got {args.snr!r}") from None
+        changes["snr"] = _snr_value(args.snr)
     if args.episode_length is not None:
         changes["episode_length"] = args.episode_length
     try:
@@ -150,7 +209,7 @@ def _evaluate(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return _train(args) if args.command == "train" else _evaluate(args)
+        return {"train": _train, "evaluate": _evaluate, "compare": _compare}[args.command](args)
     except ConfigError as e:
         print(f"wavefront-rl: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,23 @@
+"""Model-based and supervised baselines for the agent, on the same benchmark.
+
+Each estimator maps the two images (in-focus peak units) to the residual on the controllable
+modes (nm) and runs in closed loop through :func:`closed_loop.closed_loop_policy`:
+
+* :class:`~.phase_diversity.PhaseDiversity`: maximum-likelihood phase diversity, multi-start L-BFGS;
+* :class:`~.linear.LinearPhaseDiversity`: the small-phase linearisation, one matrix product;
+* :class:`~.supervised.SupervisedEstimator`: a network trained on labelled first-step images;
+* :mod:`.oracle`: perfect correction of the controllable modes;
+* :mod:`.crb`: the Cramer-Rao bound of any unbiased estimator.
+
+``wavefront-rl compare`` puts them beside trained agents (:mod:`wavefront_rl.experiments.compare`).
+"""
+
+from .closed_loop import closed_loop_policy, images_from_observation
+from .crb import cramer_rao_bound, fisher_information
+from .linear import LinearPhaseDiversity
+from .oracle import oracle_actions, oracle_policy_for
+from .phase_diversity import PhaseDiversity, PhaseDiversityConfig, fit_phase_diversity
+
+__all__ = ["closed_loop_policy", "images_from_observation", "cramer_rao_bound", "fisher_information",
+           "LinearPhaseDiversity", "oracle_actions", "oracle_policy_for", "PhaseDiversity",
+           "PhaseDiversityConfig", "fit_phase_diversity"]

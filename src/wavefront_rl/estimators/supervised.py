@@ -1,0 +1,310 @@
+"""A supervised-regression baseline: a network trained to read Zernike coefficients off the images.
+
+The network maps the two images of an *uncorrected* pupil (in focus and defocused, in units of
+the unaberrated in-focus peak) to the controllable Zernike coefficients of its aberration. It is
+trained by mean squared error on labelled pairs drawn from the sampler the RL agent trains on
+(:func:`~wavefront_rl.env.core.sample_screen`, then the noisy observation of the reset state at
+the environment's SNR), fresh pairs every batch, generated inside one jit-compiled
+``lax.scan``; no data set is stored. Training covers the *first step only*: sampled screens
+seen with a zero DM command. In closed loop
+(:func:`~wavefront_rl.estimators.closed_loop.closed_loop_policy`) the estimate of the residual
+is subtracted from the previous command at every step. Later steps show the network a residual
+pupil (aberration plus DM), which is the same kind of input, only smaller than the screens it
+was trained on and with the uncontrolled modes unchanged.
+
+Typical use::
+
+    est = train_supervised(EnvParams(), SupervisedConfig(architecture="cnn"), progress=True)
+    score = jax.jit(lambda: benchmark_metrics(est.policy(), est.env_params))()
+    est.save("runs/supervised_cnn")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from pathlib import Path
+
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from .._checks import is_int, is_real, require, to_python_scalars
+from ..agents.ppo import MLP
+from ..env import core
+from ..env.params import EnvParams
+from .closed_loop import closed_loop_policy, images_from_observation
+
+ARCHITECTURES = ("mlp", "cnn")
+INPUT_TRANSFORMS = ("none", "sqrt")
+#: Points of :attr:`SupervisedEstimator.history` (at most; fewer when there are fewer batches).
+HISTORY_POINTS = 100
+#: Scan segments of a training with ``progress=True`` (one tqdm tick each).
+PROGRESS_SEGMENTS = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class SupervisedConfig:
+    """Hyperparameters of the supervised baseline.
+
+    Parameters
+    ----------
+    architecture : {"mlp", "cnn"}
+        ``"mlp"``: the agent's actor network on the flattened images (tanh, orthogonal init,
+        output gain 0.01, :class:`~wavefront_rl.agents.ppo.MLP`). ``"cnn"``: two 3x3
+        convolutions of 16 and 32 channels, each with stride 2 (16x16 -> 8x8 -> 4x4 pixels), a
+        64-unit dense layer, ReLU throughout, flax's default (LeCun-normal) init (:class:`CNN`).
+    hidden_sizes : tuple of int
+        Hidden widths of the ``"mlp"`` (the actor's ``(64, 64)``); unused by ``"cnn"``.
+    n_samples : int
+        Environment samples (labelled image pairs) to train on; rounded *up* to a whole number
+        of batches, ``ceil(n_samples / batch_size)``. Default 10 000 000, the RL reference
+        training's 10 M environment steps.
+    batch_size : int
+        Samples per gradient step. Default 1024.
+    learning_rate : float
+        Initial Adam learning rate, cosine-decayed to 0 over the training. Default 1e-3.
+    seed : int
+        Seeds the initial parameters and every sample; the same seed gives the same network.
+    input_transform : {"none", "sqrt"}
+        ``"sqrt"`` feeds ``sqrt(max(I, 0))`` instead of the intensities ``I``, which compresses
+        the dynamic range between the core and the faint wings of the images.
+    """
+
+    architecture: str = "mlp"
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    n_samples: int = 10_000_000
+    batch_size: int = 1024
+    learning_rate: float = 1e-3
+    seed: int = 0
+    input_transform: str = "none"
+
+    def __post_init__(self):
+        if isinstance(self.hidden_sizes, list):  # as read back from JSON
+            object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        to_python_scalars(self)
+        require(self.architecture in ARCHITECTURES, "architecture", f"one of {ARCHITECTURES}",
+                self.architecture)
+        require(isinstance(self.hidden_sizes, tuple) and len(self.hidden_sizes) >= 1
+                and all(is_int(h) and h >= 1 for h in self.hidden_sizes), "hidden_sizes",
+                "a non-empty tuple of integers >= 1", self.hidden_sizes)
+        require(is_int(self.batch_size) and self.batch_size >= 1, "batch_size",
+                "an integer >= 1", self.batch_size)
+        # batch indices are folded into the key as int32
+        require(is_int(self.n_samples) and 1 <= self.n_samples < 2**31, "n_samples",
+                "an integer in [1, 2**31)", self.n_samples)
+        require(is_real(self.learning_rate) and self.learning_rate > 0, "learning_rate",
+                "a finite number > 0", self.learning_rate)
+        require(is_int(self.seed) and 0 <= self.seed < 2**31, "seed",
+                "an integer in [0, 2**31)", self.seed)
+        require(self.input_transform in INPUT_TRANSFORMS, "input_transform",
+                f"one of {INPUT_TRANSFORMS}", self.input_transform)
+
+    @property
+    def n_batches(self) -> int:
+        """Gradient steps, ``ceil(n_samples / batch_size)``."""
+        return -(-self.n_samples // self.batch_size)
+
+
+class CNN(nn.Module):
+    """The ``"cnn"`` network: ``(n, 2, M, M)`` images to ``(n, out_features)``.
+
+    Each convolution is its 3x3 stride-2 "SAME" patches (``lax.conv_general_dilated_patches``)
+    times a dense kernel: the same layer as ``nn.Conv``, but inside the training scan XLA:CPU
+    (jaxlib 0.10.2) runs ``nn.Conv``'s kernel gradient about 40x slower than outside a loop
+    (0.35 against 0.03 s CPU per batch of 512, whole network); as a matrix product it is not.
+    """
+
+    out_features: int
+
+    @nn.compact
+    def __call__(self, x):
+        x = jnp.moveaxis(x, -3, -1)  # channels last
+        for channels in (16, 32):
+            x = jax.lax.conv_general_dilated_patches(
+                x, (3, 3), (2, 2), "SAME", dimension_numbers=("NHWC", "OIHW", "NHWC"))
+            x = nn.relu(nn.Dense(channels)(x))
+        x = nn.relu(nn.Dense(64)(x.reshape(x.shape[:-3] + (-1,))))
+        return nn.Dense(self.out_features)(x)
+
+
+def _network(config: SupervisedConfig, n_out: int) -> nn.Module:
+    if config.architecture == "mlp":
+        return MLP(config.hidden_sizes, n_out, 0.01)
+    return CNN(n_out)
+
+
+def _features(config: SupervisedConfig, images):
+    """The network input of images ``(n, 2, M, M)`` in peak units."""
+    x = jnp.asarray(images, jnp.float32)
+    if config.input_transform == "sqrt":
+        x = jnp.sqrt(jnp.maximum(x, 0.0))  # noise makes pixels negative
+    return x.reshape(x.shape[:-3] + (-1,)) if config.architecture == "mlp" else x
+
+
+def _forward(config: SupervisedConfig, n_out: int, params, images):
+    """Network output in action units, ``(n, n_out)``, for images ``(n, 2, M, M)``."""
+    return _network(config, n_out).apply({"params": params}, _features(config, images))
+
+
+_forward_jit = jax.jit(_forward, static_argnums=(0, 1))
+
+
+def _optimizer(config: SupervisedConfig):
+    return optax.adam(optax.cosine_decay_schedule(config.learning_rate, config.n_batches))
+
+
+def _init_params(config: SupervisedConfig, env_params: EnvParams, key):
+    # eager, on the host: the MLP's orthogonal init runs its QR in numpy (see ppo.orthogonal_init)
+    m = env_params.detector_pixels
+    x = _features(config, jnp.zeros((1, 2, m, m), jnp.float32))
+    return _network(config, env_params.n_actuators).init(key, x)["params"]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _train_segment(env_params: EnvParams, config: SupervisedConfig, key, params, opt_state,
+                   batch_indices):
+    """Gradient steps on batches ``batch_indices``: ``(params, opt_state, losses)``."""
+    n_act, batch = env_params.n_actuators, config.batch_size
+    scale = jnp.float32(env_params.resolved_action_scale_nm)
+    tx = _optimizer(config)
+
+    def one_batch(carry, i):
+        params, opt_state = carry
+        # keyed by the batch index, so that splitting the scan into segments changes nothing
+        k_screen, k_noise = jax.random.split(jax.random.fold_in(key, i))
+        screens = core.sample_screen(k_screen, env_params, (batch,))
+        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(
+            jax.random.split(k_noise, batch), screens)
+        images = images_from_observation(obs, env_params)
+        target = screens[:, :n_act] / scale  # what the DM can correct, in action units
+
+        def loss_fn(p):
+            return optax.squared_error(_forward(config, n_act, p, images), target).mean()
+
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(one_batch, (params, opt_state), batch_indices)
+    return params, opt_state, losses
+
+
+def train_supervised(env_params: EnvParams, config: SupervisedConfig = SupervisedConfig(),
+                     progress: bool = False) -> "SupervisedEstimator":
+    """Train the regression network on ``config.n_batches`` fresh batches of ``env_params``.
+
+    Parameters
+    ----------
+    env_params : EnvParams
+        The environment whose sampler, noise, images and action scale the network learns.
+    config : SupervisedConfig
+    progress : bool
+        Split the one jit-compiled scan into about :data:`PROGRESS_SEGMENTS` scans in a row and
+        show a tqdm bar over samples; the result is the same bit for bit (batch keys depend on
+        the batch index only), at the cost of a second compilation when the last segment is
+        shorter.
+
+    Returns
+    -------
+    SupervisedEstimator
+    """
+    k_init, k_data = jax.random.split(jax.random.PRNGKey(config.seed))
+    params = _init_params(config, env_params, k_init)
+    opt_state = _optimizer(config).init(params)
+    static = dataclasses.replace(config, seed=0)  # the seed enters as a key: one compilation
+    n, batch = config.n_batches, config.batch_size
+    length = -(-n // PROGRESS_SEGMENTS) if progress else n
+    losses = []
+    with tqdm(total=n * batch, desc="supervised", unit="sample", unit_scale=True,
+              disable=not progress) as bar:
+        for s in range(0, n, length):
+            idx = jnp.arange(s, min(s + length, n), dtype=jnp.int32)
+            params, opt_state, seg = _train_segment(env_params, static, k_data, params,
+                                                    opt_state, idx)
+            losses.append(np.asarray(seg))
+            bar.update(len(idx) * batch)
+    losses = np.concatenate(losses)
+    block = -(-n // HISTORY_POINTS)
+    history = np.array([losses[i:i + block].mean() for i in range(0, n, block)])
+    return SupervisedEstimator(config, env_params, params, history, n * batch)
+
+
+class SupervisedEstimator:
+    """A trained regression network as a closed-loop estimator.
+
+    Attributes
+    ----------
+    config : SupervisedConfig
+    env_params : EnvParams
+        The environment it was trained on (its images, modes and action scale).
+    params : flax parameters
+    history : numpy array
+        Mean training loss (MSE of the target in action units, squared) over consecutive blocks
+        of ``ceil(n_batches / HISTORY_POINTS)`` batches, in training order.
+    n_samples : int
+        Environment samples used in training, ``n_batches * batch_size``.
+    """
+
+    def __init__(self, config, env_params, params, history, n_samples):
+        self.config, self.env_params, self.params = config, env_params, params
+        self.history, self.n_samples = np.asarray(history, np.float64), int(n_samples)
+
+    def estimate_residual_nm(self, images_peak):
+        """Residual on the controllable modes, ``(n, n_actuators)`` nm RMS (Noll 2 ..), of
+        images ``(n, 2, M, M)`` in in-focus peak units. JAX-traceable; a concrete argument has
+        its shape checked (``ValueError``)."""
+        p, n_act = self.env_params, self.env_params.n_actuators
+        if isinstance(images_peak, jax.core.Tracer):
+            out = _forward(self.config, n_act, self.params, images_peak)
+        else:
+            m, shape = p.detector_pixels, np.shape(images_peak)
+            if len(shape) != 4 or shape[1:] != (2, m, m):
+                raise ValueError(f"images_peak must have shape (n, 2, {m}, {m}) (in-focus and "
+                                 f"diversity images, peak units), got {shape}")
+            out = _forward_jit(self.config, n_act, self.params, images_peak)
+        return out * jnp.float32(p.resolved_action_scale_nm)
+
+    def policy(self, env_params: EnvParams | None = None):
+        """``act(obs)`` subtracting the estimate from the previous command (traceable)."""
+        return closed_loop_policy(self.estimate_residual_nm, env_params or self.env_params)
+
+    def save(self, directory) -> None:
+        """Write ``params.msgpack`` and ``estimator.json`` into ``directory`` (created)."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "params.msgpack").write_bytes(flax.serialization.to_bytes(self.params))
+        meta = {"config": dataclasses.asdict(self.config),
+                "env_params": {k: getattr(self.env_params, k) for k in EnvParams.field_names()},
+                "n_samples": self.n_samples, "history": self.history.tolist()}
+        (d / "estimator.json").write_text(json.dumps(meta, indent=1))
+
+    @classmethod
+    def load(cls, directory) -> "SupervisedEstimator":
+        """Read what :meth:`save` wrote; ``ValueError`` if missing or inconsistent."""
+        d = Path(directory)
+        params_path, meta_path = d / "params.msgpack", d / "estimator.json"
+        require(params_path.is_file() and meta_path.is_file(), "directory",
+                "a directory holding params.msgpack and estimator.json", str(d))
+        try:
+            meta = json.loads(meta_path.read_text())
+            config = SupervisedConfig(**meta["config"])
+            env_params = EnvParams(**meta["env_params"])
+            params = flax.serialization.msgpack_restore(params_path.read_bytes())
+            n_samples, history = meta["n_samples"], meta["history"]
+        except (ValueError, TypeError, KeyError) as e:  # JSONDecodeError is a ValueError
+            raise ValueError(f"{d} does not hold a readable supervised estimator: {e}") from None
+        params = jax.tree_util.tree_map(jnp.asarray, params)
+        # the parameters must fit this environment's images and actuators
+        expected = jax.eval_shape(lambda: _init_params(config, env_params, jax.random.PRNGKey(0)))
+        shapes = lambda t: jax.tree_util.tree_map(lambda a: tuple(a.shape), t)
+        require(shapes(params) == shapes(expected), "params.msgpack",
+                f"parameters for images (n, 2, {env_params.detector_pixels}, "
+                f"{env_params.detector_pixels}) and {env_params.n_actuators} actuators "
+                f"(as in {meta_path.name})", str(params_path))
+        return cls(config, env_params, params, history, n_samples)

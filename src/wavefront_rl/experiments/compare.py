@@ -1,0 +1,300 @@
+"""Agents and baselines side by side on the same screens and the same noise (``wavefront-rl compare``).
+
+Every method runs the same closed loop through :func:`wavefront_rl.env.benchmark.run_episode`:
+the same screens (the 100 benchmark screens, or ``n_screens`` fresh ones), the same noise
+realisation, the same episode length, the same DM (the first agent's trained action scale, or
+the environment's). Methods:
+
+* a trained run directory: its agents (every seed, pooled: the statistics are over seeds x screens);
+* ``pd``: maximum-likelihood phase diversity (:class:`~wavefront_rl.estimators.PhaseDiversity`);
+* ``linear``: linearised phase diversity (:class:`~wavefront_rl.estimators.LinearPhaseDiversity`);
+* ``supervised`` / ``supervised_cnn``: a regression network trained here on labelled first-step
+  images (:mod:`wavefront_rl.estimators.supervised`; cached in ``OUTPUT/supervised_<arch>/``);
+* ``oracle``: perfect correction of the controllable modes.
+
+Output (``OUTPUT/``): ``comparison.md`` and ``comparison.csv`` (one row per method),
+``comparison.json`` (the same with per-step curves and the Cramer-Rao bound), ``per_step.png``
+(mean SR after each step), and with ``snr_sweep``: ``snr_sweep.csv`` and ``snr_sweep.png`` (end
+SR and residual against SNR for every method, the Cramer-Rao bound drawn in).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..agents import ppo
+from ..env import core
+from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
+from ..env.params import EnvParams
+from ..estimators import LinearPhaseDiversity, PhaseDiversity, PhaseDiversityConfig, oracle_policy_for
+from ..estimators.crb import cramer_rao_bound
+from .config import ConfigError
+
+ESTIMATORS = ("pd", "linear", "supervised", "supervised_cnn", "oracle")
+#: Columns of ``comparison.csv`` (SR: noise-free end-of-episode Strehl under the run's definition).
+COLUMNS = ("method", "snr", "n_screens", "sr_mean", "sr_median", "sr_p25", "sr_p75", "frac_sr_above_0.9",
+           "frac_sr_above_0.99", "residual_nm_mean", "residual_nm_median", "ms_per_correction_single",
+           "ms_per_correction_batched", "env_samples_to_learn")
+
+
+class Method:
+    """One row of the comparison: a name, ``act(obs)`` for the screens, and what it learned from."""
+
+    def __init__(self, name: str, make_act, n_samples: int | None, params_list=None):
+        self.name = name
+        self.make_act = make_act  # (env_params, screens) -> list of act functions (one per seed)
+        self.n_samples = n_samples
+
+
+def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
+    from .policy import load_policies
+
+    policies = load_policies(run_dir)
+    trained = policies[0].env_params
+    n_samples = None
+    summary = Path(run_dir) / "summary.json"
+    if summary.exists():
+        n_samples = json.loads(summary.read_text()).get("timesteps")
+
+    def make_act(p, screens):
+        return [lambda obs, prm=pol.params: ppo.deterministic_action(prm, obs) for pol in policies]
+
+    label = f"agent {Path(run_dir).name} ({len(policies)} seed{'s' if len(policies) > 1 else ''})"
+    return Method(label, make_act, n_samples), trained
+
+
+def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples: int,
+                      pd_config: PhaseDiversityConfig, progress: bool) -> Method:
+    if name == "pd":
+        return Method("phase diversity (ML, %d starts)" % pd_config.n_starts,
+                      lambda q, s: [PhaseDiversity(q, pd_config).policy()], 0)
+    if name == "linear":
+        return Method("linear phase diversity", lambda q, s: [LinearPhaseDiversity(q).policy()], 0)
+    if name == "oracle":
+        return Method("oracle (perfect controllable modes)", lambda q, s: [oracle_policy_for(s, q)], 0)
+    if name in ("supervised", "supervised_cnn"):
+        from ..estimators.supervised import SupervisedConfig, SupervisedEstimator, train_supervised
+
+        arch = "mlp" if name == "supervised" else "cnn"
+        cache = output / f"supervised_{arch}"
+        est = None
+        if (cache / "config.json").exists():
+            try:
+                est = SupervisedEstimator.load(cache)
+                if est.env_params != p or est.n_samples != supervised_samples:
+                    est = None
+            except ValueError:
+                est = None
+        if est is None:
+            print(f"training the supervised {arch} on {supervised_samples:,} samples ...", flush=True)
+            est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=supervised_samples),
+                                   progress=progress)
+            est.save(cache)
+        return Method(f"supervised {arch}", lambda q, s, e=est: [e.policy(q)], est.n_samples)
+    raise ConfigError(f"--estimators must be a comma-separated subset of {ESTIMATORS}, got {name!r}")
+
+
+def _time_act(act, obs, repeats: int = 3) -> float:
+    """Seconds per call of a jitted ``act`` on ``obs`` (after compiling it)."""
+    f = jax.jit(act)
+    jax.block_until_ready(f(obs))
+    t = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(f(obs))
+    return (time.perf_counter() - t) / repeats
+
+
+def evaluate_method(method: Method, p: EnvParams, screens, noise_key, timing: bool = True) -> dict:
+    """Run ``method`` for one episode on every screen; per-screen arrays and timings."""
+    acts = method.make_act(p, screens)
+    sr, res, per_step = [], [], []
+    for act in acts:
+        episode = jax.jit(lambda s, k, a=act: run_episode(a, p, s, k))
+        info0, infos = jax.block_until_ready(episode(screens, noise_key))
+        sr.append(np.asarray(infos["strehl"][-1]))
+        res.append(np.asarray(infos["residual_rms_nm"][-1]))
+        per_step.append(np.concatenate([np.asarray(info0["strehl"])[None], np.asarray(infos["strehl"])]))
+    t_single = t_batch = float("nan")
+    if timing and "oracle" not in method.name:
+        # the estimator or policy alone (images in, command out), without the simulator
+        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, p))(
+            jax.random.split(jax.random.PRNGKey(0), screens.shape[0]), screens)
+        t_single = _time_act(acts[0], obs[:1])
+        t_batch = _time_act(acts[0], obs) / screens.shape[0]
+    return {"sr": np.concatenate(sr), "residual_nm": np.concatenate(res),
+            "per_step": np.concatenate(per_step, axis=1).mean(axis=1),
+            "s_per_correction_single": t_single, "s_per_correction_batched": t_batch}
+
+
+def _row(method: Method, p: EnvParams, r: dict) -> dict:
+    sr = summary_stats(r["sr"])
+    res = summary_stats(r["residual_nm"])
+    return {"method": method.name, "snr": "none" if p.snr is None else p.snr, "n_screens": len(r["sr"]),
+            "sr_mean": float(sr["mean"]), "sr_median": float(sr["median"]), "sr_p25": float(sr["p25"]),
+            "sr_p75": float(sr["p75"]), "frac_sr_above_0.9": float(np.mean(r["sr"] > 0.9)),
+            "frac_sr_above_0.99": float(np.mean(r["sr"] > 0.99)),
+            "residual_nm_mean": float(res["mean"]), "residual_nm_median": float(res["median"]),
+            "ms_per_correction_single": 1e3 * r["s_per_correction_single"],
+            "ms_per_correction_batched": 1e3 * r["s_per_correction_batched"],
+            "env_samples_to_learn": method.n_samples}
+
+
+def _screens(p: EnvParams, n_screens: int | None, seed: int):
+    if n_screens is None:
+        return benchmark_screens(p), benchmark_keys()[1], "the 100 benchmark screens"
+    k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
+    return core.sample_screen(k_screen, p, (n_screens,)), noise_key, f"{n_screens} fresh screens (seed {seed})"
+
+
+def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int | None = None, seed: int = 0,
+            env_changes: dict | None = None, output: Path = Path("comparison"), snr_sweep=(),
+            supervised_samples: int = 10_000_000, pd_config: PhaseDiversityConfig = PhaseDiversityConfig(),
+            progress: bool = True) -> dict:
+    """Evaluate agents and estimators on the same screens and write the comparison (see the module docstring).
+
+    ``env_changes`` (e.g. ``{"snr": None, "rms_nm": 80.0}``) modify the environment of the first
+    run (or the default environment); agents keep their trained action scale and Strehl
+    definition, and estimators use the same. ``snr_sweep``: SNR values (None: noise-free) at which
+    every method is evaluated again, for ``snr_sweep.png``.
+    """
+    if not run_dirs and not estimators:
+        raise ConfigError("give at least one RUN_DIR or one estimator")
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    methods, trained = [], None
+    for d in run_dirs:
+        m, env = _agent_method(Path(d))
+        trained = trained or env
+        methods.append(m)
+    base = trained or EnvParams()
+    try:
+        p = base.replace(**(env_changes or {}))
+        if trained is not None:
+            p = p.replace(action_scale_nm=trained.resolved_action_scale_nm,
+                          strehl_definition=trained.strehl_definition)
+        else:
+            p = p.replace(action_scale_nm=p.resolved_action_scale_nm)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    methods += [_estimator_method(e, p, output, supervised_samples, pd_config, progress) for e in estimators]
+    screens, noise_key, screens_text = _screens(p, n_screens, seed)
+
+    rows, curves = [], {}
+    for m in methods:
+        t = time.perf_counter()
+        r = evaluate_method(m, p, screens, noise_key)
+        rows.append(_row(m, p, r))
+        curves[m.name] = [float(x) for x in r["per_step"]]
+        if progress:
+            print(f"{m.name}: SR mean {rows[-1]['sr_mean']:.4f}, residual {rows[-1]['residual_nm_mean']:.2f} nm "
+                  f"({time.perf_counter() - t:.0f} s)", flush=True)
+    bound = cramer_rao_bound(p, 0.0) if p.snr is not None else None
+    result = {"screens": screens_text, "env": {k: getattr(p, k) for k in p.field_names()}, "rows": rows,
+              "per_step_mean_sr": curves, "cramer_rao_at_zero_residual": bound}
+
+    sweep_rows = []
+    for snr in snr_sweep:
+        q = p.replace(snr=snr)
+        for m in methods:
+            r = evaluate_method(m, q, screens, noise_key, timing=False)
+            sweep_rows.append(_row(m, q, r))
+            if progress:
+                print(f"SNR {snr}: {m.name}: SR mean {sweep_rows[-1]['sr_mean']:.4f}", flush=True)
+        if snr is not None:
+            b = cramer_rao_bound(q, 0.0)
+            sweep_rows.append({"method": "Cramer-Rao bound (next estimate, at zero residual)", "snr": snr,
+                               "sr_mean": b["strehl"], "residual_nm_mean": b["residual_nm"]})
+    result["snr_sweep"] = sweep_rows
+    write_outputs(result, output)
+    return result
+
+
+def _fmt(v, digits=4):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return "-" if np.isnan(v) else f"{v:.{digits}f}"
+    return f"{v:,}" if isinstance(v, int) else str(v)
+
+
+def write_outputs(result: dict, output: Path) -> None:
+    """``comparison.{md,csv,json}``, ``per_step.png`` and, with a sweep, ``snr_sweep.{csv,png}``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    with open(output / "comparison.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    env = result["env"]
+    lines = [f"Screens: {result['screens']}; SNR {env['snr']}, {env['n_modes']} modes ({env['n_actuators']} "
+             f"controlled) at {env['rms_nm']} nm RMS, episode length {env['episode_length']}, "
+             f"DM {env['action_scale_nm']:.2f} nm per unit, Strehl {env['strehl_definition']} (noise-free, "
+             "end of episode).", ""]
+    head = ["method", "SR mean", "median", "25-75 %", "> 0.9", "> 0.99", "residual nm", "ms/corr (1)",
+            "ms/corr (batch)", "samples to learn"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append("| " + " | ".join([
+            r["method"], _fmt(r["sr_mean"]), _fmt(r["sr_median"]), f"{_fmt(r['sr_p25'])}-{_fmt(r['sr_p75'])}",
+            _fmt(r["frac_sr_above_0.9"], 2), _fmt(r["frac_sr_above_0.99"], 2), _fmt(r["residual_nm_mean"], 2),
+            _fmt(r["ms_per_correction_single"], 2), _fmt(r["ms_per_correction_batched"], 3),
+            _fmt(r["env_samples_to_learn"])]) + " |")
+    b = result.get("cramer_rao_at_zero_residual")
+    if b:
+        lines += ["", f"Cramer-Rao bound at the corrected state (SNR {b['snr']}): residual "
+                      f"{b['residual_nm']:.2f} nm RMS on the controllable modes, Strehl {b['strehl']:.4f}."]
+    (output / "comparison.md").write_text("\n".join(lines) + "\n")
+    (output / "comparison.json").write_text(json.dumps(result, indent=2, allow_nan=True, default=str))
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, curve in result["per_step_mean_sr"].items():
+        ax.plot(range(len(curve)), curve, marker="o", label=name)
+    ax.set_xlabel("step of the episode (0: before any correction)")
+    ax.set_ylabel("mean Strehl ratio (noise-free, on axis)")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(output / "per_step.png", dpi=120)
+    plt.close(fig)
+
+    sweep = result.get("snr_sweep") or []
+    if sweep:
+        with open(output / "snr_sweep.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(sweep)
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        names = list(dict.fromkeys(r["method"] for r in sweep))
+        for name in names:
+            pts = [(float(r["snr"]), r) for r in sweep if r["method"] == name and r["snr"] != "none"]
+            if not pts:
+                continue
+            x = [s for s, _ in pts]
+            style = dict(color="k", linestyle="--") if name.startswith("Cramer") else dict(marker="o")
+            axes[0].plot(x, [r["sr_mean"] for _, r in pts], label=name, **style)
+            axes[1].plot(x, [r["residual_nm_mean"] for _, r in pts], label=name, **style)
+            if "sr_p25" in pts[0][1]:
+                axes[0].fill_between(x, [r["sr_p25"] for _, r in pts], [r["sr_p75"] for _, r in pts], alpha=0.15)
+        for a in axes:
+            a.set_xscale("log")
+            a.set_xlabel("global SNR (unaberrated in-focus peak)")
+            a.grid(alpha=0.3, which="both")
+        axes[0].set_ylabel("end-of-episode Strehl (mean, 25-75 %)")
+        axes[1].set_ylabel("residual wavefront RMS (nm)")
+        axes[1].set_yscale("log")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(output / "snr_sweep.png", dpi=120)
+        plt.close(fig)
