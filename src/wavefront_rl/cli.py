@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also evaluate every method at these SNRs (e.g. 10,30,100,300,1000) for snr_sweep.png")
     c.add_argument("--supervised-samples", type=int, default=10_000_000,
                    help="environment samples of the supervised networks (default 10 M, as the agent)")
+    c.add_argument("--supervised-cnn-samples", type=int,
+                   help="environment samples of the supervised CNN (default: --supervised-samples)")
     c.add_argument("--pd-starts", type=int, help="starting points of phase diversity (default 32)")
     c.add_argument("--output", type=Path, default=Path("comparison"), help="output folder (default comparison/)")
     c.add_argument("--no-progress", action="store_true")
@@ -152,8 +154,10 @@ def _compare(args) -> int:
                           f"(or 'none'), got {', '.join(unknown)}")
     if args.screens is not None and args.screens < 1:
         raise ConfigError(f"--screens must be an integer >= 1, got {args.screens}")
-    if args.supervised_samples < 1:
-        raise ConfigError(f"--supervised-samples must be an integer >= 1, got {args.supervised_samples}")
+    for opt, v in (("--supervised-samples", args.supervised_samples),
+                   ("--supervised-cnn-samples", args.supervised_cnn_samples)):
+        if v is not None and v < 1:
+            raise ConfigError(f"{opt} must be an integer >= 1, got {v}")
     changes = {}
     if args.rms_nm is not None:
         changes["rms_nm"] = args.rms_nm
@@ -169,7 +173,7 @@ def _compare(args) -> int:
     if args.output.exists() and not args.output.is_dir():
         raise ConfigError(f"--output {args.output} is a file; give a folder")
     compare(args.run_dirs, names, args.screens, args.seed, changes, args.output, sweep,
-            args.supervised_samples, pd_config, progress=not args.no_progress)
+            args.supervised_samples, args.supervised_cnn_samples, pd_config, progress=not args.no_progress)
     print(f"wrote {args.output / 'comparison.md'}")
     return 0
 

@@ -574,7 +574,6 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
     """
     n = cfg.num_envs
     step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env_params))
-    reset_envs = jax.vmap(lambda k: core.reset(k, env_params))
 
     def one_step(carry, k):
         env_state, obs, t = carry
@@ -591,20 +590,13 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
         t_next = t + 1
         episode_over = t_next >= env_params.episode_length  # the same for every environment
 
-        def with_reset(_):
-            r = reward
-            if cfg.gamma != 0.0:  # SB3 timeout bootstrap on the terminal observation
-                boot = truncated & ~terminated
-                r = r + jnp.where(boot, cfg.gamma * value(params, next_obs), 0.0)
-            new_obs, new_state = reset_envs(jax.random.split(k_reset, n))
-            sel = lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
-            return (sel(new_obs, next_obs), jax.tree.map(sel, new_state, next_state), r)
-
-        def without_reset(_):
-            return next_obs, next_state, reward
-
-        next_obs, next_state, boot_reward = jax.lax.cond(episode_over, with_reset,
-                                                         without_reset, None)
+        boot_reward = reward
+        if cfg.gamma != 0.0:  # SB3 timeout bootstrap on the terminal observation
+            boot = truncated & ~terminated
+            boot_reward = reward + jnp.where(boot, cfg.gamma * value(params, next_obs), 0.0)
+        # every environment ends on the same step: the shared t (no seed axis) drives the reset
+        next_obs, next_state = core.autoreset(k_reset, done, next_obs, next_state, env_params,
+                                              any_done=episode_over)
         t_next = jnp.where(episode_over, 0, t_next)
         tr = Transition(obs, action, log_prob, log_prob_tt, v, boot_reward, reward, done,
                         info["strehl"])

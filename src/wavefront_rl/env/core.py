@@ -161,6 +161,44 @@ def reset(key, params: EnvParams):
     return obs, state
 
 
+def reset_batch(key, n: int, params: EnvParams):
+    """``n`` fresh episodes: :func:`reset` on ``split(key, n)``, as ``(obs, state)`` with a leading axis."""
+    return jax.vmap(lambda k: reset(k, params))(jax.random.split(key, n))
+
+
+def autoreset(key, done, obs, state: EnvState, params: EnvParams, any_done=None):
+    """Replace the environments where ``done`` by fresh episodes (the one auto-reset of the package).
+
+    Parameters
+    ----------
+    key : key
+        Reset key of the batch: the fresh episodes are :func:`reset_batch` ``(key, n)``.
+    done : bool array ``(n,)``
+        Which environments ended.
+    obs, state : batched observations ``(n, obs_size)`` and :class:`EnvState`
+        After the step that ended them.
+    any_done : bool scalar, optional
+        Whether any environment ended, if known without looking at ``done`` (default
+        ``jnp.any(done)``). The reset images are only computed when it is true (``lax.cond``);
+        under ``vmap`` a batched condition would compute them on every step, so a caller that
+        vmaps (the PPO trainer, over seeds) passes a condition without a batch axis.
+
+    Returns
+    -------
+    obs, state
+        Fresh where ``done``, unchanged elsewhere.
+    """
+    n = done.shape[0]
+
+    def with_reset(_):
+        new_obs, new_state = reset_batch(key, n, params)
+        pick = lambda new, old: jnp.where(done.reshape((n,) + (1,) * (old.ndim - 1)), new, old)
+        return jax.tree.map(pick, new_obs, obs), jax.tree.map(pick, new_state, state)
+
+    cond = jnp.any(done) if any_done is None else any_done
+    return jax.lax.cond(cond, with_reset, lambda _: (obs, state), None)
+
+
 def step(key, state: EnvState, action, params: EnvParams):
     """Apply the DM command ``action`` and observe.
 

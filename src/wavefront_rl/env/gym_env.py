@@ -57,7 +57,7 @@ def _compiled(params: EnvParams):
     def step_single(key, state, action):
         return core.step(key, state, action, params)
 
-    def vec_reset(key, n):
+    def vec_reset(key, n):  # core.reset_batch, with the reset infos
         return jax.vmap(reset_single)(jax.random.split(key, n))
 
     def vec_reset_to(key, aberrations):
@@ -74,13 +74,7 @@ def _compiled(params: EnvParams):
         )
         done = term | trunc
 
-        def autoreset(_):
-            r_obs, r_state, r_info = vec_reset(k_reset, n)
-            pick = lambda new, old: jnp.where(done.reshape((n,) + (1,) * (old.ndim - 1)), new, old)
-            return jax.tree.map(pick, r_obs, obs), jax.tree.map(pick, r_state, state)
-
-        # the reset images are only computed when some episode ended
-        new_obs, new_state = jax.lax.cond(jnp.any(done), autoreset, lambda _: (obs, state), None)
+        new_obs, new_state = core.autoreset(k_reset, done, obs, state, params)
         # everything the wrapper hands back, fetched in one transfer
         host = (new_obs, reward, term, trunc, info, obs, new_state.aberration_nm)
         return wrapper_key, new_state, host

@@ -17,7 +17,9 @@ from .crb import cramer_rao_bound, fisher_information
 from .linear import LinearPhaseDiversity
 from .oracle import oracle_actions, oracle_policy_for
 from .phase_diversity import PhaseDiversity, PhaseDiversityConfig, fit_phase_diversity
+from .supervised import SupervisedConfig, SupervisedEstimator, train_supervised
 
 __all__ = ["closed_loop_policy", "images_from_observation", "cramer_rao_bound", "fisher_information",
            "LinearPhaseDiversity", "oracle_actions", "oracle_policy_for", "PhaseDiversity",
-           "PhaseDiversityConfig", "fit_phase_diversity"]
+           "PhaseDiversityConfig", "fit_phase_diversity", "SupervisedConfig", "SupervisedEstimator",
+           "train_supervised"]

@@ -40,7 +40,7 @@ from .config import ConfigError
 ESTIMATORS = ("pd", "linear", "supervised", "supervised_cnn", "oracle")
 #: Columns of ``comparison.csv`` (SR: noise-free end-of-episode Strehl under the run's definition).
 COLUMNS = ("method", "snr", "n_screens", "sr_mean", "sr_median", "sr_p25", "sr_p75", "frac_sr_above_0.9",
-           "frac_sr_above_0.99", "residual_nm_mean", "residual_nm_median", "ms_per_correction_single",
+           "frac_sr_above_0.99", "frac_sr_above_0.999", "residual_nm_mean", "residual_nm_median", "ms_per_correction_single",
            "ms_per_correction_batched", "env_samples_to_learn")
 
 
@@ -70,7 +70,7 @@ def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
     return Method(label, make_act, n_samples), trained
 
 
-def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples: int,
+def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples: dict,
                       pd_config: PhaseDiversityConfig, progress: bool) -> Method:
     if name == "pd":
         return Method("phase diversity (ML, %d starts)" % pd_config.n_starts,
@@ -83,18 +83,19 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
         from ..estimators.supervised import SupervisedConfig, SupervisedEstimator, train_supervised
 
         arch = "mlp" if name == "supervised" else "cnn"
+        n_samples = supervised_samples[arch]
         cache = output / f"supervised_{arch}"
         est = None
         if (cache / "config.json").exists():
             try:
                 est = SupervisedEstimator.load(cache)
-                if est.env_params != p or est.n_samples != supervised_samples:
+                if est.env_params != p or est.n_samples < n_samples:
                     est = None
             except ValueError:
                 est = None
         if est is None:
-            print(f"training the supervised {arch} on {supervised_samples:,} samples ...", flush=True)
-            est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=supervised_samples),
+            print(f"training the supervised {arch} on {n_samples:,} samples ...", flush=True)
+            est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=n_samples),
                                    progress=progress)
             est.save(cache)
         return Method(f"supervised {arch}", lambda q, s, e=est: [e.policy(q)], est.n_samples)
@@ -140,6 +141,7 @@ def _row(method: Method, p: EnvParams, r: dict) -> dict:
             "sr_mean": float(sr["mean"]), "sr_median": float(sr["median"]), "sr_p25": float(sr["p25"]),
             "sr_p75": float(sr["p75"]), "frac_sr_above_0.9": float(np.mean(r["sr"] > 0.9)),
             "frac_sr_above_0.99": float(np.mean(r["sr"] > 0.99)),
+            "frac_sr_above_0.999": float(np.mean(r["sr"] >= 0.999)),
             "residual_nm_mean": float(res["mean"]), "residual_nm_median": float(res["median"]),
             "ms_per_correction_single": 1e3 * r["s_per_correction_single"],
             "ms_per_correction_batched": 1e3 * r["s_per_correction_batched"],
@@ -155,14 +157,16 @@ def _screens(p: EnvParams, n_screens: int | None, seed: int):
 
 def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int | None = None, seed: int = 0,
             env_changes: dict | None = None, output: Path = Path("comparison"), snr_sweep=(),
-            supervised_samples: int = 10_000_000, pd_config: PhaseDiversityConfig = PhaseDiversityConfig(),
+            supervised_samples: int = 10_000_000, supervised_cnn_samples: int | None = None, pd_config: PhaseDiversityConfig = PhaseDiversityConfig(),
             progress: bool = True) -> dict:
     """Evaluate agents and estimators on the same screens and write the comparison (see the module docstring).
 
     ``env_changes`` (e.g. ``{"snr": None, "rms_nm": 80.0}``) modify the environment of the first
     run (or the default environment); agents keep their trained action scale and Strehl
     definition, and estimators use the same. ``snr_sweep``: SNR values (None: noise-free) at which
-    every method is evaluated again, for ``snr_sweep.png``.
+    every method is evaluated again, for ``snr_sweep.png``. ``supervised_samples`` (and
+    ``supervised_cnn_samples``, default the same) are the environment samples the supervised
+    networks train on; a cached network trained on at least as many is reused.
     """
     if not run_dirs and not estimators:
         raise ConfigError("give at least one RUN_DIR or one estimator")
@@ -183,7 +187,8 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
             p = p.replace(action_scale_nm=p.resolved_action_scale_nm)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    methods += [_estimator_method(e, p, output, supervised_samples, pd_config, progress) for e in estimators]
+    samples = {"mlp": supervised_samples, "cnn": supervised_cnn_samples or supervised_samples}
+    methods += [_estimator_method(e, p, output, samples, pd_config, progress) for e in estimators]
     screens, noise_key, screens_text = _screens(p, n_screens, seed)
 
     rows, curves = [], {}
@@ -241,13 +246,14 @@ def write_outputs(result: dict, output: Path) -> None:
              f"controlled) at {env['rms_nm']} nm RMS, episode length {env['episode_length']}, "
              f"DM {env['action_scale_nm']:.2f} nm per unit, Strehl {env['strehl_definition']} (noise-free, "
              "end of episode).", ""]
-    head = ["method", "SR mean", "median", "25-75 %", "> 0.9", "> 0.99", "residual nm", "ms/corr (1)",
+    head = ["method", "SR mean", "median", "25-75 %", "> 0.9", "> 0.99", ">= 0.999", "residual nm", "ms/corr (1)",
             "ms/corr (batch)", "samples to learn"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([
             r["method"], _fmt(r["sr_mean"]), _fmt(r["sr_median"]), f"{_fmt(r['sr_p25'])}-{_fmt(r['sr_p75'])}",
-            _fmt(r["frac_sr_above_0.9"], 2), _fmt(r["frac_sr_above_0.99"], 2), _fmt(r["residual_nm_mean"], 2),
+            _fmt(r["frac_sr_above_0.9"], 2), _fmt(r["frac_sr_above_0.99"], 2),
+            _fmt(r["frac_sr_above_0.999"], 2), _fmt(r["residual_nm_mean"], 2),
             _fmt(r["ms_per_correction_single"], 2), _fmt(r["ms_per_correction_batched"], 3),
             _fmt(r["env_samples_to_learn"])]) + " |")
     b = result.get("cramer_rao_at_zero_residual")
