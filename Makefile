@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 .PHONY: setup test test-all train
 setup: $(STAMP)
 
-# The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow.
+# The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow, in
+# two pytest-xdist workers (most of the time is XLA compilation, one core per program).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest tests -m "not slow"
+	$(VENV)/bin/python -m pytest tests -m "not slow" -n 2
 
 # Everything, the long trainings marked slow included.
 test-all: $(STAMP)
