@@ -290,7 +290,8 @@ def write_outputs(result: dict, output: Path) -> None:
             x = [s for s, _ in pts]
             style = dict(color="k", linestyle="--") if name.startswith("Cramer") else dict(marker="o")
             axes[0].plot(x, [r["sr_mean"] for _, r in pts], label=name, **style)
-            axes[1].plot(x, [r["residual_nm_mean"] for _, r in pts], label=name, **style)
+            if min(r["residual_nm_mean"] for _, r in pts) > 1e-3:  # the oracle's 0 nm is off a log axis
+                axes[1].plot(x, [r["residual_nm_mean"] for _, r in pts], label=name, **style)
             if "sr_p25" in pts[0][1]:
                 axes[0].fill_between(x, [r["sr_p25"] for _, r in pts], [r["sr_p75"] for _, r in pts], alpha=0.15)
         for a in axes:
