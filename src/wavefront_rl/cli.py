@@ -142,6 +142,14 @@ def _snr_value(text: str, option: str = "--snr"):
     return v
 
 
+def _env_changes(args, fields) -> dict:
+    """The ``EnvParams`` changes given on the command line among ``fields`` (``--snr`` parsed)."""
+    changes = {f: getattr(args, f) for f in fields if getattr(args, f) is not None}
+    if "snr" in changes:
+        changes["snr"] = _snr_value(changes["snr"])
+    return changes
+
+
 def _compare(args) -> int:
     from .estimators import PhaseDiversityConfig
     from .experiments.compare import ESTIMATORS, compare
@@ -158,13 +166,7 @@ def _compare(args) -> int:
                    ("--supervised-cnn-samples", args.supervised_cnn_samples)):
         if v is not None and v < 1:
             raise ConfigError(f"{opt} must be an integer >= 1, got {v}")
-    changes = {}
-    if args.rms_nm is not None:
-        changes["rms_nm"] = args.rms_nm
-    if args.snr is not None:
-        changes["snr"] = _snr_value(args.snr)
-    if args.n_modes is not None:
-        changes["n_modes"] = args.n_modes
+    changes = _env_changes(args, ("rms_nm", "snr", "n_modes"))
     sweep = [_snr_value(s, "--snr-sweep") for s in args.snr_sweep.split(",")] if args.snr_sweep else []
     try:
         pd_config = PhaseDiversityConfig() if args.pd_starts is None else PhaseDiversityConfig(n_starts=args.pd_starts)
@@ -185,13 +187,7 @@ def _evaluate(args) -> int:
     cfg = load_run_config(args.run_dir)
     if args.screens is not None and args.screens < 1:
         raise ConfigError(f"--screens must be an integer >= 1, got {args.screens}")
-    changes = {}
-    if args.rms_nm is not None:
-        changes["rms_nm"] = args.rms_nm
-    if args.snr is not None:
-        changes["snr"] = _snr_value(args.snr)
-    if args.episode_length is not None:
-        changes["episode_length"] = args.episode_length
+    changes = _env_changes(args, ("rms_nm", "snr", "episode_length"))
     try:
         p = cfg.env.replace(**changes)
     except ValueError as e:

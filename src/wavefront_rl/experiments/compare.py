@@ -45,12 +45,22 @@ COLUMNS = ("method", "snr", "n_screens", "sr_mean", "sr_median", "sr_p25", "sr_p
 
 
 class Method:
-    """One row of the comparison: a name, ``act(obs)`` for the screens, and what it learned from."""
+    """One row of the comparison: a name, its policy for the screens, and what it learned from.
 
-    def __init__(self, name: str, make_act, n_samples: int | None, params_list=None):
+    ``make_policy(env_params, screens) -> (policy_fn, params_list)``: ``policy_fn(params, obs)``
+    is traceable and ``params_list`` holds one entry per seed (``[None]`` for an estimator), so
+    that one compiled episode serves every seed.
+    """
+
+    def __init__(self, name: str, make_policy, n_samples: int | None):
         self.name = name
-        self.make_act = make_act  # (env_params, screens) -> list of act functions (one per seed)
+        self.make_policy = make_policy
         self.n_samples = n_samples
+
+
+def _stateless(act):
+    """``make_policy``'s pair for a policy without parameters, ``act(obs)``."""
+    return lambda params, obs: act(obs), [None]
 
 
 def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
@@ -63,22 +73,22 @@ def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
     if summary.exists():
         n_samples = json.loads(summary.read_text()).get("timesteps")
 
-    def make_act(p, screens):
-        return [lambda obs, prm=pol.params: ppo.deterministic_action(prm, obs) for pol in policies]
+    def make_policy(p, screens):
+        return ppo.deterministic_action, [pol.params for pol in policies]
 
     label = f"agent {Path(run_dir).name} ({len(policies)} seed{'s' if len(policies) > 1 else ''})"
-    return Method(label, make_act, n_samples), trained
+    return Method(label, make_policy, n_samples), trained
 
 
 def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples: dict,
                       pd_config: PhaseDiversityConfig, progress: bool) -> Method:
     if name == "pd":
         return Method("phase diversity (ML, %d starts)" % pd_config.n_starts,
-                      lambda q, s: [PhaseDiversity(q, pd_config).policy()], 0)
+                      lambda q, s: _stateless(PhaseDiversity(q, pd_config).policy()), 0)
     if name == "linear":
-        return Method("linear phase diversity", lambda q, s: [LinearPhaseDiversity(q).policy()], 0)
+        return Method("linear phase diversity", lambda q, s: _stateless(LinearPhaseDiversity(q).policy()), 0)
     if name == "oracle":
-        return Method("oracle (perfect controllable modes)", lambda q, s: [oracle_policy_for(s, q)], 0)
+        return Method("oracle (perfect controllable modes)", lambda q, s: _stateless(oracle_policy_for(s, q)), 0)
     if name in ("supervised", "supervised_cnn"):
         from ..estimators.supervised import SupervisedConfig, SupervisedEstimator, train_supervised
 
@@ -98,7 +108,7 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
             est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=n_samples),
                                    progress=progress)
             est.save(cache)
-        return Method(f"supervised {arch}", lambda q, s, e=est: [e.policy(q)], est.n_samples)
+        return Method(f"supervised {arch}", lambda q, s, e=est: _stateless(e.policy(q)), est.n_samples)
     raise ConfigError(f"--estimators must be a comma-separated subset of {ESTIMATORS}, got {name!r}")
 
 
@@ -114,11 +124,11 @@ def _time_act(act, obs, repeats: int = 3) -> float:
 
 def evaluate_method(method: Method, p: EnvParams, screens, noise_key, timing: bool = True) -> dict:
     """Run ``method`` for one episode on every screen; per-screen arrays and timings."""
-    acts = method.make_act(p, screens)
+    policy_fn, params_list = method.make_policy(p, screens)
+    episode = jax.jit(lambda prm, s, k: run_episode(lambda obs: policy_fn(prm, obs), p, s, k))
     sr, res, per_step = [], [], []
-    for act in acts:
-        episode = jax.jit(lambda s, k, a=act: run_episode(a, p, s, k))
-        info0, infos = jax.block_until_ready(episode(screens, noise_key))
+    for prm in params_list:
+        info0, infos = jax.block_until_ready(episode(prm, screens, noise_key))
         sr.append(np.asarray(infos["strehl"][-1]))
         res.append(np.asarray(infos["residual_rms_nm"][-1]))
         per_step.append(np.concatenate([np.asarray(info0["strehl"])[None], np.asarray(infos["strehl"])]))
@@ -127,8 +137,9 @@ def evaluate_method(method: Method, p: EnvParams, screens, noise_key, timing: bo
         # the estimator or policy alone (images in, command out), without the simulator
         obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, p))(
             jax.random.split(jax.random.PRNGKey(0), screens.shape[0]), screens)
-        t_single = _time_act(acts[0], obs[:1])
-        t_batch = _time_act(acts[0], obs) / screens.shape[0]
+        act = lambda obs: policy_fn(params_list[0], obs)
+        t_single = _time_act(act, obs[:1])
+        t_batch = _time_act(act, obs) / screens.shape[0]
     return {"sr": np.concatenate(sr), "residual_nm": np.concatenate(res),
             "per_step": np.concatenate(per_step, axis=1).mean(axis=1),
             "s_per_correction_single": t_single, "s_per_correction_batched": t_batch}
