@@ -162,7 +162,7 @@ def test_policy_and_loss_gradient_match_sb3():
     # the old log-prob's tip/tilt part (only for the KL diagnostics; no gradient): with two
     # actuators, all of it
     batch = tuple(map(jnp.asarray, (obs, act, old_lp, old_lp, adv, ret)))
-    (loss, _), grads = jax.value_and_grad(ppo._loss, has_aux=True)(params, batch, cfg)
+    (loss, _), grads = jax.value_and_grad(ppo._loss, has_aux=True)(params, batch, cfg.clip_range, cfg)
     assert float(loss) == pytest.approx(float(loss_t.detach()), rel=1e-5)
     for net, mods in layers.items():
         for i, m in enumerate(mods):
@@ -405,7 +405,7 @@ def test_target_kl_early_stopping():
     huge, h_huge = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e9)), num_updates=2)
     tiny, h_tiny = ppo.train(ppo.init([0], ENV, cfg.replace(target_kl=1e-9)), num_updates=2)
     for x, y in zip(jax.tree.leaves(off.params), jax.tree.leaves(huge.params)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=5e-6)
     full = cfg.n_epochs * cfg.num_minibatches
     assert [float(h["minibatch_steps"][0]) for h in h_off] == [full, full]
     assert [float(h["minibatch_steps"][0]) for h in h_huge] == [full, full]

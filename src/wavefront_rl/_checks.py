@@ -45,3 +45,8 @@ def to_python_scalars(obj) -> None:
         new = tuple(item(x) for x in v) if isinstance(v, tuple) else item(v)
         if new is not v:
             object.__setattr__(obj, f.name, new)
+
+
+def is_concrete(*values) -> bool:
+    """All values are host numbers (Python or numpy), none a JAX array or tracer."""
+    return all(isinstance(v, (int, float, np.number, np.ndarray)) for v in values)

@@ -1,4 +1,4 @@
-"""Command line: ``wavefront-rl train``, ``wavefront-rl evaluate`` and ``wavefront-rl compare``.
+"""Command line: ``wavefront-rl train``, ``evaluate``, ``compare``, ``sweep`` and ``report``.
 
 Examples::
 
@@ -8,6 +8,9 @@ Examples::
     wavefront-rl train --resume runs/reference
     wavefront-rl evaluate runs/reference --rms-nm 166 --screens 1000 --output eval.json
     wavefront-rl compare results/reference --estimators pd,linear,supervised,oracle --output comparison
+    wavefront-rl sweep --list
+    wavefront-rl sweep snr --quick                       # smoke test of the paper's section 5.5
+    wavefront-rl sweep episode_length                    # train what results/ lacks, resume the rest
 """
 
 from __future__ import annotations
@@ -78,7 +81,74 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--pd-starts", type=int, help="starting points of phase diversity (default 32)")
     c.add_argument("--output", type=Path, default=Path("comparison"), help="output folder (default comparison/)")
     c.add_argument("--no-progress", action="store_true")
+    w = sub.add_parser("sweep", help="run one of the paper's experiments as a named sweep "
+                                     "(--list shows them)")
+    w.add_argument("name", nargs="?", help="sweep name (see --list)")
+    w.add_argument("--list", action="store_true", help="list the sweeps and their runs")
+    w.add_argument("--seeds", type=_seeds, help="seeds of every run (default: each run's own)")
+    w.add_argument("--total-steps", type=int, help="environment steps per seed of every run")
+    w.add_argument("--quick", action="store_true",
+                   help="minutes-long profile of the sweep (tiny buffers, 1 seed, 2 updates per run)")
+    w.add_argument("--output", type=Path,
+                   help="results folder, one sub-folder per run (default results/, "
+                        "runs/quick/ with --quick)")
+    w.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="run the programs here (default) or as Ray tasks (pip install 'wavefront-rl[ray]')")
+    w.add_argument("--address", help="Ray cluster address (default: a local Ray)")
+    w.add_argument("--stop-at-steps", type=int, metavar="N",
+                   help="stop every run once N steps per seed are done (resumable: run the sweep "
+                        "again to go on); the learning-rate schedules still run to their full length")
+    w.add_argument("--dry-run", action="store_true", help="show what would be trained, train nothing")
+    w.add_argument("--no-analyses", action="store_true", help="train only, skip the sweep's analyses")
+    w.add_argument("--no-progress", action="store_true")
+    r = sub.add_parser("report", help="the paper's section-5 claims against a results folder: "
+                                      "Markdown with a claims table and figures")
+    r.add_argument("results_dir", nargs="?", type=Path, default=Path("results"), metavar="RESULTS_DIR",
+                   help="folder of run directories and sweeps/ analyses (default results/)")
+    r.add_argument("--output", type=Path, default=Path("docs/reproduction.md"),
+                   help="Markdown file to write (default docs/reproduction.md)")
+    r.add_argument("--figures", type=Path,
+                   help="folder of the PNGs (default figures/reproduction/ next to --output)")
     return ap
+
+
+def _sweep(args) -> int:
+    from .experiments import sweeps
+
+    if args.list or not args.name:
+        if not args.list:
+            raise ConfigError("name a sweep (wavefront-rl sweep --list shows them)")
+        for s in sweeps.SWEEPS.values():
+            print(sweeps.describe(s) + "\n")
+        return 0
+    sweep = sweeps.get_sweep(args.name)
+    for name, v in (("--total-steps", args.total_steps), ("--stop-at-steps", args.stop_at_steps)):
+        if v is not None and v < 1:
+            raise ConfigError(f"{name} must be an integer >= 1, got {v}")
+    output = args.output or Path("runs/quick" if args.quick else "results")
+    if args.dry_run:
+        planned, programs = sweeps.plan(sweep, output, args.seeds, args.total_steps, args.quick)
+        for p in planned:
+            print(f"{p.run.name:28s} {p.status:9s} update {p.update:5d}/{p.cfg.ppo.num_updates}  {p.run_dir}")
+        print(f"{len(programs)} program(s) to train")
+        return 0
+    planned = sweeps.run_sweep(args.name, output, args.seeds, args.total_steps, args.quick,
+                               args.executor, args.address, progress=not args.no_progress,
+                               analyses=not args.no_analyses, stop_at_steps=args.stop_at_steps)
+    for p in planned:
+        print(f"{p.run.name:28s} {p.status:9s} {p.run_dir}")
+    return 0
+
+
+def _report(args) -> int:
+    from .experiments.report import build_report
+
+    if not args.results_dir.is_dir():
+        raise ConfigError(f"results folder {args.results_dir} does not exist" if not args.results_dir.exists()
+                          else f"results folder {args.results_dir} is not a directory")
+    out = build_report(args.results_dir, args.output, args.figures)
+    print(f"wrote {out}")
+    return 0
 
 
 def _train(args) -> int:
@@ -209,7 +279,8 @@ def _evaluate(args) -> int:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"train": _train, "evaluate": _evaluate, "compare": _compare}[args.command](args)
+        return {"train": _train, "evaluate": _evaluate, "compare": _compare,
+                "sweep": _sweep, "report": _report}[args.command](args)
     except ConfigError as e:
         print(f"wavefront-rl: error: {e}", file=sys.stderr)
         return 2

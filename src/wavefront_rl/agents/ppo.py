@@ -79,6 +79,8 @@ from ..env import core
 from ..env.params import EnvParams
 
 LR_SCHEDULES = ("linear", "constant")
+#: PPOConfig fields that are only numbers: traced, so members of one program may differ in them.
+NUMERIC_FIELDS = ("learning_rate", "clip_range")
 
 # --------------------------------------------------------------------------------------------
 # Configuration
@@ -182,6 +184,16 @@ class PPOConfig:
     def num_updates(self) -> int:
         """Updates of a full training, ``ceil(total_timesteps / batch_size)`` (SB3's loop)."""
         return -(-self.total_timesteps // self.batch_size)
+
+    def numbers(self) -> dict:
+        """The :data:`NUMERIC_FIELDS` as float32 numpy scalars (traced by the trainer)."""
+        return {k: np.asarray(getattr(self, k), np.float32) for k in NUMERIC_FIELDS}
+
+    @property
+    def structure_key(self) -> tuple:
+        """Every field but the numeric ones: configs with the same key share a program."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in NUMERIC_FIELDS)
 
 
 def _validate_config(c: PPOConfig) -> None:
@@ -384,17 +396,19 @@ def ppo_loss_terms(log_prob, old_log_prob, advantages, values, returns, entropy,
     return loss, aux
 
 
-def learning_rate_at(update_index, cfg: PPOConfig):
+def learning_rate_at(update_index, cfg: PPOConfig, lr0=None):
     """Learning rate of update ``update_index`` (0-based), SB3 progress-remaining semantics.
 
     ``lr0 * (1 - (update_index + 1) * batch_size / total_timesteps)`` for ``"linear"``
-    (clamped at 0), ``lr0`` for ``"constant"``. Works on ints and (traced) arrays.
+    (clamped at 0), ``lr0`` for ``"constant"``; ``lr0`` defaults to ``cfg.learning_rate`` and
+    may be traced (a sweep member's). Works on ints and (traced) arrays.
     """
+    lr0 = jnp.float32(cfg.learning_rate if lr0 is None else lr0)
     if cfg.lr_schedule == "constant":
-        return jnp.full(jnp.shape(update_index), cfg.learning_rate, jnp.float32)
+        return jnp.broadcast_to(lr0, jnp.shape(update_index)).astype(jnp.float32)
     done = (jnp.asarray(update_index, jnp.int32) + 1) * cfg.batch_size
     remaining = jnp.maximum(cfg.total_timesteps - done, 0).astype(jnp.float32)
-    return jnp.float32(cfg.learning_rate) * remaining / jnp.float32(cfg.total_timesteps)
+    return lr0 * remaining / jnp.float32(cfg.total_timesteps)
 
 
 def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
@@ -446,12 +460,23 @@ class TrainState:
         Random key of the run (consumed and replaced each update).
     update : int32
         Updates done so far; ``timesteps = update * batch_size``.
+    numbers : dict
+        ``{"env": EnvParams.numbers(), "ppo": PPOConfig.numbers()}`` of every member (leading
+        axis): the numeric parameters, traced, so members may differ in them.
     env_params, cfg
-        Static configuration (part of the pytree structure, not leaves).
+        Static configuration (part of the pytree structure, not leaves) shared by the members,
+        with placeholders for the numbers (:meth:`EnvParams.canonical`): read those from
+        ``numbers`` (:func:`member_env` inside a trace).
     evaluate : callable or None
-        Static: ``evaluate(params) -> dict`` of scalar metrics for one seed's parameters, run
-        after every update inside the compiled program (the caller chooses it, e.g.
-        :func:`wavefront_rl.env.benchmark.benchmark_evaluator`); ``None``: none.
+        Static: ``evaluate(params, env, horizon) -> dict`` of scalar metrics for one member's
+        parameters and environment (numbers traced), run after every update inside the compiled program
+        (the caller chooses it, e.g. :func:`wavefront_rl.env.benchmark.benchmark_evaluator`);
+        ``None``: none.
+    swept : tuple of str
+        Static: the ``"env.NAME"`` / ``"ppo.NAME"`` numbers that differ between members (the
+        others enter the program unbatched, which keeps the shared auto-reset a real branch).
+    horizon : int
+        Static: the longest episode of the members (steps of the compiled evaluation).
     """
 
     params: Any
@@ -460,9 +485,12 @@ class TrainState:
     obs: jax.Array
     key: jax.Array
     update: jax.Array
+    numbers: Any
     env_params: EnvParams = struct.field(pytree_node=False)
     cfg: PPOConfig = struct.field(pytree_node=False)
-    evaluate: Optional[Callable[[Any], dict]] = struct.field(pytree_node=False, default=None)
+    evaluate: Optional[Callable[..., dict]] = struct.field(pytree_node=False, default=None)
+    swept: tuple = struct.field(pytree_node=False, default=())
+    horizon: int = struct.field(pytree_node=False, default=4)
 
     @property
     def num_seeds(self) -> int:
@@ -486,54 +514,97 @@ def _init_networks(key, env_params: EnvParams, cfg: PPOConfig):
     return params, make_optimizer(cfg).init(params)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _init_envs(keys, env_params: EnvParams, cfg: PPOConfig):
-    """Environments, observations and run keys of every seed."""
-    def one(key):
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _init_envs(keys, env_numbers, env_params: EnvParams, cfg: PPOConfig):
+    """Environments, observations and run keys of every member (numbers traced)."""
+    def one(key, numbers):
+        env = env_params.with_numbers(numbers)
         _, k_env, k_run = _split_seed_key(key)
-        obs, env_state = jax.vmap(lambda k: core.reset(k, env_params))(
-            jax.random.split(k_env, cfg.num_envs))
+        obs, env_state = core.reset_batch(k_env, cfg.num_envs, env)
         return env_state, obs, k_run
-    return jax.vmap(one)(keys)
+    return jax.vmap(one)(keys, env_numbers)
 
 
-def init(seeds: Sequence[int], env_params: EnvParams = EnvParams(),
-         cfg: PPOConfig = PPOConfig(),
-         evaluate: Optional[Callable[[Any], dict]] = None) -> TrainState:
-    """Initial train state of several seeds (leading axis ``len(seeds)``).
+def _members(value, n: int, cls, name: str) -> list:
+    """``value`` (one record, or one per member) as a list of ``n`` records of type ``cls``."""
+    items = list(value) if isinstance(value, (list, tuple)) else [value] * n
+    if len(items) != n:
+        raise ValueError(f"{name} must be one {cls.__name__} or one per seed ({n}), got {len(items)}")
+    for x in items:
+        if not isinstance(x, cls):
+            raise TypeError(f"{name} must be an {cls.__name__}, got {type(x).__name__}")
+    keys = {x.structure_key for x in items}
+    if len(keys) > 1:
+        a, b = sorted(keys, key=repr)[:2]
+        diff = sorted(k for (k, va), (_, vb) in zip(a, b) if va != vb)
+        raise ValueError(f"{name} of one program may differ only in numeric fields; they differ "
+                         f"in {diff} (train those as separate programs)")
+    return items
+
+
+def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
+         evaluate: Optional[Callable[..., dict]] = None) -> TrainState:
+    """Initial train state of several members (leading axis ``len(seeds)``).
+
+    A member is a seed with its environment and hyperparameters; all members train side by side
+    in one compiled program. They may differ in the numeric fields
+    (:data:`wavefront_rl.env.params.NUMERIC_FIELDS`, :data:`NUMERIC_FIELDS`), which the program
+    traces: a sweep over SNR, RMS, episode length, action scale or learning rate, times seeds,
+    is one ``init`` and one compilation.
 
     Parameters
     ----------
     seeds : sequence of int
-        Distinct non-negative integers; seed ``s`` uses ``jax.random.PRNGKey(s)`` for the
-        network init, the environments and the training randomness.
-    env_params : EnvParams
-    cfg : PPOConfig
+        Non-negative integers, one per member; seed ``s`` uses ``jax.random.PRNGKey(s)`` for
+        the network init, the environments and the training randomness. Members with the
+        same parameters must have distinct seeds.
+    env_params : EnvParams or sequence of EnvParams
+        One for every member, or one per member. An ``action_scale_nm`` of ``None`` is
+        resolved here (:attr:`~wavefront_rl.env.params.EnvParams.resolved_action_scale_nm`).
+    cfg : PPOConfig or sequence of PPOConfig
+        Likewise.
     evaluate : callable, optional
-        ``evaluate(params) -> dict`` for one seed's parameters, traceable, run after every
-        update (its entries join the update's metrics), e.g.
-        ``benchmark_evaluator(ppo.policy_mean, env_params)`` for the paper's benchmark. It must
-        be hashable and the same object for the same evaluation, since it is part of the
-        compiled program's static structure.
+        ``evaluate(params, env, horizon) -> dict`` for one member's parameters and
+        environment (its numbers traced; ``horizon`` the longest episode of the members), run
+        after every update (its entries join the update's metrics), e.g.
+        ``benchmark_evaluator(ppo.policy_mean, env_params)`` for the paper's benchmark. It must be hashable and the same object for the same evaluation, since it
+        is part of the compiled program's static structure.
     """
     seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
     require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
              seeds)
     require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
              "integers in [0, 2**32)", seeds)
-    require(len(set(int(s) for s in seeds)) == len(seeds), "seeds", "distinct", seeds)
-    if not isinstance(env_params, EnvParams):
-        raise TypeError(f"env_params must be an EnvParams, got {type(env_params).__name__}")
-    if not isinstance(cfg, PPOConfig):
-        raise TypeError(f"cfg must be a PPOConfig, got {type(cfg).__name__}")
+    n = len(seeds)
+    envs = _members(env_params, n, EnvParams, "env_params")
+    envs = [e if e.action_scale_nm is not None
+            else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
+    cfgs = _members(cfg, n, PPOConfig, "cfg")
+    members = [(int(s), e, c) for s, e, c in zip(seeds, envs, cfgs)]
+    require(len(set(members)) == n, "seeds", "distinct for members with the same parameters",
+            seeds)
     if evaluate is not None and not callable(evaluate):
         raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
+    numbers = {"env": _stack([e.numbers() for e in envs]), "ppo": _stack([c.numbers() for c in cfgs])}
+    swept = tuple(f"{group}.{k}" for group in ("env", "ppo") for k, v in numbers[group].items()
+                  if np.any(v != v[0]))
+    horizon = max(e.episode_length for e in envs)
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    nets = [_init_networks(k, env_params, cfg) for k in keys]
+    nets = [_init_networks(k, envs[0], c) for k, c in zip(keys, cfgs)]
     params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *nets)
-    env_state, obs, key = _init_envs(keys, env_params, cfg)
-    update = jnp.zeros((len(seeds),), jnp.int32)
-    return TrainState(params, opt_state, env_state, obs, key, update, env_params, cfg, evaluate)
+    # The static part holds placeholders for the numbers, so that runs differing only in
+    # numbers (SNR, RMS, learning rate...) reuse one compiled update.
+    static_cfg = cfgs[0].replace(**{k: getattr(PPOConfig, k) for k in NUMERIC_FIELDS})
+    env_state, obs, key = _init_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
+                                     envs[0].canonical(), static_cfg)
+    update = jnp.zeros((n,), jnp.int32)
+    return TrainState(params, opt_state, env_state, obs, key, update,
+                      jax.tree.map(jnp.asarray, numbers), envs[0].canonical(), static_cfg,
+                      evaluate, swept, horizon)
+
+
+def _stack(dicts: list[dict]) -> dict:
+    return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}
 
 
 def seed_params(state: TrainState, i: int):
@@ -588,7 +659,8 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
             jax.random.split(k_step, n), env_state, jnp.clip(action, -1.0, 1.0))
         done = terminated | truncated
         t_next = t + 1
-        episode_over = t_next >= env_params.episode_length  # the same for every environment
+        # the same for every environment (and, unless episode_length is swept, every member)
+        episode_over = t_next >= env_params.episode_length
 
         boot_reward = reward
         if cfg.gamma != 0.0:  # SB3 timeout bootstrap on the terminal observation
@@ -607,12 +679,20 @@ def rollout(params, env_state, obs, key, t, env_params: EnvParams, cfg: PPOConfi
     return traj, env_state, obs, t, traj.done[-1]
 
 
+def member_env(state: TrainState, numbers=None) -> EnvParams:
+    """The environment of one member inside a trace: the static record with ``numbers``
+    (default ``state.numbers["env"]``, unbatched) as its numeric fields."""
+    return state.env_params.with_numbers(state.numbers["env"] if numbers is None else numbers)
+
+
 @jax.jit
 def evaluate(state: TrainState):
-    """``state.evaluate`` of every seed of a batched state (leading axis: seeds)."""
+    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
     if state.evaluate is None:
         raise ValueError("this TrainState has no evaluate function (pass evaluate= to ppo.init)")
-    return jax.vmap(state.evaluate)(state.params)
+    return jax.vmap(lambda p, nums: state.evaluate(p, state.env_params.with_numbers(nums),
+                                                   state.horizon))(
+        state.params, state.numbers["env"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -620,7 +700,7 @@ def evaluate(state: TrainState):
 # --------------------------------------------------------------------------------------------
 
 
-def _loss(params, batch, cfg: PPOConfig):
+def _loss(params, batch, clip_range, cfg: PPOConfig):
     obs, action, old_log_prob, old_log_prob_tt, advantages, returns = batch
     mean = policy_mean(params, obs)
     log_std = params["log_std"]
@@ -629,7 +709,7 @@ def _loss(params, batch, cfg: PPOConfig):
     if cfg.normalize_advantage:
         advantages = normalize_advantages(advantages)
     loss, aux = ppo_loss_terms(log_prob, old_log_prob, advantages, value(params, obs), returns,
-                               entropy, cfg.clip_range, cfg.vf_coef, cfg.ent_coef)
+                               entropy, clip_range, cfg.vf_coef, cfg.ent_coef)
     # The diagonal Gaussian factorises, so the log-ratio splits into a tip/tilt part and the
     # rest; SB3's approximate KL of each part says which modes the update moves most.
     log_prob_tt = jax.lax.stop_gradient(
@@ -641,7 +721,8 @@ def _loss(params, batch, cfg: PPOConfig):
     return loss, aux
 
 
-def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, cfg: PPOConfig):
+def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, cfg: PPOConfig,
+          clip_range=None):
     """SB3's ``train()`` for one seed: GAE, then ``n_epochs`` passes of minibatch Adam steps.
 
     Parameters
@@ -656,6 +737,8 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
         For the per-epoch permutations.
     learning_rate : scalar
         Learning rate of this update (:func:`learning_rate_at`).
+    clip_range : scalar, optional
+        PPO clip epsilon (default ``cfg.clip_range``; traced for a sweep member).
 
     Returns
     -------
@@ -673,6 +756,7 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
     hyper = dict(opt_state.hyperparams, learning_rate=jnp.asarray(learning_rate, jnp.float32))
     opt_state = opt_state._replace(hyperparams=hyper)
     tx = make_optimizer(cfg)
+    clip_range = cfg.clip_range if clip_range is None else clip_range
 
     flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])
     data = (flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(traj.log_prob_tiptilt),
@@ -681,7 +765,7 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
     def minibatch_step(carry, idx):
         params, opt_state = carry
         batch = jax.tree.map(lambda x: x[idx], data)
-        grads, aux = jax.grad(_loss, has_aux=True)(params, batch, cfg)
+        grads, aux = jax.grad(_loss, has_aux=True)(params, batch, clip_range, cfg)
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), aux
 
@@ -710,16 +794,20 @@ def learn(params, opt_state, traj: Transition, last_value, key, learning_rate, c
 
 
 def _update_one(state: TrainState, t):
-    """One SB3 iteration for one seed; ``t`` is the shared (unbatched) in-episode step."""
-    cfg, env_params = state.cfg, state.env_params
+    """One SB3 iteration for one member; ``t`` is the in-episode step shared by its
+    environments (unbatched unless ``episode_length`` is swept)."""
+    cfg = state.cfg
+    env_params = member_env(state)
+    hyper = state.numbers["ppo"]
     key, k_roll, k_epochs = jax.random.split(state.key, 3)
 
     traj, env_state, obs, _, _ = rollout(state.params, state.env_state, state.obs, k_roll, t,
                                          env_params, cfg)
     # Learning rate for this update, from the timesteps including the rollout just collected.
-    lr = learning_rate_at(state.update, cfg)
+    lr = learning_rate_at(state.update, cfg, hyper["learning_rate"])
     params, opt_state, aux, returns = learn(state.params, state.opt_state, traj,
-                                            value(state.params, obs), k_epochs, lr, cfg)
+                                            value(state.params, obs), k_epochs, lr, cfg,
+                                            hyper["clip_range"])
 
     y, v = returns.ravel(), traj.value.ravel()
     var_y = jnp.var(y)
@@ -752,7 +840,7 @@ def _update_one(state: TrainState, t):
                        else jnp.float32(jnp.nan)),
     }
     if state.evaluate is not None:
-        metrics.update(state.evaluate(params))
+        metrics.update(state.evaluate(params, env_params, state.horizon))
     new_state = state.replace(params=params, opt_state=opt_state, env_state=env_state, obs=obs,
                               key=key, update=state.update + 1)
     return new_state, metrics
@@ -777,9 +865,24 @@ def update(state: TrainState):
         ``explained_variance``, ``std`` (the mean policy std, action units; ``std_tiptilt`` and
         ``std_higher`` per group) and the entries of ``state.evaluate``, if any.
     """
-    # All environments of all seeds are at the same in-episode step (synchronous episodes).
-    t = state.env_state.time[0, 0]
-    return jax.vmap(_update_one, in_axes=(0, None))(state, t)
+    # All environments of all members are at the same in-episode step (synchronous episodes),
+    # unless the members' episode lengths differ. Numbers that no member changes enter the
+    # vmap unbatched, so that conditions on them (the auto-reset) stay real branches.
+    per_member = "env.episode_length" in state.swept
+    t = state.env_state.time[:, 0] if per_member else state.env_state.time[0, 0]
+    batched = {g: {k: v for k, v in d.items() if f"{g}.{k}" in state.swept}
+               for g, d in state.numbers.items()}
+    shared = {g: {k: v[0] for k, v in d.items() if f"{g}.{k}" not in state.swept}
+              for g, d in state.numbers.items()}
+
+    def one(member, batched, t):
+        numbers = {g: {**shared[g], **batched[g]} for g in shared}
+        new_state, metrics = _update_one(member.replace(numbers=numbers), t)
+        return new_state.replace(numbers=None), metrics
+
+    new_state, metrics = jax.vmap(one, in_axes=(0, 0, 0 if per_member else None))(
+        state.replace(numbers=None), batched, t)
+    return new_state.replace(numbers=state.numbers), metrics
 
 
 def train(state: TrainState, num_updates: Optional[int] = None,

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import core
+from .._checks import is_concrete
 from .core import sample_screen
 from .params import EnvParams
 
@@ -47,7 +48,7 @@ def episode_noise_keys(noise_key, n_screens: int, episode_length: int):
         jnp.arange(episode_length + 1))
 
 
-def run_episode(act, params: EnvParams, screens, noise_key):
+def run_episode(act, params: EnvParams, screens, noise_key, horizon: int | None = None):
     """One full episode of a JAX policy on each screen (pure; jit it or call it inside a jit).
 
     Parameters
@@ -59,6 +60,11 @@ def run_episode(act, params: EnvParams, screens, noise_key):
         Aberrations in nm.
     noise_key : key
         See :func:`episode_noise_keys`.
+    horizon : int, optional
+        Steps the compiled loop runs, default ``params.episode_length``; needed (and at least
+        every member's length) when ``params.episode_length`` is traced. Steps beyond the
+        episode's length change nothing: observations, state and ``infos`` stay those of its
+        last step.
 
     Returns
     -------
@@ -70,7 +76,12 @@ def run_episode(act, params: EnvParams, screens, noise_key):
         ``(episode_length, n, n_actuators)``: what ``act`` returned (before the environment's
         clip to [-1, 1]).
     """
-    keys = episode_noise_keys(noise_key, screens.shape[0], params.episode_length)
+    fixed = is_concrete(params.episode_length)
+    if horizon is None:
+        if not fixed:
+            raise ValueError("horizon (an int) is needed when params.episode_length is traced")
+        horizon = int(params.episode_length)
+    keys = episode_noise_keys(noise_key, screens.shape[0], horizon)
     obs, state, info0 = jax.vmap(lambda k, c: core.reset_to(k, c, params))(keys[0], screens)
 
     def one_step(carry, k):
@@ -80,7 +91,21 @@ def run_episode(act, params: EnvParams, screens, noise_key):
             k, state, action)
         return (obs, state), {**info, "action": action}
 
-    _, infos = jax.lax.scan(one_step, (obs, state), keys[1:])
+    if fixed and horizon == params.episode_length:
+        _, infos = jax.lax.scan(one_step, (obs, state), keys[1:])
+        return info0, infos
+
+    def masked_step(carry, x):  # a traced length: the steps past it keep the last values
+        k, i = x
+        (obs, state), last = carry
+        (new_obs, new_state), info = one_step((obs, state), k)
+        live = i < params.episode_length
+        pick = lambda a, b: jnp.where(live, a, b)
+        carry = jax.tree.map(pick, ((new_obs, new_state), info), ((obs, state), last))
+        return carry, carry[1]
+
+    first = {**info0, "action": jnp.zeros(screens.shape[:1] + (params.n_actuators,), jnp.float32)}
+    _, infos = jax.lax.scan(masked_step, ((obs, state), first), (keys[1:], jnp.arange(horizon)))
     return info0, infos
 
 
@@ -142,13 +167,15 @@ def benchmark_constants(params: EnvParams):
     return screens, noise_key
 
 
-def benchmark_metrics(act, params: EnvParams) -> dict:
+def benchmark_metrics(act, params: EnvParams, horizon: int | None = None) -> dict:
     """A deterministic policy on the fixed benchmark for one full episode (pure; jit it).
 
     ``act(obs) -> actions`` on a batch ``(100, obs_size)``, traceable; it may return commands
     beyond [-1, 1] (the environment clips them), which the clip-fraction diagnostics count.
     Every call sees the same noise realisation (:func:`episode_noise_keys` of the benchmark
-    noise key).
+    noise key). With host-number ``params`` the screens are compiled-in constants; with traced
+    numbers (a sweep) they are drawn inside the program from the same key, so they follow the
+    member's RMS and exponent (equal to float32 rounding). ``horizon``: see :func:`run_episode`.
 
     Returns
     -------
@@ -163,9 +190,14 @@ def benchmark_metrics(act, params: EnvParams) -> dict:
         ``bench_residual_rms_nm_no_tiptilt``, ``bench_image_offset_px``,
         ``bench_clip_fraction_tiptilt``, ``bench_clip_fraction_higher``.
     """
-    screens, noise_key = benchmark_constants(params)
+    if is_concrete(params.rms_nm, params.psd_exponent, params.tiptilt_cap_lambda_over_d):
+        screens, noise_key = benchmark_constants(params)
+    else:
+        screens = benchmark_screens(params)
+        with jax.ensure_compile_time_eval():
+            noise_key = np.asarray(benchmark_keys()[1])
     screens = jnp.asarray(screens)
-    info0, infos = run_episode(act, params, screens, jnp.asarray(noise_key))
+    info0, infos = run_episode(act, params, screens, jnp.asarray(noise_key), horizon)
     out = {}
     for name, key in (("bench_strehl", "strehl"), ("bench_strehl_measured", "strehl_measured")):
         out.update({f"{name}_{k}": v for k, v in summary_stats(infos[key][-1]).items()})
@@ -180,17 +212,20 @@ def benchmark_metrics(act, params: EnvParams) -> dict:
 
 @functools.lru_cache(maxsize=32)
 def benchmark_evaluator(policy_fn, params: EnvParams):
-    """``evaluate(agent_params) -> benchmark_metrics(lambda obs: policy_fn(agent_params, obs))``.
+    """``evaluate(agent_params, env=params, horizon=None) -> benchmark_metrics(...)``.
 
     What a trainer receives to score itself after every update (for PPO,
     ``benchmark_evaluator(ppo.policy_mean, env_params)``: the unclipped mean, which the
-    environment clips). Cached, so that the same arguments give the same (hashable) function
+    environment clips). Inside a sweep the trainer passes ``env``, the member's parameters
+    with traced numbers, and ``horizon``, the longest episode of its members (see
+    :func:`run_episode`). Cached, so that the same arguments give the same (hashable) function
     and a compiled update is reused.
     """
     benchmark_constants(params)  # eagerly, outside any trace
 
-    def evaluate(agent_params):
-        return benchmark_metrics(lambda obs: policy_fn(agent_params, obs), params)
+    def evaluate(agent_params, env: EnvParams | None = None, horizon: int | None = None):
+        return benchmark_metrics(lambda obs: policy_fn(agent_params, obs),
+                                 params if env is None else env, horizon)
 
     return evaluate
 

@@ -3,7 +3,10 @@
 ``reset(key, params) -> (obs, state)`` and
 ``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
 are pure, jit-able and vmappable over environments and seeds. ``params`` (an
-:class:`~wavefront_rl.env.params.EnvParams`) is static: pass it as a Python object.
+:class:`~wavefront_rl.env.params.EnvParams`) is passed as a Python object: either a record of
+host numbers (compiled in) or one whose numeric fields are traced arrays
+(:meth:`~wavefront_rl.env.params.EnvParams.with_numbers`), as the trainer does so that a sweep
+over SNR, RMS, episode length and the other numbers is one program.
 
 Observation layout (float32, length ``2 M^2 + n_actuators``): the in-focus image, then the
 diversity image, each flattened row-major (x fastest), in the configured normalisation, then the
@@ -51,11 +54,15 @@ class EnvState:
         Last DM command, action units in [-1, 1].
     time : int32
         Steps taken in the episode.
+    snr : float32 or None
+        The episode's SNR when it is drawn per episode (``params.snr_max`` set), else ``None``
+        (every episode has ``params.snr``).
     """
 
     aberration_nm: jax.Array
     dm_command: jax.Array
     time: jax.Array
+    snr: Any = None
 
 
 def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
@@ -87,10 +94,12 @@ def residual_rms_nm(aberration_nm, action, params: EnvParams):
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
 
 
-def observe(key, aberration_nm, action, params: EnvParams):
+def observe(key, aberration_nm, action, params: EnvParams, snr=None):
     """Images of the pupil ``aberration + DM(action)``: ``(obs, strehls)``.
 
-    ``action`` must already be clipped. Works for any leading batch shape. ``strehls`` is a dict
+    ``action`` must already be clipped. Works for any leading batch shape. ``snr``: the
+    episode's SNR (an array of the batch shape) when drawn per episode, default ``params.snr``.
+    ``strehls`` is a dict
     of arrays of the batch shape:
 
     * ``strehl``: noise-free Strehl under ``params.strehl_definition``;
@@ -99,7 +108,11 @@ def observe(key, aberration_nm, action, params: EnvParams):
     * ``strehl_on_axis``, ``strehl_peak``: the noise-free value under each definition.
     """
     clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
-    noisy = noisy_images(key, clean, params.snr, params.read_noise_e)
+    if snr is None:
+        snr = params.snr
+    elif params.snr is not None:
+        snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
+    noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
     img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
@@ -139,8 +152,11 @@ def sample_screen(key, params: EnvParams, shape: tuple[int, ...] = ()):
     )
 
 
-def reset_to(key, aberration_nm, params: EnvParams):
-    """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``."""
+def reset_to(key, aberration_nm, params: EnvParams, snr=None):
+    """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``.
+
+    ``snr``: the episode's SNR when ``params.snr_max`` is set (default ``params.snr``).
+    """
     aberration_nm = jnp.asarray(aberration_nm, jnp.float32)
     # The zero DM command goes behind an optimization barrier: compiled as a literal constant,
     # XLA:CPU folds it into the image computation and builds a batched reset that measured
@@ -148,16 +164,29 @@ def reset_to(key, aberration_nm, params: EnvParams):
     # barrier a reset costs about one step. Values are those of the same step with a zero action.
     zero = jax.lax.optimization_barrier(
         jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32))
-    obs, strehls = observe(key, aberration_nm, zero, params)
-    state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32))
+    if params.snr_max is not None and snr is None:
+        snr = jnp.full(aberration_nm.shape[:-1], params.snr, jnp.float32)
+    obs, strehls = observe(key, aberration_nm, zero, params, snr)
+    state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32),
+                     None if params.snr_max is None else jnp.asarray(snr, jnp.float32))
     info = _info(state, strehls, params)
     return obs, state, info
 
 
 def reset(key, params: EnvParams):
-    """Start an episode on a fresh random screen: ``(obs, state)``."""
+    """Start an episode on a fresh random screen: ``(obs, state)``.
+
+    With ``params.snr_max`` set, the episode's SNR is drawn log-uniformly in
+    ``[snr, snr_max]`` (from a key of its own, so the screen and noise keys are those of a
+    fixed-SNR reset).
+    """
     k_screen, k_noise = jax.random.split(key)
-    obs, state, _ = reset_to(k_noise, sample_screen(k_screen, params), params)
+    snr = None
+    if params.snr_max is not None:
+        u = jax.random.uniform(jax.random.fold_in(key, 1), (), jnp.float32)
+        lo, hi = jnp.log(jnp.float32(params.snr)), jnp.log(jnp.float32(params.snr_max))
+        snr = jnp.exp(lo + u * (hi - lo))
+    obs, state, _ = reset_to(k_noise, sample_screen(k_screen, params), params, snr)
     return obs, state
 
 
@@ -208,8 +237,8 @@ def step(key, state: EnvState, action, params: EnvParams):
     No automatic reset.
     """
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    obs, strehls = observe(key, state.aberration_nm, action, params)
-    state = EnvState(state.aberration_nm, action, state.time + 1)
+    obs, strehls = observe(key, state.aberration_nm, action, params, state.snr)
+    state = EnvState(state.aberration_nm, action, state.time + 1, state.snr)
     reward = reward_from_strehl(
         strehls["strehl" if params.reward_strehl == "noise_free" else "strehl_measured"])
     truncated = state.time >= params.episode_length

@@ -1,8 +1,21 @@
 """Environment parameters: one immutable, hashable, validated record.
 
-:class:`EnvParams` is registered as a *static* pytree (it has no array leaves): every field
-fixes array shapes or compile-time constants, so a jit-compiled ``reset``/``step`` is specialised
-to one parameter set and recompiles (once) for another.
+The fields are of two kinds.
+
+* **Structural** fields fix array shapes or the code itself (modes, actuators, detector, pupil
+  sampling, wavelength, diversity, normalisation, reward and Strehl definitions) and whether an
+  optional number is absent (``snr=None`` is noise-free, another program than any finite SNR).
+* **Numeric** fields (:data:`NUMERIC_FIELDS`: SNR and its per-episode range, read noise, RMS,
+  PSD exponent, tip/tilt cap, action scale, episode length) are only numbers. A compiled
+  program may take them as *traced* values: :meth:`EnvParams.numbers` gives them as a dict of
+  arrays and :meth:`EnvParams.with_numbers` rebuilds the record around (traced) arrays inside a
+  trace, so that changing them does not recompile and a sweep over them is a ``vmap``
+  (:func:`wavefront_rl.agents.ppo.init` with one ``EnvParams`` per member).
+
+:class:`EnvParams` is registered as a *static* pytree: passed to a jitted function as a plain
+argument it is part of the compiled program's structure (a Python-number record hashes and
+compares by value). A record holding traced numbers (from :meth:`with_numbers`) is never
+hashed or passed as an argument: it is only closed over inside the trace that built it.
 """
 
 from __future__ import annotations
@@ -11,12 +24,22 @@ import dataclasses
 from typing import Optional
 
 import jax
+import numpy as np
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
 
 REWARD_STREHL = ("measured", "noise_free")
+
+#: Fields that are only numbers: traced (not compiled in) by the trainer, so a sweep over them
+#: is one program. ``None`` (``snr``, ``snr_max``, ``action_scale_nm``) is structural.
+NUMERIC_FIELDS = ("snr", "snr_max", "read_noise_e", "rms_nm", "psd_exponent",
+                  "tiptilt_cap_lambda_over_d", "action_scale_nm", "episode_length")
+#: Placeholders of the numeric fields in a program's static record (:meth:`EnvParams.canonical`).
+CANONICAL_NUMBERS = {"snr": 100.0, "snr_max": 1000.0, "read_noise_e": 1.0, "rms_nm": 125.0,
+                     "psd_exponent": 1.0, "tiptilt_cap_lambda_over_d": 0.5,
+                     "action_scale_nm": 1.0, "episode_length": 4}
 
 
 @jax.tree_util.register_static
@@ -39,6 +62,12 @@ class EnvParams:
     snr : float or None
         Global SNR of the paper: ``N / sqrt(N + read_noise_e^2)`` for the unaberrated in-focus
         peak pixel. ``None`` gives noise-free images.
+    snr_max : float or None
+        ``None`` (default): every episode has SNR ``snr``. A number ``> snr``: each episode
+        started by :func:`~wavefront_rl.env.core.reset` draws its SNR log-uniformly in
+        ``[snr, snr_max]`` (kept in ``EnvState.snr``; the paper's section 5.5 future work).
+        Episodes started on a given screen (:func:`~wavefront_rl.env.core.reset_to`, the
+        benchmark) use ``snr``.
     read_noise_e : float
         Gaussian read-out noise, electrons RMS per pixel.
     episode_length : int
@@ -86,6 +115,7 @@ class EnvParams:
     rms_nm: float = 125.0
     wavelength_nm: float = 500.0
     snr: Optional[float] = 100.0
+    snr_max: Optional[float] = None
     read_noise_e: float = 1.0
     episode_length: int = 4
     detector_pixels: int = 16
@@ -102,6 +132,50 @@ class EnvParams:
     def __post_init__(self):
         to_python_scalars(self)
         validate(self)
+
+    # -- numeric fields as traced values -------------------------------------------------------
+
+    def numbers(self) -> dict:
+        """The numeric fields that are not ``None``, as float32 / int32 numpy scalars."""
+        out = {}
+        for name in NUMERIC_FIELDS:
+            v = getattr(self, name)
+            if v is not None:
+                out[name] = np.asarray(v, np.int32 if name == "episode_length" else np.float32)
+        return out
+
+    def with_numbers(self, numbers: dict) -> "EnvParams":
+        """A copy whose numeric fields are ``numbers`` (arrays, traced or not), *not validated*.
+
+        For use inside a compiled function: the numbers were validated when the records they
+        came from were built. Keys must be :meth:`numbers`' keys of this record.
+        """
+        if set(numbers) != set(self.numbers()):
+            raise ValueError(f"numbers must have the keys {sorted(self.numbers())}, "
+                             f"got {sorted(numbers)}")
+        new = object.__new__(EnvParams)
+        for f in dataclasses.fields(self):
+            object.__setattr__(new, f.name, numbers.get(f.name, getattr(self, f.name)))
+        return new
+
+    def canonical(self) -> "EnvParams":
+        """This record with every numeric field that is not ``None`` set to a fixed placeholder
+        (:data:`CANONICAL_NUMBERS`), *not validated*: the static part of a compiled program, so
+        that runs differing only in numbers share one compilation. Never use its numbers."""
+        new = object.__new__(EnvParams)
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in NUMERIC_FIELDS and v is not None:
+                v = CANONICAL_NUMBERS[f.name]
+            object.__setattr__(new, f.name, v)
+        return new
+
+    @property
+    def structure_key(self) -> tuple:
+        """What a compiled program is specialised to: the structural fields and which numeric
+        fields are ``None``. Records with the same key run in one program, numbers traced."""
+        return tuple((f.name, getattr(self, f.name) is None) if f.name in NUMERIC_FIELDS
+                     else (f.name, getattr(self, f.name)) for f in dataclasses.fields(self))
 
     def replace(self, **changes) -> "EnvParams":
         """A copy with some fields changed (validated); unknown names raise ``TypeError``."""
@@ -129,7 +203,8 @@ class EnvParams:
     def resolved_action_scale_nm(self) -> float:
         """DM nm per action unit: ``action_scale_nm`` or, when ``None``, ``max_i max(c_i)``."""
         if self.action_scale_nm is not None:
-            return float(self.action_scale_nm)
+            v = self.action_scale_nm
+            return float(v) if isinstance(v, (int, float)) else v  # traced: as it is
         return float(self.mode_bounds_nm.max())
 
     @property
@@ -166,6 +241,8 @@ def validate(p: EnvParams) -> None:
              f"a number in [0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)", p.rms_nm)
     require(p.snr is None or (is_real(p.snr) and p.snr > 0), "snr",
              "None (noise-free) or a finite number > 0", p.snr)
+    require(p.snr_max is None or (p.snr is not None and is_real(p.snr_max) and p.snr_max > p.snr),
+             "snr_max", f"None or a finite number > snr={p.snr} (snr must not be None)", p.snr_max)
     require(is_real(p.read_noise_e) and p.read_noise_e >= 0, "read_noise_e",
              "a finite number >= 0 (electrons)", p.read_noise_e)
     require(is_int(p.episode_length) and p.episode_length >= 1, "episode_length",

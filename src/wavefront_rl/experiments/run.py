@@ -6,6 +6,9 @@ A run directory holds
 * ``metrics.csv``: one row per update and seed (columns in :data:`CSV_COLUMNS`);
 * ``summary.json``: final benchmark Strehl statistics per seed and across seeds, steps, wall
   time, package / JAX versions and device;
+* ``policy.msgpack``: the policy parameters of every seed alone (about 0.1 MB), written with
+  the final checkpoint; enough to load, evaluate and compare the agents once the checkpoint is
+  deleted (committed results keep only this file);
 * ``checkpoint.msgpack``: the whole batched train state (parameters, optimiser state,
   environments, RNG key, update counter), written atomically (temporary file + rename) every
   ``checkpoint_every`` updates, at the end, and when the run is interrupted (Ctrl-C, SIGTERM);
@@ -113,7 +116,7 @@ def _file_fingerprint(run_dir: Path) -> str | None:
 def init_state(cfg: RunConfig) -> ppo.TrainState:
     """A fresh train state of a run, scored on the paper's benchmark after every update."""
     return ppo.init(list(cfg.seeds), cfg.env, cfg.ppo,
-                    evaluate=benchmark_evaluator(ppo.policy_mean, cfg.env))
+                    evaluate=benchmark_evaluator(ppo.policy_mean, cfg.env.canonical()))
 
 
 def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
@@ -144,7 +147,11 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
     ckpt = run_dir / "checkpoint.msgpack"
     template = init_state(cfg)
     try:
-        state = flax.serialization.from_bytes(template, ckpt.read_bytes())
+        raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
+        # checkpoints written before the numeric parameters were traced have no "numbers":
+        # they are those of the configuration
+        raw.setdefault("numbers", flax.serialization.to_state_dict(template.numbers))
+        state = flax.serialization.from_state_dict(template, raw)
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
         raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
     if int(np.asarray(state.update).max()) != meta["update"]:
@@ -152,17 +159,49 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
     return state
 
 
+POLICY_FORMAT = "wavefront-rl/ppo-policy/1"
+
+
+def save_policy(run_dir: Path, state: ppo.TrainState, cfg: RunConfig) -> None:
+    """Write ``policy.msgpack``: the policy parameters of every seed with the update and config
+    fingerprint, about 0.1 MB against the checkpoint's megabytes (what a committed result
+    keeps; :func:`load_policy_params` reads it when there is no checkpoint)."""
+    blob = {"format": POLICY_FORMAT, "update": int(np.asarray(state.update).max()),
+            "fingerprint": _file_fingerprint(run_dir) or fingerprint(cfg),
+            "params": jax.tree.map(np.asarray, state.params)}
+    _atomic_write(run_dir / "policy.msgpack", flax.serialization.msgpack_serialize(blob))
+
+
 def load_policy_params(run_dir: Path, cfg: RunConfig):
     """The policy parameters of every seed (leading axis seeds), read without building a train
-    state: the checkpoint's ``params`` entry, its shapes checked against the configuration.
+    state: the checkpoint's ``params`` entry (or, without a checkpoint, ``policy.msgpack``), its
+    shapes checked against the configuration.
 
     This is what loading a trained policy needs; it costs a file read, no environment resets
     and no compilation.
     """
-    meta = read_checkpoint_meta(run_dir, cfg)
-    ckpt = run_dir / "checkpoint.msgpack"
+    ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
+    if not ckpt.is_file() and policy.is_file():
+        try:
+            raw = flax.serialization.msgpack_restore(policy.read_bytes())
+            ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMAT
+        except Exception:
+            ok = False
+        if not ok:
+            raise ConfigError(f"{policy} is corrupt or not a wavefront-rl policy file")
+        if raw.get("fingerprint") not in {fingerprint(cfg), _file_fingerprint(run_dir)}:
+            raise ConfigError(f"{policy} was written by a different configuration than "
+                              f"{run_dir}/config.toml")
+        meta = {"update": raw["update"]}
+        path = policy
+    else:
+        meta = read_checkpoint_meta(run_dir, cfg)
+        path = ckpt
+        try:
+            raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
+        except Exception as e:
+            raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
     try:
-        raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
         params, update = raw["params"], np.asarray(raw["update"])
         n, obs, act = len(cfg.seeds), cfg.env.observation_size, cfg.env.n_actuators
         sizes = (obs, *cfg.ppo.hidden_sizes)
@@ -177,9 +216,9 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
         if np.shape(params["log_std"]) != (n, act):
             raise ValueError("log_std shape")
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
-        raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__}: {e})") from None
+        raise ConfigError(f"{path} is corrupt or does not match the run ({type(e).__name__}: {e})") from None
     if int(update.max()) != meta["update"]:
-        raise ConfigError(f"{ckpt} does not match checkpoint.json (update counter differs)")
+        raise ConfigError(f"{path} does not match checkpoint.json (update counter differs)")
     return jax.tree.map(np.asarray, params)
 
 
@@ -296,42 +335,95 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     directory that has a configuration but no checkpoint yet (killed before its first one)
     starts it from update 0.
     """
-    run_dir = Path(run_dir)
+    return train_runs([(cfg, Path(run_dir))], resume, checkpoint_every, progress, max_updates,
+                      tensorboard, stop_at_timesteps)[0]
+
+
+def program_key(cfg: RunConfig) -> tuple:
+    """Runs with equal keys can train side by side in one compiled program (:func:`train_runs`):
+    they differ only in numbers the program traces (SNR, RMS, episode length, learning rate...)."""
+    return (cfg.env.structure_key, cfg.ppo.structure_key)
+
+
+def _concat_states(template: ppo.TrainState, states: list) -> ppo.TrainState:
+    """The leaves of per-run states joined along the member axis, in ``template``'s structure."""
+    leaves = [jax.tree.leaves(s) for s in states]
+    joined = [np.concatenate([np.asarray(x) for x in xs]) for xs in zip(*leaves)]
+    return jax.tree.unflatten(jax.tree.structure(template), [jax.numpy.asarray(x) for x in joined])
+
+
+def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = None,
+               progress: bool = True, max_updates: int | None = None,
+               tensorboard: bool | None = None, stop_at_timesteps: int | None = None) -> list[dict]:
+    """Train (or resume) several runs side by side in one compiled program.
+
+    ``runs``: ``[(RunConfig, run_dir), ...]`` with equal :func:`program_key` (the same shapes
+    and code; they may differ in the traced numbers and the seeds). Every run directory is
+    exactly what :func:`train_run` of it alone writes (config, metrics, checkpoint of its own
+    seeds, summary, curve), so each can later be resumed, evaluated or compared on its own; the
+    numbers match a separate run to float rounding. Resumed runs must stand at the same update.
+    The other arguments are :func:`train_run`'s; returns the summaries, in order.
+    """
+    runs = [(cfg, Path(d)) for cfg, d in runs]
+    if not runs:
+        raise ValueError("runs must name at least one run")
+    keys = {program_key(cfg) for cfg, _ in runs}
+    if len(keys) > 1:
+        raise ConfigError("runs trained in one program must differ only in numeric parameters "
+                          "(SNR, RMS, episode length, learning rate, ...)")
     if tensorboard is None:
-        tensorboard = (run_dir / "tensorboard").is_dir()
+        tensorboard = all((d / "tensorboard").is_dir() for _, d in runs)
     if tensorboard:
         try:
             import tensorboardX  # noqa: F401
         except ImportError:
             raise ConfigError("TensorBoard logging needs tensorboardX: "
                               "pip install 'wavefront-rl[tensorboard]'") from None
-    has_checkpoint = (run_dir / "checkpoint.msgpack").is_file() or (run_dir / "checkpoint.json").is_file()
-    if resume and has_checkpoint:
-        meta = read_checkpoint_meta(run_dir, cfg)
+    ppo_cfg = runs[0][0].ppo
+    seeds = [s for cfg, _ in runs for s in cfg.seeds]
+    bounds = np.cumsum([0] + [len(cfg.seeds) for cfg, _ in runs])
+    # built on the numbers' placeholders: the member's own numbers are traced in
+    evaluate = benchmark_evaluator(ppo.policy_mean, runs[0][0].env.canonical())
+    fresh = ppo.init(seeds, [cfg.env for cfg, _ in runs for _ in cfg.seeds],
+                     [cfg.ppo for cfg, _ in runs for _ in cfg.seeds], evaluate=evaluate)
+    has_ckpt = [(d / "checkpoint.msgpack").is_file() or (d / "checkpoint.json").is_file()
+                for _, d in runs]
+    if resume and any(has_ckpt):
+        if not all(has_ckpt):
+            raise ConfigError("runs resumed together must all have a checkpoint")
+        metas = [read_checkpoint_meta(d, cfg) for cfg, d in runs]
+        if len({m["update"] for m in metas}) > 1:
+            raise ConfigError("runs resumed together must stand at the same update; got "
+                              + ", ".join(f"{d}: {m['update']}" for (_, d), m in zip(runs, metas)))
         if checkpoint_every is None:
-            checkpoint_every = meta.get("checkpoint_every")
-        state = load_checkpoint(run_dir, cfg)
+            checkpoint_every = metas[0].get("checkpoint_every")
+        state = _concat_states(fresh, [load_checkpoint(d, cfg) for cfg, d in runs])
         done = int(np.asarray(state.update).max())
-        rows = [r for r in read_metrics(run_dir) if int(r["update"]) <= done]
-        wall0 = float(rows[-1]["wall_s"]) if rows else 0.0
+        rows_of = [[r for r in read_metrics(d) if int(r["update"]) <= done] for _, d in runs]
+        wall0 = max((float(rows[-1]["wall_s"]) for rows in rows_of if rows), default=0.0)
     else:
         if resume:
-            print(f"{run_dir} has no checkpoint yet: starting it from update 0", file=sys.stderr)
-        state = init_state(cfg)
-        done, rows, wall0 = 0, [], 0.0
+            print(", ".join(str(d) for _, d in runs) + " has no checkpoint yet: starting from update 0",
+                  file=sys.stderr)
+        state, done, rows_of, wall0 = fresh, 0, [[] for _ in runs], 0.0
     checkpoint_every = 25 if checkpoint_every is None else checkpoint_every
     if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
         raise ConfigError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
-    try:
-        with open(run_dir / "metrics.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, CSV_COLUMNS)
-            writer.writeheader()
-            writer.writerows(rows)
-    except OSError as e:
-        raise ConfigError(f"cannot write {run_dir / 'metrics.csv'}: {e.strerror or e}") from None
-    total = cfg.ppo.num_updates
-    print(f"{run_dir}: {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
-          f"per unit, Strehl {cfg.env.strehl_definition}, from update {done} of {total}", file=sys.stderr)
+    for (_, d), rows in zip(runs, rows_of):
+        try:
+            with open(d / "metrics.csv", "w", newline="") as f:
+                writer = csv.DictWriter(f, CSV_COLUMNS)
+                writer.writeheader()
+                writer.writerows(rows)
+        except OSError as e:
+            raise ConfigError(f"cannot write {d / 'metrics.csv'}: {e.strerror or e}") from None
+    total = ppo_cfg.num_updates
+    for cfg, d in runs:
+        print(f"{d}: {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
+              f"per unit, Strehl {cfg.env.strehl_definition}, from update {done} of {total}", file=sys.stderr)
+    if len(runs) > 1:
+        print(f"{len(runs)} runs ({len(seeds)} members) in one program; traced numbers that differ: "
+              f"{', '.join(state.swept) or 'none (seeds only)'}", file=sys.stderr)
     bar = None
     t_start = time.perf_counter()
     last = {"state": state, "update": done, "saved_at": time.perf_counter()}
@@ -339,11 +431,18 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     def on_signal(signum, frame):
         raise _Interrupted()
 
+    def run_slice(state, i):
+        return jax.tree.map(lambda x: x[bounds[i]:bounds[i + 1]], state)
+
+    def save_all(state):
+        for i, (cfg, d) in enumerate(runs):
+            save_checkpoint(d, run_slice(state, i), cfg, checkpoint_every)
+
     old = signal.signal(signal.SIGTERM, on_signal)
-    csv_file = open(run_dir / "metrics.csv", "a", newline="")
-    writer = csv.DictWriter(csv_file, CSV_COLUMNS)
+    csv_files = [open(d / "metrics.csv", "a", newline="") for _, d in runs]
+    writers = [csv.DictWriter(f, CSV_COLUMNS) for f in csv_files]
     interrupted = False
-    tb = None
+    tbs = []
     if progress:
         # the first update includes XLA's compilation: say so, and start the bar (and its rate
         # estimate) only when it has arrived
@@ -353,33 +452,36 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         nonlocal bar
         u = int(np.asarray(state.update).max())
         wall = wall0 + time.perf_counter() - t_start
-        rows = metrics_rows(metrics, cfg.seeds, u, wall)
-        writer.writerows(rows)
-        csv_file.flush()
-        if tb is not None:
-            tb.write(rows)
+        for i, (cfg, _) in enumerate(runs):
+            part = {k: np.asarray(v)[bounds[i]:bounds[i + 1]] for k, v in metrics.items()}
+            rows = metrics_rows(part, cfg.seeds, u, wall)
+            writers[i].writerows(rows)
+            csv_files[i].flush()
+            if tbs:
+                tbs[i].write(rows)
         last.update(state=state, update=u)
         if (u % checkpoint_every == 0 or u == total
                 or time.perf_counter() - last["saved_at"] >= CHECKPOINT_SECONDS):
-            save_checkpoint(run_dir, state, cfg, checkpoint_every)
+            save_all(state)
             last["saved_at"] = time.perf_counter()
         if progress:
             if bar is None:
                 from tqdm import tqdm
 
-                bar = tqdm(total=cfg.ppo.total_timesteps,
-                           initial=min((u - 1) * cfg.ppo.batch_size, cfg.ppo.total_timesteps),
+                bar = tqdm(total=ppo_cfg.total_timesteps,
+                           initial=min((u - 1) * ppo_cfg.batch_size, ppo_cfg.total_timesteps),
                            unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
-            bar.update(min(cfg.ppo.batch_size, cfg.ppo.total_timesteps - bar.n))
+            bar.update(min(ppo_cfg.batch_size, ppo_cfg.total_timesteps - bar.n))
             bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
 
     failure = None
     try:
         if tensorboard:  # events after the checkpoint are purged, like the CSV rows
-            tb = _TensorBoard(run_dir, cfg.seeds, purge_step=done * cfg.ppo.batch_size + 1 if done else None)
+            purge = done * ppo_cfg.batch_size + 1 if done else None
+            tbs = [_TensorBoard(d, cfg.seeds, purge_step=purge) for cfg, d in runs]
         todo = total - done if max_updates is None else min(total - done, max_updates)
         if stop_at_timesteps is not None:
-            todo = min(todo, max(-(-stop_at_timesteps // cfg.ppo.batch_size) - done, 0))
+            todo = min(todo, max(-(-stop_at_timesteps // ppo_cfg.batch_size) - done, 0))
         # ppo.train keeps the next update in flight while this host-side callback runs
         ppo.train(state, num_updates=todo, callback=on_update)
     except (KeyboardInterrupt, _Interrupted):
@@ -392,32 +494,55 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
         old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
-            csv_file.close()
-            if tb is not None:
+            for f in csv_files:
+                f.close()
+            for tb in tbs:
                 tb.close()
             if bar is not None:
                 bar.close()
             # the last completed update is a consistent state: keep it
-            save_checkpoint(run_dir, last["state"], cfg, checkpoint_every)
-            summary = write_summary(run_dir, cfg, wall0 + time.perf_counter() - t_start,
-                                    interrupted)
-            if read_metrics(run_dir):
-                plot_learning_curve(run_dir)
+            save_all(last["state"])
+            for i, (cfg, d) in enumerate(runs):
+                save_policy(d, run_slice(last["state"], i), cfg)
+            summaries = []
+            for cfg, d in runs:
+                others = [o.name for _, o in runs if o != d]
+                summaries.append(write_summary(d, cfg, wall0 + time.perf_counter() - t_start,
+                                               interrupted, others))
+                if read_metrics(d):
+                    plot_learning_curve(d)
         finally:
             signal.signal(signal.SIGINT, old_int)
             signal.signal(signal.SIGTERM, old)
     if failure is not None:
         raise failure
     if interrupted:
-        print(f"interrupted after update {last['update']}; resume with: wavefront-rl train --resume {run_dir}")
-    return summary
+        print(f"interrupted after update {last['update']}; resume with: wavefront-rl train --resume "
+              + " / ".join(str(d) for _, d in runs))
+    return summaries
 
 
 def _stats(x) -> dict:
     return {k: float(v) for k, v in summary_stats(np.asarray(x, np.float64)).items()}
 
 
-def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: bool = False) -> dict:
+def code_version() -> str:
+    """The package version and, when it runs from a git checkout, the commit (``+dirty`` if the
+    tree has changes): what a result records of the code that made it."""
+    import subprocess
+
+    src = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "-C", str(src), "describe", "--always", "--dirty", "--abbrev=12"],
+                             capture_output=True, text=True, timeout=5)
+        commit = out.stdout.strip() if out.returncode == 0 else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"{__version__}+{commit}" if commit else __version__
+
+
+def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: bool = False,
+                  trained_with: list[str] | None = None) -> dict:
     rows = read_metrics(run_dir)
     last_update = max((int(r["update"]) for r in rows), default=0)
     final = [r for r in rows if int(r["update"]) == last_update]
@@ -436,7 +561,11 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "strehl_definition": cfg.env.strehl_definition,
         "final_benchmark_strehl_per_seed": per_seed,
         "final_benchmark_strehl_across_seeds": _stats(means) if means else None,
+        "seeds": list(cfg.seeds),
         "wavefront_rl_version": __version__,
+        "code_version": code_version(),
+        # other runs trained in the same compiled program (wall_s is the program's)
+        "trained_with": trained_with or [],
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
         "platform": platform.platform(),

@@ -11,6 +11,10 @@ coefficients of radial order ``n``::
 RMS ``rms_nm`` (wavefront RMS is measured in coefficient space, ``sqrt(sum c_i^2)``); further
 modes get the same factor. Finally tip and tilt are capped at ``+-tiptilt_cap_lambda_over_d``
 (0.5 lambda/D is ``|c| <= lambda / 8`` nm RMS), which lowers the RMS of many screens.
+
+The RMS, exponent and cap may be traced JAX values (a sweep over them is a ``vmap``); the per-mode
+bounds are then computed in float32 with JAX, and in float64 with numpy for host numbers (the
+benchmark screens, pinned by ``tests/test_golden.py``). The two agree to float32 rounding.
 """
 
 from __future__ import annotations
@@ -18,8 +22,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import jax.scipy.special as jsp
 from scipy.special import gammaln
 
+from .._checks import is_concrete
 from .zernike import radial_orders
 
 
@@ -28,6 +34,9 @@ def power_law_variance(n, alpha: float) -> np.ndarray:
 
     Valid for ``alpha < 2 n + 2`` (the Gamma function argument must stay positive).
     """
+    if not is_concrete(alpha):  # traced: validated where the number came from (EnvParams)
+        n = jnp.asarray(n, jnp.float32)
+        return (n + 1) * jnp.exp(jsp.gammaln(n + 1 - alpha / 2) - jsp.gammaln(n + 2 + alpha / 2))
     n = np.asarray(n, dtype=np.float64)
     if np.any(n + 1 - alpha / 2 <= 0):
         raise ValueError(f"psd_exponent {alpha} too steep for radial order {n.min():g}")
@@ -40,14 +49,15 @@ def mode_bounds_nm(n_modes: int, n_actuators: int, rms_nm: float, psd_exponent: 
     The bounds are those of uniform draws whose *expected* RMS over the first ``n_actuators``
     modes is ``rms_nm`` (``E[c^2] = b^2 / 3``); modes beyond keep the same proportionality.
     """
-    std = np.sqrt(power_law_variance(radial_orders(n_modes), psd_exponent))
-    k = rms_nm * np.sqrt(3.0 / np.sum(std[:n_actuators] ** 2))
+    xp = np if is_concrete(rms_nm, psd_exponent) else jnp
+    std = xp.sqrt(power_law_variance(radial_orders(n_modes), psd_exponent))
+    k = rms_nm * xp.sqrt(3.0 / xp.sum(std[:n_actuators] ** 2))
     return k * std
 
 
 def tiptilt_cap_nm(wavelength_nm: float, cap_lambda_over_d: float = 0.5) -> float:
     """Largest tip/tilt coefficient (nm RMS) allowed by a cap in lambda/D: ``cap * lambda / 4``."""
-    return cap_lambda_over_d * wavelength_nm / 4.0
+    return cap_lambda_over_d * wavelength_nm / 4.0  # (also with a traced cap)
 
 
 def sample_aberrations(
@@ -61,7 +71,10 @@ def sample_aberrations(
     tiptilt_cap_lambda_over_d: float = 0.5,
 ):
     """Draw screens of shape ``shape + (n_modes,)`` in nm RMS (Noll 2 ..), as the module describes."""
-    bounds = jnp.asarray(mode_bounds_nm(n_modes, n_actuators, max(rms_nm, 1e-30), psd_exponent), jnp.float32)
+    # the bounds' shape only matters (each screen is rescaled to rms_nm below): a tiny RMS
+    # stands in for 0, whose bounds would all be 0
+    floor = max(rms_nm, 1e-30) if is_concrete(rms_nm) else jnp.maximum(rms_nm, 1e-30)
+    bounds = jnp.asarray(mode_bounds_nm(n_modes, n_actuators, floor, psd_exponent), jnp.float32)
     c = jax.random.uniform(key, shape + (n_modes,), jnp.float32, -1.0, 1.0) * bounds
     norm = jnp.sqrt(jnp.sum(c[..., :n_actuators] ** 2, axis=-1, keepdims=True))
     c = c * (jnp.float32(rms_nm) / jnp.maximum(norm, 1e-30))

@@ -11,6 +11,7 @@ import math
 
 import jax.numpy as jnp
 
+from .._checks import is_concrete
 from .threefry import uniform_and_normal
 
 #: Expected counts at or above which Poisson noise is drawn from its Gaussian approximation
@@ -24,7 +25,8 @@ _POISSON_TERMS = 56
 def peak_photons(snr: float, read_noise_e: float) -> float:
     """Expected counts ``N`` in the unaberrated peak pixel giving ``N / sqrt(N + s^2) = snr``."""
     s2 = snr * snr
-    return 0.5 * (s2 + math.sqrt(s2 * s2 + 4.0 * s2 * read_noise_e**2))
+    sqrt = math.sqrt if is_concrete(snr, read_noise_e) else jnp.sqrt  # traced in sweeps
+    return 0.5 * (s2 + sqrt(s2 * s2 + 4.0 * s2 * read_noise_e**2))
 
 
 def poisson_inverse_cdf(u, lam):
@@ -67,9 +69,14 @@ def add_detector_noise(key, expected_counts, read_noise_e: float):
 
 
 def noisy_images(key, images_peak, snr, read_noise_e: float):
-    """Noisy images in in-focus peak units from noise-free ones (``snr=None``: returned as is)."""
+    """Noisy images in in-focus peak units from noise-free ones (``snr=None``: returned as is).
+
+    ``snr`` and ``read_noise_e`` may be traced (an SNR per environment is a batched one).
+    """
     if snr is None:
         return images_peak
-    n = peak_photons(float(snr), float(read_noise_e))
+    if is_concrete(snr, read_noise_e):
+        snr, read_noise_e = float(snr), float(read_noise_e)
+    n = peak_photons(snr, read_noise_e)
     counts = add_detector_noise(key, images_peak * jnp.float32(n), read_noise_e)
     return counts / jnp.float32(n)

@@ -1,0 +1,112 @@
+"""The reproduction report (``wavefront-rl report``) on a small committed results folder.
+
+``tests/fixtures/report_results/`` holds two fake runs (``reference``: 2 seeds, 10 M steps, SR
+0.79 at 2 M and 0.9885 at the end; ``uncontrolled_modes``: still training, 4 M of 10 M) and
+sweep analyses in the layout of :mod:`wavefront_rl.experiments.analyses`
+(``uncontrolled_limit.json`` with median 0.73; ``snr_generalisation.json`` with a crossover at
+SNR 17.8 but ``"missing runs"`` (snr_drawn); ``rms_generalisation.json`` with one of its three
+agents, ``"missing runs"``; ``pv_wrappings.json`` with two rows; no ``pixel_snr.json``).
+"""
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from wavefront_rl.cli import main
+from wavefront_rl.experiments import figures as fg
+from wavefront_rl.experiments.report import CLAIMS, SECTIONS, Results, build_report
+
+FIXTURE = Path(__file__).parent / "fixtures" / "report_results"
+
+
+def _rows(md: str) -> dict:
+    """``{claim text: (ours, verdict)}`` of the claims table."""
+    out = {}
+    for line in md.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 6 and cells[0][:1] == "5":
+            out[cells[1]] = (cells[3], cells[4])
+    return out
+
+
+def test_report_of_the_fixture(tmp_path):
+    out = build_report(FIXTURE, tmp_path / "docs" / "reproduction.md")
+    md = out.read_text()
+    for section, title, _, _ in SECTIONS:
+        assert f"## {section} {title}" in md
+    rows = _rows(md)
+    by_id = {c.id: rows[c.text] for c in CLAIMS}
+    assert len(by_id) == len(CLAIMS)
+    # reproduced: 0.9885 at 10 M, with fewer seeds than the paper said so
+    ours, verdict = by_id["ref_10M"]
+    assert ours == "0.9885 (2 seeds, 10 M)"
+    assert verdict == "reproduced (reference: 2 seeds (paper 5))"
+    assert by_id["limit"][1] == "reproduced" and by_id["limit"][0].startswith("median 0.730")
+    # not reproduced: 0.79 at 2 M against about 0.9
+    assert by_id["ref_2M"][0].startswith("0.7900 at 2 M")
+    assert by_id["ref_2M"][1].startswith("not reproduced (-0.1100 from 0.9")
+    # not run yet: an absent run, a run still training, an analysis waiting for its runs
+    assert by_id["no_lr_decay"][1] == "not run yet (no_lr_decay not trained yet)"
+    assert by_id["near_limit"][1] == "not run yet (uncontrolled_modes still training, 4 M of 10 M steps)"
+    assert by_id["near_limit"][0].startswith("0.6700 now")
+    assert by_id["pixel_snr"][1] == "not run yet (snr/pixel_snr.json not written yet)"
+    assert by_id["crossover"][1] == "not run yet (snr/snr_generalisation.json: missing runs: snr_drawn)"
+    assert by_id["rms_lower"][1].startswith("not run yet (rms_generalisation/rms_generalisation.json: "
+                                            "missing runs: rms_lambda6, rms_lambda3")
+    assert by_id["pv_rule"][1].startswith("not run yet (table cells missing")
+    # every linked figure exists, relative to the Markdown file
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert links and all(not Path(p).is_absolute() for p in links)
+    for p in links:
+        assert (out.parent / p).is_file(), p
+    assert "figures/reproduction/5_6_uncontrolled_modes.png" in links
+    assert "figures/reproduction/5_2_pv_table.png" in links
+    # analyses waiting for some runs still plot the others
+    assert {"figures/reproduction/5_4_sr_vs_rms.png", "figures/reproduction/5_5_sr_vs_snr.png"} <= set(links)
+
+
+def test_run_values_and_labels():
+    res = Results(FIXTURE)
+    ref = res.run("reference")
+    assert ref.at(2_000_000) == 0.79 and ref.at(2_004_000) == 0.79 and ref.at(100) is None
+    assert ref.complete and ref.describe() == "2 seeds, 10 M"
+    unc = res.run("uncontrolled_modes")
+    assert not unc.complete and fg._curve_label(unc, "27 modes").endswith("(4 M of 10 M steps)")
+    assert res.run("snr_10") is None
+    gen = fg.load_json(FIXTURE / "sweeps" / "snr" / "snr_generalisation.json")
+    assert fg.crossover_snr(gen) == 17.8  # the analysis' value
+    series = fg.snr_generalisation_series(gen)
+    c = fg._interpolated_crossover(series["reference"]["points"], series["snr_10"]["points"])
+    assert abs(c - 17.8) < 0.1  # the same, interpolated in log SNR
+    rows = fg.pv_rows(fg.load_json(FIXTURE / "sweeps" / "pv_table" / "pv_wrappings.json"))
+    assert [(r["rms_nm"], r["max_wrappings"], r["paper_min_length"], r["our_min_length"]) for r in rows] == \
+        [(40.0, 1, 2, 1), (80.0, 2, 3, None)]
+    assert rows[0]["cells"][1] == (0.97, "OK") and rows[0]["cells"][3] == (None, None)
+
+
+def test_observation_examples_figure(tmp_path):
+    # the layout of analyses.pixel_snr: per_snr records, examples keyed by SNR, the noise-free
+    # images and the phase (null outside the aperture) beside them
+    rng = np.random.default_rng(0)
+    pair = lambda: {"in_focus": rng.random((16, 16)).tolist(), "diversity": rng.random((16, 16)).tolist()}
+    phase = rng.normal(size=(8, 8)).tolist()
+    phase[0][0] = None
+    snrs = (10, 30, 100, 300, 1000)
+    data = {"status": "ok", "per_snr": [{"snr": float(s), "max_pixel_snr_in_focus": {"median": 0.43 * s},
+                                         "max_pixel_snr_diversity": {"median": 0.2 * s}} for s in snrs],
+            "examples": {f"{s:g}": pair() for s in snrs}, "example_noise_free": pair(),
+            "example_phase_rad": phase}
+    assert fg.pixel_snr_stats(data)[0] == (10.0, {"median": 4.3})
+    ex = fg.pixel_snr_examples(data)
+    assert sorted(ex["snr"]) == list(snrs) and ex["noise_free"] is not None and np.isnan(ex["phase"][0, 0])
+    png = fg.observation_examples(data, tmp_path / "obs.png")
+    assert png.is_file() and png.stat().st_size > 1000
+    assert fg.observation_examples({"status": "error", "error": "boom"}, tmp_path / "none.png") is None
+
+
+def test_cli_report_errors_in_one_line(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "absent"), "--output", str(tmp_path / "r.md")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "does not exist" in err and err.startswith("wavefront-rl: error:")
+    assert not (tmp_path / "r.md").exists()

@@ -1,0 +1,167 @@
+"""Named sweeps: every one loads and plans; a numeric sweep in one program equals its separate
+runs; an interrupted sweep resumes without redoing finished runs; the quick profiles run."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from wavefront_rl.agents import ppo
+from wavefront_rl.cli import main
+from wavefront_rl.env.benchmark import benchmark_evaluator
+from wavefront_rl.env.params import EnvParams
+from wavefront_rl.experiments import run, sweeps
+from wavefront_rl.experiments.config import ConfigError
+
+ENV = EnvParams(n_modes=3, n_actuators=3, action_scale_nm=60.0)
+CFG = ppo.PPOConfig(num_envs=8, num_steps=4, minibatch_size=16, n_epochs=1, total_timesteps=96)
+EVAL = benchmark_evaluator(ppo.policy_mean, ENV.canonical())
+
+
+@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
+def test_every_sweep_resolves_and_plans(name, tmp_path):
+    sweep = sweeps.get_sweep(name)
+    for quick in (False, True):
+        planned, programs = sweeps.plan(sweep, tmp_path, quick=quick)
+        assert [p.status for p in planned] == ["new"] * len(sweep.runs)
+        # every run in exactly one program; members of a program share shapes and code
+        names = sorted(p.run.name for prog in programs for p in prog)
+        assert names == sorted({r.name for r in sweep.runs})
+        for prog in programs:
+            assert len({run.program_key(p.cfg) for p in prog}) == 1
+    assert len({r.name for r in sweep.runs}) == len(sweep.runs)
+
+
+def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
+    # SNR values share a program; noise-free and the drawn SNR are other code
+    _, programs = sweeps.plan(sweeps.get_sweep("snr"), tmp_path)
+    assert sorted(len(p) for p in programs) == [1, 1, 5]
+    # the 50 cells of the episode-length table (RMS x length) are one program
+    _, programs = sweeps.plan(sweeps.get_sweep("pv_table"), tmp_path)
+    assert [len(p) for p in programs] == [50]
+
+
+def test_numeric_sweep_in_one_program_equals_separate_runs():
+    """SNR 100 and 30, seeds 0 and 1, in one vmapped program against four single runs: the same
+    keys, so the same metrics and parameters to float rounding."""
+    envs = [ENV, ENV.replace(snr=30.0), ENV, ENV.replace(snr=30.0)]
+    seeds = [0, 0, 1, 1]
+    together, h = ppo.train(ppo.init(seeds, envs, CFG, evaluate=EVAL), num_updates=2)
+    assert together.swept == ("env.snr",)
+    for i, (seed, env) in enumerate(zip(seeds, envs)):
+        alone, h1 = ppo.train(ppo.init([seed], env, CFG, evaluate=EVAL), num_updates=2)
+        for k in ("bench_strehl_mean", "train_reward_mean", "policy_loss", "value_loss"):
+            np.testing.assert_allclose([m[k][i] for m in h], [m[k][0] for m in h1],
+                                       rtol=1e-4, atol=1e-6, err_msg=k)
+        for x, y in zip(jax.tree.leaves(together.params), jax.tree.leaves(alone.params)):
+            np.testing.assert_allclose(np.asarray(x)[i], np.asarray(y)[0], rtol=1e-4, atol=1e-5)
+
+
+def test_runs_differing_in_numbers_share_one_compilation():
+    """Only the numbers differ, so a run at another SNR, RMS or learning rate reuses the
+    compiled update (its static part holds placeholders)."""
+    a = ppo.init([0], ENV, CFG, evaluate=EVAL)
+    b = ppo.init([0], ENV.replace(snr=10.0, rms_nm=80.0), CFG.replace(learning_rate=3e-4),
+                 evaluate=EVAL)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    assert float(b.numbers["env"]["snr"][0]) == 10.0
+    assert float(b.numbers["ppo"]["learning_rate"][0]) == pytest.approx(3e-4)
+
+
+def test_swept_episode_length_and_drawn_snr_train():
+    """Episode lengths 1 and 3 in one program (a per-member auto-reset), and an SNR drawn per
+    episode: the environments' step counters and SNRs are what the members ask for."""
+    state = ppo.init([0, 0], [ENV.replace(episode_length=1), ENV.replace(episode_length=3)], CFG,
+                     evaluate=EVAL)
+    assert state.horizon == 3 and state.swept == ("env.episode_length",)
+    state, h = ppo.train(state, num_updates=2)
+    # 4 steps per update, 2 updates: length 1 resets every step, length 3 is at step 8 mod 3 = 2
+    assert np.all(np.asarray(state.env_state.time[0]) == 0)
+    assert np.all(np.asarray(state.env_state.time[1]) == 8 % 3)
+    assert all(np.all(np.isfinite(m["bench_strehl_mean"])) for m in h)
+    drawn = ppo.init([0], ENV.replace(snr=10.0, snr_max=1000.0), CFG, evaluate=EVAL)
+    snr = np.asarray(drawn.env_state.snr[0])
+    assert snr.min() >= 10.0 and snr.max() <= 1000.0 and snr.std() > 10.0
+
+
+def test_members_must_share_structure():
+    with pytest.raises(ValueError, match="n_modes"):
+        ppo.init([0, 1], [ENV, ENV.replace(n_modes=4)], CFG)
+    with pytest.raises(ValueError, match="distinct"):
+        ppo.init([0, 0], [ENV, ENV], CFG)
+
+
+def _tiny_sweep():
+    extra = ("n_modes=3", "n_actuators=3")
+    return sweeps.Sweep("tiny", "test", "two SNRs and a noise-free run", (
+        sweeps.SweepRun("a", extra + ("snr=100.0",), (0,), 64, "quick"),
+        sweeps.SweepRun("b", extra + ("snr=30.0",), (0,), 64, "quick"),
+        sweeps.SweepRun("c", extra + ("snr=none",), (0,), 64, "quick"),
+    ))
+
+
+def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, monkeypatch):
+    sweep = _tiny_sweep()
+    planned, programs = sweeps.plan(sweep, tmp_path, quick=True)
+    assert sorted(len(p) for p in programs) == [1, 2]
+    # "c" finishes; "a" and "b" are interrupted after their first update
+    noisy = next(p for p in programs if len(p) == 2)
+    from wavefront_rl.experiments.executors import prepare_program, train_program
+
+    train_program([(p.cfg, p.run_dir) for p in planned if p.run.name == "c"], progress=False)
+    prepare_program([(p.cfg, p.run_dir) for p in noisy])
+    run.train_runs([(p.cfg, p.run_dir) for p in noisy], progress=False, max_updates=1)
+    status = {p.run.name: (p.status, p.update) for p in sweeps.plan(sweep, tmp_path, quick=True)[0]}
+    assert status == {"a": ("resume", 1), "b": ("resume", 1), "c": ("complete", 2)}
+    first_rows = run.read_metrics(tmp_path / "a")
+    c_metrics = (tmp_path / "c" / "metrics.csv").read_bytes()
+    c_mtime = (tmp_path / "c" / "metrics.csv").stat().st_mtime_ns
+
+    trained = []
+    real = run.train_runs
+    monkeypatch.setattr(run, "train_runs", lambda runs, **kw: trained.append(
+        [d.name for _, d in runs]) or real(runs, **kw))
+    planned = sweeps.run_sweep(sweep, tmp_path, quick=True, progress=False)
+    assert trained == [["a", "b"]]  # "c" was not trained again
+    assert [p.status for p in planned] == ["complete"] * 3
+    assert (tmp_path / "c" / "metrics.csv").stat().st_mtime_ns == c_mtime
+    assert (tmp_path / "c" / "metrics.csv").read_bytes() == c_metrics
+    rows = run.read_metrics(tmp_path / "a")
+    assert [int(r["update"]) for r in rows] == [1, 2]
+    assert rows[0]["bench_strehl_mean"] == first_rows[0]["bench_strehl_mean"]
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["complete"] and summary["timesteps"] == 64
+
+
+def test_sweep_refuses_a_folder_holding_another_run(tmp_path):
+    sweep = _tiny_sweep()
+    other = sweep.runs[1].resolve(quick=True)
+    run.prepare_run_dir(tmp_path / "a", other)
+    with pytest.raises(ConfigError, match="different run"):
+        sweeps.plan(sweep, tmp_path, quick=True)
+
+
+def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
+    assert main(["sweep", "--list"]) == 0
+    out = capsys.readouterr().out
+    for name in sweeps.SWEEPS:
+        assert name in out
+    assert main(["sweep", "snr", "--dry-run", "--output", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "snr_drawn" in out and "3 program(s)" in out
+    assert main(["sweep", "nope"]) == 2
+    assert "unknown sweep 'nope'" in capsys.readouterr().err
+    assert main(["sweep", "snr", "--stop-at-steps", "0"]) == 2
+    assert "--stop-at-steps must be" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # one or more compiled programs per sweep: minutes in all
+@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
+def test_quick_profile_runs_end_to_end(name, tmp_path):
+    assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0
+    for r in sweeps.get_sweep(name).runs:
+        summary = json.loads((tmp_path / r.name / "summary.json").read_text())
+        assert summary["complete"], r.name
+    for analysis in sweeps.get_sweep(name).analyses:
+        assert (tmp_path / "sweeps" / name / f"{analysis}.json").is_file()
