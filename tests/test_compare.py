@@ -10,6 +10,7 @@ from wavefront_rl.cli import main
 from wavefront_rl.experiments.run import load_run_config
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_compare_agent_and_estimators_on_the_same_screens(tiny_run, tmp_path):
     out = tmp_path / "cmp"
     args = ["compare", str(tiny_run), "--estimators", "linear,oracle", "--screens", "6",

@@ -31,6 +31,7 @@ def test_likelihood_gradient_matches_finite_differences(likelihood):
     np.testing.assert_allclose(grad, fd, rtol=2e-2, atol=2e-3 * np.abs(fd).max())
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_phase_diversity_recovers_known_coefficients_noise_free():
     p = SMALL.replace(snr=None)
     truth = benchmark_screens(p)[:6]
@@ -40,6 +41,7 @@ def test_phase_diversity_recovers_known_coefficients_noise_free():
     assert err.max() < 0.1, err
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_phase_diversity_closed_loop_at_snr_100_reaches_the_noise():
     p = SMALL
     screens = benchmark_screens(p)[:12]

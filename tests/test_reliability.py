@@ -172,6 +172,7 @@ def test_command_nm_is_the_command_times_the_trained_scale(run_dir):
     np.testing.assert_allclose(batch[0], policy(a, b, prev), atol=1e-5)
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 @pytest.mark.parametrize("change", ["reward_strehl=noise_free", "normalization=per_image"])
 def test_training_with_other_readings(tmp_path, change):
     out = tmp_path / "run"
@@ -182,6 +183,7 @@ def test_training_with_other_readings(tmp_path, change):
     assert getattr(load_policy(out).env_params, key) == value
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_non_finite_metric_fails_the_run(tmp_path, monkeypatch, capsys):
     """A NaN metric stops the run with a one-line error; nothing non-finite reaches the files."""
     from wavefront_rl.experiments import run as run_mod

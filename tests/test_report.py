@@ -38,10 +38,11 @@ def test_report_of_the_fixture(tmp_path):
     rows = _rows(md)
     by_id = {c.id: rows[c.text] for c in CLAIMS}
     assert len(by_id) == len(CLAIMS)
-    # reproduced: 0.9885 at 10 M, with fewer seeds than the paper said so
+    # "exceeds 0.99": 0.9885 is not reproduced, by its measured difference, with fewer seeds than
+    # the paper said so
     ours, verdict = by_id["ref_10M"]
     assert ours == "0.9885 (2 seeds, 10 M)"
-    assert verdict == "reproduced (reference: 2 seeds (paper 5))"
+    assert verdict == "not reproduced (-0.0015 from 0.99; reference: 2 seeds (paper 5))"
     assert by_id["limit"][1] == "reproduced" and by_id["limit"][0].startswith("median 0.730")
     # not reproduced: 0.79 at 2 M against about 0.9
     assert by_id["ref_2M"][0].startswith("0.7900 at 2 M")

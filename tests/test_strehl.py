@@ -95,6 +95,7 @@ TINY = ["--config", "quick", "--total-steps", "2000", "--no-progress", "--set", 
         "--set", "ppo.num_steps=50", "--set", "ppo.minibatch_size=100"]
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_a_peak_run_loads_and_evaluates_with_its_own_definition(tmp_path):
     out = tmp_path / "peak"
     assert main(["train", *TINY, "--set", "strehl_definition=peak", "--output", str(out)]) == 0

@@ -42,6 +42,7 @@ def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
     assert [len(p) for p in programs] == [50]
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_numeric_sweep_in_one_program_equals_separate_runs():
     """SNR 100 and 30, seeds 0 and 1, in one vmapped program against four single runs: the same
     keys, so the same metrics and parameters to float rounding."""
@@ -69,6 +70,7 @@ def test_runs_differing_in_numbers_share_one_compilation():
     assert float(b.numbers["ppo"]["learning_rate"][0]) == pytest.approx(3e-4)
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_swept_episode_length_and_drawn_snr_train():
     """Episode lengths 1 and 3 in one program (a per-member auto-reset), and an SNR drawn per
     episode: the environments' step counters and SNRs are what the members ask for."""
@@ -101,6 +103,7 @@ def _tiny_sweep():
     ))
 
 
+@pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, monkeypatch):
     sweep = _tiny_sweep()
     planned, programs = sweeps.plan(sweep, tmp_path, quick=True)

@@ -151,7 +151,7 @@ def _ref_2m(res: Results):
 
 def _ref_10m(res: Results):
     v, run = res.final("reference")
-    return _v(v, run), verdict(v >= 0.98, f"{v - 0.99:+.4f} from 0.99",
+    return _v(v, run), verdict(v > 0.99, f"{v - 0.99:+.4f} from 0.99",
                                _notes(run, paper_seeds=PAPER_REFERENCE_SEEDS))
 
 
@@ -269,15 +269,15 @@ def _first_reach(run: RunData, threshold: float) -> Optional[int]:
 
 def _modes_10(res: Results):
     run = res.need("n_modes_10")
-    first = _first_reach(run, 0.98)
-    first99 = _first_reach(run, 0.99)
-    text = (f"mean SR first >= 0.98 at {msteps(first) if first else 'never'}, >= 0.99 at "
-            f"{msteps(first99) if first99 else 'never'}; final {run.final():.4f} ({run.describe()})")
+    first98 = _first_reach(run, 0.98)
+    first = _first_reach(run, 0.99)
+    text = (f"mean SR first >= 0.98 at {msteps(first98) if first98 else 'never'}, >= 0.99 at "
+            f"{msteps(first) if first else 'never'}; final {run.final():.4f} ({run.describe()})")
     if first is not None and first <= 5e6:
         return text, verdict(True, "", _notes(run))
     if not run.complete and run.steps_done < 5e6:
         raise NotRunYet(f"n_modes_10 at {msteps(run.steps_done)} of {msteps(run.total_steps)} steps", text)
-    return text, verdict(False, "0.98 not reached by 5 M", _notes(run))
+    return text, verdict(False, "0.99 not reached by 5 M", _notes(run))
 
 
 def _modes_36(res: Results):
@@ -301,7 +301,7 @@ def _modes_36_longer(res: Results):
 
 def _wide_scale(res: Results):
     v, run = res.final("wide_action_scale")
-    return _v(v, run), verdict(v >= 0.98, f"{v - 0.99:+.4f} from 0.99", _notes(run))
+    return _v(v, run), verdict(v >= 0.985, f"{v - 0.99:+.4f} from 0.99", _notes(run))
 
 
 def _rms_agents(res: Results):
@@ -415,7 +415,7 @@ CLAIMS: list[Claim] = [
           "after 2 M time steps (5 runs).", "about 0.9 at 2 M",
           "mean over seeds at 2 M within 0.05 of 0.9", _ref_2m),
     Claim("ref_10M", "5.1", "The SR eventually exceeds 0.99 near the end of training (10 M steps, 5 runs).",
-          "> 0.99 at 10 M", "final mean >= 0.98 (0.99 within 0.01)", _ref_10m),
+          "> 0.99 at 10 M", "final mean > 0.99 (the paper's words: exceeds)", _ref_10m),
     Claim("no_lr_decay", "5.1", "Without the linear learning-rate decay, training becomes unstable after "
           "the first 2 M steps and often collapses (catastrophic forgetting).",
           "unstable after about 2 M",
@@ -438,7 +438,7 @@ CLAIMS: list[Claim] = [
           f"at every table RMS <= 167 nm, the shortest length with final SR > {TABLE_OK_SR} equals the "
           "rule (exactly)", _pv_rule),
     Claim("modes_10", "5.3", "With 10 modes the SR exceeds 0.99 long before the end of training.",
-          "> 0.99 well before 10 M", "mean over seeds reaches 0.98 (0.99 within 0.01) by 5 M steps",
+          "> 0.99 well before 10 M", "mean over seeds reaches 0.99 by 5 M steps (half the training)",
           _modes_10),
     Claim("modes_36", "5.3", "With 36 modes (4 steps per episode), training is too slow to reach an "
           "acceptable performance after 10 M steps.", "not acceptable at 10 M",
@@ -447,7 +447,7 @@ CLAIMS: list[Claim] = [
           "and reach a higher SR by the end of training.", "10 steps better than 4 for 36 modes",
           "final mean at 10 steps per episode >= 0.02 above that at 4", _modes_36_longer),
     Claim("wide_scale", "5.4", "With the DM scale widened to cover lambda/3, the lambda/4 agent still "
-          "reaches 0.99 on its benchmark.", "0.99 at 10 M", "final mean >= 0.98 (0.99 within 0.01)",
+          "reaches 0.99 on its benchmark.", "0.99 at 10 M", "final mean >= 0.985 (0.99 to two decimals)",
           _wide_scale),
     Claim("rms_lower", "5.4", "Agents generalise well to RMS values lower than their training one.",
           "good at lower RMS", "each agent's mean SR at every lower test RMS >= its SR at its training "

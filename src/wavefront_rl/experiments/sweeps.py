@@ -17,7 +17,7 @@ The sweeps (paper section in brackets):
 
 * ``reference`` (5.1): the control case, 5 seeds; ``no_lr_decay``: a constant learning rate.
 * ``episode_length`` (5.2): lengths 1 to 5; ``small_aberrations``: lambda/10 with length 1.
-* ``pv_table`` (table of 5.2): RMS 40-200 nm (each step about one more 2 pi "wrapping" of the
+* ``pv_table`` (table of 5.2): RMS 35-195 nm (each step one more 2 pi "wrapping" of the
   maximum peak-to-valley) times episode lengths 1 to 10, one seed per cell.
 * ``n_modes`` (5.3): 10, 21, 36 modes at length 4; 36 modes at lengths 4 to 10.
 * ``rms_generalisation`` (5.4): agents trained at lambda/4 (DM scale covering lambda/3),
@@ -55,9 +55,11 @@ def covering_action_scale_nm(rms_nm: float) -> float:
 
 LAMBDA_NM = 500.0
 #: RMS values of the episode-length table: each step raises the largest peak-to-valley of the
-#: phase by about 2 pi (measured over 10^6 screens by ``analyses.pv_wrappings``; 125 nm gives
-#: a maximum of 3.2 waves, and the peak-to-valley grows in proportion to the RMS).
-PV_TABLE_RMS_NM = (40.0, 80.0, 120.0, 160.0, 200.0)
+#: phase by one wave (2 pi). Over 10^6 screens the largest peak-to-valley grows as 1.0115 waves
+#: per 40 nm (``analyses.pv_wrappings``; 3.16 waves at 125 nm), so 35 + 40 k nm puts it at
+#: 0.89, 1.90, 2.91, 3.92, 4.93 waves: safely inside one "wrapping" each (a grid on multiples
+#: of 40 nm would sit on the wrapping boundaries, decided by 1-2 screens in a million).
+PV_TABLE_RMS_NM = (35.0, 75.0, 115.0, 155.0, 195.0)
 PV_TABLE_LENGTHS = tuple(range(1, 11))
 #: Test RMS values of section 5.4: lambda/8 to lambda/3.
 RMS_TEST_NM = (LAMBDA_NM / 8, LAMBDA_NM / 6, LAMBDA_NM / 5, LAMBDA_NM / 4, LAMBDA_NM / 3)
