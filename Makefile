@@ -15,14 +15,18 @@ $(STAMP): pyproject.toml
 .PHONY: setup test test-all train
 setup: $(STAMP)
 
+# XLA's compiled programs are kept in .jax_cache/ (JAX's persistent compilation cache), so a
+# second run of the tests skips most of the compilation that dominates them.
+JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
+
 # The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow, in
 # two pytest-xdist workers (most of the time is XLA compilation, one core per program).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest tests -m "not slow" -n 2
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -m "not slow" -n 2
 
 # Everything, the long trainings marked slow included.
 test-all: $(STAMP)
-	$(VENV)/bin/python -m pytest tests
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests
 
 train: $(STAMP)
 	$(VENV)/bin/wavefront-rl train $(ARGS)

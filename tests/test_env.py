@@ -41,6 +41,7 @@ def test_uncorrectable_remainder_sets_the_strehl():
     assert np.all(expected < 0.99)  # the 6 extra modes really degrade the image
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_reward_finite_and_bounded_even_at_low_snr():
     params = EnvParams(snr=1.0)
     keys = jax.random.split(jax.random.PRNGKey(0), 256)
@@ -226,6 +227,7 @@ def test_bad_actions_and_aberrations():
         venv.step(np.zeros((3, 21)))
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_host_and_jax_evaluators_see_the_same_episode():
     """The SB3-style host evaluator and the in-training JAX evaluator share screens and noise."""
     from wavefront_rl.env.benchmark import benchmark_keys, evaluate_host_policy, run_episode

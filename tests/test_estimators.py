@@ -54,6 +54,7 @@ def test_phase_diversity_closed_loop_at_snr_100_reaches_the_noise():
     assert float(np.median(infos["residual_rms_nm"][-1])) < 3.0 * bound
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_linear_estimator_is_first_order_exact_and_converges_when_small():
     p = SMALL.replace(snr=None)
     est = LinearPhaseDiversity(p, regularization=1e-6)
@@ -66,6 +67,7 @@ def test_linear_estimator_is_first_order_exact_and_converges_when_small():
     assert per_step[-1] > 0.99 and per_step[-1] > per_step[0]
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_oracle_is_perfect_on_controllable_modes():
     p = EnvParams(n_modes=8, n_actuators=5, rms_nm=80.0)
     screens = benchmark_screens(p)[:10]

@@ -357,6 +357,7 @@ def test_testbed_policy_matches_deterministic_action(trained):
     np.testing.assert_allclose(ours, np.asarray(ppo.deterministic_action(params, obs)), atol=1e-5)
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_evaluation_is_what_the_caller_passes():
     """Without an evaluate function an update reports no benchmark metrics (and the trainer
     does not import the benchmark); ppo.evaluate then says what is missing."""

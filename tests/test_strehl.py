@@ -56,6 +56,7 @@ def test_whole_pixel_tip_lowers_on_axis_but_barely_peak():
         assert float(info["strehl"]) == float(info[f"strehl_{definition}"])
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 @pytest.mark.parametrize("reward_strehl", ["measured", "noise_free"])
 def test_reward_follows_the_selected_definition(reward_strehl):
     """Screens of pure tip/tilt moving the spot by whole pixels (multiples of lambda/8): the

@@ -35,6 +35,7 @@ def test_mlp_corrects_in_closed_loop(mlp):
     assert mlp.n_samples == 25_600 and mlp.history[-1] < mlp.history[0] / 20
 
 
+@pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
 def test_cnn_trains_and_is_deterministic():
     # 20 batches; the larger learning rate makes the loss drop within them (measured 0.29 -> 0.05)
     cfg = SupervisedConfig(architecture="cnn", n_samples=5_000, batch_size=256,
