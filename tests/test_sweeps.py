@@ -168,3 +168,25 @@ def test_quick_profile_runs_end_to_end(name, tmp_path):
         assert summary["complete"], r.name
     for analysis in sweeps.get_sweep(name).analyses:
         assert (tmp_path / "sweeps" / name / f"{analysis}.json").is_file()
+
+
+def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
+    """A committed result keeps policy.msgpack, not the checkpoint: the policies load from it,
+    equal to the checkpoint's, and a foreign policy file is refused in one line."""
+    import shutil
+
+    from wavefront_rl.experiments.policy import load_policies
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run, run_dir)
+    with_ckpt = load_policies(run_dir)
+    (run_dir / "checkpoint.msgpack").unlink()
+    (run_dir / "checkpoint.json").unlink()
+    alone = load_policies(run_dir)
+    assert len(alone) == len(with_ckpt) == 2
+    for a, b in zip(alone, with_ckpt):
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+            np.testing.assert_array_equal(x, y)
+    (run_dir / "policy.msgpack").write_bytes(b"not msgpack")
+    with pytest.raises(ConfigError, match="policy.msgpack is corrupt"):
+        load_policies(run_dir)

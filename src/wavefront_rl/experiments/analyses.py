@@ -19,7 +19,8 @@ Every file is plain JSON (``allow_nan=False``; a non-finite number would be writ
 with at least the keys
 
 * ``analysis``: its name; ``status``: ``"ok"``, or ``"missing runs"`` when some trained runs it
-  needs are missing or incomplete (no ``summary.json`` with ``"complete": true``, no checkpoint,
+  needs are missing or incomplete (no ``summary.json`` with ``"complete": true``, no checkpoint
+nor ``policy.msgpack``,
   or a run directory holding another configuration than the sweep's), in which case the
   available runs are still evaluated; ``"error"`` (with ``error``) if it raised, see
   :func:`run_analyses`;
@@ -131,8 +132,9 @@ def run_availability(output, run: sweeps.SweepRun, require_complete: bool = True
             info["summary"] = summary
             info["complete"] = summary.get("complete") is True
             info["updates"], info["timesteps"] = summary.get("updates"), summary.get("timesteps")
-    if not ((run_dir / "checkpoint.msgpack").is_file() and (run_dir / "checkpoint.json").is_file()):
-        info["reason"] = "no checkpoint"
+    has_checkpoint = (run_dir / "checkpoint.msgpack").is_file() and (run_dir / "checkpoint.json").is_file()
+    if not (has_checkpoint or (run_dir / "policy.msgpack").is_file()):  # committed results: the policy alone
+        info["reason"] = "no checkpoint or policy.msgpack"
         return info
     if require_complete and not info["complete"]:
         info["reason"] = "incomplete (no summary.json with \"complete\": true)"
