@@ -24,9 +24,9 @@ JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE
 test: $(STAMP)
 	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -m "not slow" -n 2
 
-# Everything, the long trainings marked slow included.
+# Everything, the long trainings marked slow included, in two workers (what CI runs).
 test-all: $(STAMP)
-	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -n 2
 
 train: $(STAMP)
 	$(VENV)/bin/wavefront-rl train $(ARGS)

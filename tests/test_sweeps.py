@@ -159,15 +159,23 @@ def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
     assert "--stop-at-steps must be" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # one or more compiled programs per sweep: minutes in all
-@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
-def test_quick_profile_runs_end_to_end(name, tmp_path):
-    assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0
-    for r in sweeps.get_sweep(name).runs:
-        summary = json.loads((tmp_path / r.name / "summary.json").read_text())
-        assert summary["complete"], r.name
-    for analysis in sweeps.get_sweep(name).analyses:
-        assert (tmp_path / "sweeps" / name / f"{analysis}.json").is_file()
+@pytest.mark.slow  # about ten compiled programs and the analyses: a few minutes
+def test_quick_profile_of_every_sweep_runs_end_to_end(tmp_path):
+    """Every named sweep's --quick profile, into one results folder as a user would run them
+    (the runs they share, such as reference, train once), then the report built from it."""
+    for name in sweeps.SWEEPS:
+        assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0, name
+        for r in sweeps.get_sweep(name).runs:
+            summary = json.loads((tmp_path / r.name / "summary.json").read_text())
+            assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
+        for analysis in sweeps.get_sweep(name).analyses:
+            data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
+            assert data["status"] in ("ok", "missing runs"), (name, analysis, data["status"])
+    # a second pass finds everything complete and trains nothing
+    planned = sweeps.run_sweep("snr", tmp_path, quick=True, progress=False, analyses=False)
+    assert {p.status for p in planned} == {"complete"}
+    assert main(["report", str(tmp_path), "--output", str(tmp_path / "reproduction.md")]) == 0
+    assert "## 5.5" in (tmp_path / "reproduction.md").read_text()
 
 
 def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
