@@ -6,6 +6,7 @@ Examples::
     wavefront-rl train --config quick --output runs/quick
     wavefront-rl train --seeds 0,1,2,3,4 --total-steps 2000000 --set snr=30 --set ppo.gamma=0.5
     wavefront-rl train --resume runs/reference
+    wavefront-rl train --agent naf --seeds 0,1,2         # off-policy, 1 M steps (docs/agents.md)
     wavefront-rl evaluate runs/reference --rms-nm 166 --screens 1000 --output eval.json
     wavefront-rl compare results/reference --estimators pd,linear,supervised,oracle --output comparison
     wavefront-rl sweep --list
@@ -36,14 +37,17 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train PPO agents (default: the paper's reference case)")
     t.add_argument("--config",
                    help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
-    t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides ppo.total_timesteps)")
+    t.add_argument("--agent", choices=("ppo", "td3", "sac", "naf"),
+                   help="the agent to train (default: the config's, else ppo; docs/agents.md)")
+    t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides total_timesteps)")
     g = t.add_mutually_exclusive_group()
     g.add_argument("--seed", type=int, help="a single seed")
     g.add_argument("--seeds", type=_seeds, help="comma-separated seeds trained together, e.g. 0,1,2,3,4")
     t.add_argument("--output", type=Path, help="run directory (default runs/<config name>)")
     t.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any [env] or [ppo] parameter, e.g. --set snr=30 --set ppo.gamma=0.5")
+                   help="override any [env] parameter or one of the agent's ([ppo] or [offpolicy]), "
+                        "e.g. --set snr=30 --set ppo.gamma=0.5")
     t.add_argument("--stop-at-steps", type=int, metavar="N",
                    help="stop (resumable) once N steps per seed are done; the learning-rate "
                         "schedule still runs to --total-steps")
@@ -129,7 +133,7 @@ def _sweep(args) -> int:
     if args.dry_run:
         planned, programs = sweeps.plan(sweep, output, args.seeds, args.total_steps, args.quick)
         for p in planned:
-            print(f"{p.run.name:28s} {p.status:9s} update {p.update:5d}/{p.cfg.ppo.num_updates}  {p.run_dir}")
+            print(f"{p.run.name:28s} {p.status:9s} update {p.update:5d}/{p.cfg.algo.num_updates}  {p.run_dir}")
         print(f"{len(programs)} program(s) to train")
         return 0
     planned = sweeps.run_sweep(args.name, output, args.seeds, args.total_steps, args.quick,
@@ -161,6 +165,7 @@ def _train(args) -> int:
     if args.resume is not None:
         given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
                                       ("--seed", args.seed), ("--seeds", args.seeds),
+                                      ("--agent", args.agent),
                                       ("--config", args.config), ("--output", args.output))
                  if v not in (None, [])]
         if given:
@@ -173,8 +178,10 @@ def _train(args) -> int:
     else:
         seeds = [args.seed] if args.seed is not None else args.seeds
         config = args.config or "reference"
-        cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps)
+        cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
         name = Path(config).stem if config.endswith(".toml") else config
+        if cfg.agent != "ppo":
+            name = f"{name}-{cfg.agent}"
         out = args.output or Path("runs") / name
         run.prepare_run_dir(out, cfg)
         summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,

@@ -8,9 +8,11 @@ already computes.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Optional
 
 import jax
+import numpy as np
 
 from .._checks import is_int, require
 
@@ -58,3 +60,90 @@ def run_updates(update: Callable[[Any], tuple[Any, dict]], state, remaining: int
         if callback is not None and callback(state, metrics) is False:
             break
     return state, history
+
+
+# --------------------------------------------------------------------------------------------
+# Members: what every agent's train state shares (seeds x numeric parameters, vmapped)
+# --------------------------------------------------------------------------------------------
+
+
+def member_list(value, n: int, cls, name: str) -> list:
+    """``value`` (one record, or one per member) as a list of ``n`` records of type ``cls``,
+    checked to share their structure (they may differ only in numeric fields)."""
+    items = list(value) if isinstance(value, (list, tuple)) else [value] * n
+    if len(items) != n:
+        raise ValueError(f"{name} must be one {cls.__name__} or one per seed ({n}), got {len(items)}")
+    for x in items:
+        if not isinstance(x, cls):
+            raise TypeError(f"{name} must be an {cls.__name__}, got {type(x).__name__}")
+    keys = {x.structure_key for x in items}
+    if len(keys) > 1:
+        a, b = sorted(keys, key=repr)[:2]
+        diff = sorted(k for (k, va), (_, vb) in zip(a, b) if va != vb)
+        raise ValueError(f"{name} of one program may differ only in numeric fields; they differ "
+                         f"in {diff} (train those as separate programs)")
+    return items
+
+
+def stack_numbers(dicts: list[dict]) -> dict:
+    """Per-member ``{name: value}`` dicts as one dict of stacked numpy arrays."""
+    return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}
+
+
+def swept_numbers(numbers: dict) -> tuple:
+    """The ``"group.name"`` numbers that differ between members."""
+    return tuple(f"{group}.{k}" for group in numbers for k, v in numbers[group].items()
+                 if np.any(v != v[0]))
+
+
+def split_seed_key(key):
+    """``(k_net, k_env, k_run)`` of a seed's root key."""
+    return jax.random.split(key, 3)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def init_member_envs(keys, env_numbers, env_params, num_envs: int):
+    """``num_envs`` fresh environments, their observations and the run key of every member
+    (leading axis members; the members' numbers traced into ``env_params``)."""
+    from ..env import core
+
+    def one(key, numbers):
+        env = env_params.with_numbers(numbers)
+        _, k_env, k_run = split_seed_key(key)
+        obs, env_state = core.reset_batch(k_env, num_envs, env)
+        return env_state, obs, k_run
+    return jax.vmap(one)(keys, env_numbers)
+
+
+def update_members(update_one: Callable, state):
+    """``update_one(member_state, t) -> (member_state, metrics)`` of every member, vmapped.
+
+    All environments of all members are at the same in-episode step ``t`` (synchronous
+    episodes) unless the members' episode lengths differ. Numbers that no member changes enter
+    the vmap unbatched, so that conditions on them (the shared auto-reset) stay real branches.
+    ``state`` needs ``numbers``, ``swept`` and ``env_state.time`` (members x environments).
+    """
+    per_member = "env.episode_length" in state.swept
+    t = state.env_state.time[:, 0] if per_member else state.env_state.time[0, 0]
+    batched = {g: {k: v for k, v in d.items() if f"{g}.{k}" in state.swept}
+               for g, d in state.numbers.items()}
+    shared = {g: {k: v[0] for k, v in d.items() if f"{g}.{k}" not in state.swept}
+              for g, d in state.numbers.items()}
+
+    def one(member, batched, t):
+        numbers = {g: {**shared[g], **batched[g]} for g in shared}
+        new_state, metrics = update_one(member.replace(numbers=numbers), t)
+        return new_state.replace(numbers=None), metrics
+
+    new_state, metrics = jax.vmap(one, in_axes=(0, 0, 0 if per_member else None))(
+        state.replace(numbers=None), batched, t)
+    return new_state.replace(numbers=state.numbers), metrics
+
+
+def evaluate_members(state):
+    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
+    if state.evaluate is None:
+        raise ValueError("this train state has no evaluate function (pass evaluate= to init)")
+    return jax.vmap(lambda p, nums: state.evaluate(p, state.env_params.with_numbers(nums),
+                                                   state.horizon))(
+        state.params, state.numbers["env"])

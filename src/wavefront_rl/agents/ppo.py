@@ -74,7 +74,8 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .loop import run_updates
+from .loop import (evaluate_members, init_member_envs, member_list, run_updates, split_seed_key,
+                   stack_numbers, swept_numbers, update_members)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -502,44 +503,11 @@ class TrainState:
         return self.update * self.cfg.batch_size
 
 
-def _split_seed_key(key):
-    """``(k_net, k_env, k_run)`` of a seed's root key."""
-    return jax.random.split(key, 3)
-
-
 def _init_networks(key, env_params: EnvParams, cfg: PPOConfig):
     """Parameters and optimiser state of one seed (eager: see :func:`orthogonal_init`)."""
-    k_net, _, _ = _split_seed_key(key)
+    k_net, _, _ = split_seed_key(key)
     params = init_params(k_net, env_params.observation_size, env_params.n_actuators, cfg)
     return params, make_optimizer(cfg).init(params)
-
-
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _init_envs(keys, env_numbers, env_params: EnvParams, cfg: PPOConfig):
-    """Environments, observations and run keys of every member (numbers traced)."""
-    def one(key, numbers):
-        env = env_params.with_numbers(numbers)
-        _, k_env, k_run = _split_seed_key(key)
-        obs, env_state = core.reset_batch(k_env, cfg.num_envs, env)
-        return env_state, obs, k_run
-    return jax.vmap(one)(keys, env_numbers)
-
-
-def _members(value, n: int, cls, name: str) -> list:
-    """``value`` (one record, or one per member) as a list of ``n`` records of type ``cls``."""
-    items = list(value) if isinstance(value, (list, tuple)) else [value] * n
-    if len(items) != n:
-        raise ValueError(f"{name} must be one {cls.__name__} or one per seed ({n}), got {len(items)}")
-    for x in items:
-        if not isinstance(x, cls):
-            raise TypeError(f"{name} must be an {cls.__name__}, got {type(x).__name__}")
-    keys = {x.structure_key for x in items}
-    if len(keys) > 1:
-        a, b = sorted(keys, key=repr)[:2]
-        diff = sorted(k for (k, va), (_, vb) in zip(a, b) if va != vb)
-        raise ValueError(f"{name} of one program may differ only in numeric fields; they differ "
-                         f"in {diff} (train those as separate programs)")
-    return items
 
 
 def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
@@ -576,18 +544,18 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
     require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
              "integers in [0, 2**32)", seeds)
     n = len(seeds)
-    envs = _members(env_params, n, EnvParams, "env_params")
+    envs = member_list(env_params, n, EnvParams, "env_params")
     envs = [e if e.action_scale_nm is not None
             else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
-    cfgs = _members(cfg, n, PPOConfig, "cfg")
+    cfgs = member_list(cfg, n, PPOConfig, "cfg")
     members = [(int(s), e, c) for s, e, c in zip(seeds, envs, cfgs)]
     require(len(set(members)) == n, "seeds", "distinct for members with the same parameters",
             seeds)
     if evaluate is not None and not callable(evaluate):
         raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
-    numbers = {"env": _stack([e.numbers() for e in envs]), "ppo": _stack([c.numbers() for c in cfgs])}
-    swept = tuple(f"{group}.{k}" for group in ("env", "ppo") for k, v in numbers[group].items()
-                  if np.any(v != v[0]))
+    numbers = {"env": stack_numbers([e.numbers() for e in envs]),
+               "ppo": stack_numbers([c.numbers() for c in cfgs])}
+    swept = swept_numbers(numbers)
     horizon = max(e.episode_length for e in envs)
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
     nets = [_init_networks(k, envs[0], c) for k, c in zip(keys, cfgs)]
@@ -595,16 +563,12 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
     # The static part holds placeholders for the numbers, so that runs differing only in
     # numbers (SNR, RMS, learning rate...) reuse one compiled update.
     static_cfg = cfgs[0].replace(**{k: getattr(PPOConfig, k) for k in NUMERIC_FIELDS})
-    env_state, obs, key = _init_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
-                                     envs[0].canonical(), static_cfg)
+    env_state, obs, key = init_member_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
+                                           envs[0].canonical(), static_cfg.num_envs)
     update = jnp.zeros((n,), jnp.int32)
     return TrainState(params, opt_state, env_state, obs, key, update,
                       jax.tree.map(jnp.asarray, numbers), envs[0].canonical(), static_cfg,
                       evaluate, swept, horizon)
-
-
-def _stack(dicts: list[dict]) -> dict:
-    return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}
 
 
 def seed_params(state: TrainState, i: int):
@@ -688,11 +652,7 @@ def member_env(state: TrainState, numbers=None) -> EnvParams:
 @jax.jit
 def evaluate(state: TrainState):
     """``state.evaluate`` of every member of a batched state (leading axis: members)."""
-    if state.evaluate is None:
-        raise ValueError("this TrainState has no evaluate function (pass evaluate= to ppo.init)")
-    return jax.vmap(lambda p, nums: state.evaluate(p, state.env_params.with_numbers(nums),
-                                                   state.horizon))(
-        state.params, state.numbers["env"])
+    return evaluate_members(state)
 
 
 # --------------------------------------------------------------------------------------------
@@ -865,24 +825,7 @@ def update(state: TrainState):
         ``explained_variance``, ``std`` (the mean policy std, action units; ``std_tiptilt`` and
         ``std_higher`` per group) and the entries of ``state.evaluate``, if any.
     """
-    # All environments of all members are at the same in-episode step (synchronous episodes),
-    # unless the members' episode lengths differ. Numbers that no member changes enter the
-    # vmap unbatched, so that conditions on them (the auto-reset) stay real branches.
-    per_member = "env.episode_length" in state.swept
-    t = state.env_state.time[:, 0] if per_member else state.env_state.time[0, 0]
-    batched = {g: {k: v for k, v in d.items() if f"{g}.{k}" in state.swept}
-               for g, d in state.numbers.items()}
-    shared = {g: {k: v[0] for k, v in d.items() if f"{g}.{k}" not in state.swept}
-              for g, d in state.numbers.items()}
-
-    def one(member, batched, t):
-        numbers = {g: {**shared[g], **batched[g]} for g in shared}
-        new_state, metrics = _update_one(member.replace(numbers=numbers), t)
-        return new_state.replace(numbers=None), metrics
-
-    new_state, metrics = jax.vmap(one, in_axes=(0, 0, 0 if per_member else None))(
-        state.replace(numbers=None), batched, t)
-    return new_state.replace(numbers=state.numbers), metrics
+    return update_members(_update_one, state)
 
 
 def train(state: TrainState, num_updates: Optional[int] = None,

@@ -165,16 +165,17 @@ def _stats(x) -> dict:
 _EPISODES: dict = {}
 
 
-def _episode_fn(p: EnvParams):
+def _episode_fn(p: EnvParams, act_fn=ppo.deterministic_action):
     """A jitted ``f(agent_params, numbers, screens, noise_key) -> end-of-episode infos`` for every
-    record with ``p``'s structure and episode length (its other numbers traced)."""
-    key = (p.structure_key, int(p.episode_length))
+    record with ``p``'s structure and episode length (its other numbers traced), acting with
+    ``act_fn(agent_params, obs)``."""
+    key = (p.structure_key, int(p.episode_length), act_fn)
     if key not in _EPISODES:
         template = p
 
         def episode(agent_params, numbers, screens, noise_key):
             env = template.with_numbers({**numbers, "episode_length": template.episode_length})
-            act = lambda obs: ppo.deterministic_action(agent_params, obs)
+            act = lambda obs: act_fn(agent_params, obs)
             info0, infos = run_episode(act, env, screens, noise_key)
             return {"strehl": infos["strehl"][-1], "strehl_initial": info0["strehl"],
                     "residual_rms_nm": infos["residual_rms_nm"][-1]}
@@ -213,7 +214,7 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
     k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
     screens = core.sample_screen(k_screen, p, (n_screens,))
     numbers = {k: v for k, v in p.numbers().items() if k != "episode_length"}
-    out = _episode_fn(p)(policy.params, numbers, screens, noise_key)
+    out = _episode_fn(p, policy.act_fn)(policy.params, numbers, screens, noise_key)
     return {k: np.asarray(v, np.float64) for k, v in out.items()}
 
 

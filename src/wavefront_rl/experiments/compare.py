@@ -74,7 +74,7 @@ def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
         n_samples = json.loads(summary.read_text()).get("timesteps")
 
     def make_policy(p, screens):
-        return ppo.deterministic_action, [pol.params for pol in policies]
+        return policies[0].act_fn, [pol.params for pol in policies]
 
     label = f"agent {Path(run_dir).name} ({len(policies)} seed{'s' if len(policies) > 1 else ''})"
     return Method(label, make_policy, n_samples), trained

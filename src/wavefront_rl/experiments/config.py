@@ -1,16 +1,22 @@
 """Run configurations: named TOML files shipped in the package, files, and overrides.
 
-A configuration has three parts::
+A configuration has these parts::
 
     seeds = [0, 1]            # trained together, vmapped in one compiled program
+    agent = "ppo"             # "ppo" (default), "td3", "sac" or "naf" (docs/agents.md)
     [env]                     # any field of wavefront_rl.env.params.EnvParams
     snr = 100.0
-    [ppo]                     # any field of wavefront_rl.agents.ppo.PPOConfig
+    [ppo]                     # PPO: any field of wavefront_rl.agents.ppo.PPOConfig
     total_timesteps = 10_000_000
+    [offpolicy]               # TD3 / SAC / NAF: any field of wavefront_rl.agents.offpolicy.OffPolicyConfig
 
-Overrides are ``key=value`` strings; ``key`` is a field name of either section (the names do not
-overlap) or ``env.key`` / ``ppo.key``, and ``value`` is read as TOML (``snr=none`` or
-``snr=None`` means noise-free).
+Only the agent's own section is used: a file's ``[ppo]`` section is ignored by a ``td3`` run
+(the shipped configurations describe the environment, and PPO's hyperparameters, for PPO), and
+the other way round; an *override* of the other agent's section is an error.
+
+Overrides are ``key=value`` strings; ``key`` is a field name of ``[env]`` or of the agent's
+section, or ``env.key`` / ``ppo.key`` / ``offpolicy.key``, and ``value`` is read as TOML
+(``snr=none`` or ``snr=None`` means noise-free).
 """
 
 from __future__ import annotations
@@ -24,11 +30,18 @@ from typing import Any
 
 import tomli_w
 
+from ..agents.offpolicy import OffPolicyConfig
 from ..agents.ppo import PPOConfig
 from ..env.params import EnvParams
 
 ENV_FIELDS = EnvParams.field_names()
 PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
+#: ``algorithm`` is named by the run's ``agent``, not set in the section.
+OFFPOLICY_FIELDS = tuple(f.name for f in dataclasses.fields(OffPolicyConfig) if f.name != "algorithm")
+#: The agents a run can train, and the section of their hyperparameters.
+AGENTS = {"ppo": "ppo", "td3": "offpolicy", "sac": "offpolicy", "naf": "offpolicy"}
+SECTION_FIELDS = {"env": ENV_FIELDS, "ppo": PPO_FIELDS, "offpolicy": OFFPOLICY_FIELDS}
+SECTION_CLASSES = {"ppo": PPOConfig, "offpolicy": OffPolicyConfig}
 
 
 def _float_fields(cls) -> frozenset[str]:
@@ -42,7 +55,11 @@ def _float_fields(cls) -> frozenset[str]:
     return frozenset(out)
 
 
-FLOAT_FIELDS = {"env": _float_fields(EnvParams), "ppo": _float_fields(PPOConfig)}
+FLOAT_FIELDS = {"env": _float_fields(EnvParams), "ppo": _float_fields(PPOConfig),
+                "offpolicy": _float_fields(OffPolicyConfig)}
+#: Fields holding tuples of integers (TOML lists).
+TUPLE_FIELDS = {"ppo": ("hidden_sizes",),
+                "offpolicy": ("critic_hidden_sizes", "actor_hidden_sizes")}
 
 
 class ConfigError(ValueError):
@@ -51,20 +68,36 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """A fully resolved run: seeds, environment and algorithm parameters."""
+    """A fully resolved run: seeds, environment, agent and its hyperparameters.
+
+    ``ppo`` holds PPO's hyperparameters (its defaults for an off-policy run, unused);
+    ``offpolicy`` those of a ``"td3"`` / ``"sac"`` run (``None`` for PPO). :attr:`algo` is the
+    one the run trains with.
+    """
 
     seeds: tuple[int, ...]
     env: EnvParams
-    ppo: PPOConfig
+    ppo: PPOConfig = PPOConfig()
+    agent: str = "ppo"
+    offpolicy: OffPolicyConfig | None = None
+
+    @property
+    def algo(self):
+        """The agent's hyperparameters: ``ppo`` or ``offpolicy``."""
+        return self.ppo if self.agent == "ppo" else self.offpolicy
 
     def to_dict(self) -> dict[str, Any]:
         # TOML has no null: an absent optional value is written as the string "none"
         env = {k: ("none" if v is None else v) for k, v in dataclasses.asdict(self.env).items()}
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
-        ppo = {k: v for k, v in dataclasses.asdict(self.ppo).items() if v is not None}
-        ppo["hidden_sizes"] = list(ppo["hidden_sizes"])
-        return {"seeds": list(self.seeds), "env": env, "ppo": ppo}
+        section = AGENTS[self.agent]
+        algo = {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(self.algo).items()
+                if v is not None and k != "algorithm"}
+        if self.agent == "ppo":  # written as before agents were added: same fingerprints
+            return {"seeds": list(self.seeds), "env": env, "ppo": algo}
+        return {"seeds": list(self.seeds), "agent": self.agent, "env": env, section: algo}
 
     def to_toml(self) -> str:
         header = ("# Fully resolved wavefront-rl run configuration (absent optional keys are None;\n"
@@ -97,27 +130,34 @@ def read_config_file(name_or_path: str) -> dict[str, Any]:
         raise ConfigError(f"config {name_or_path!r} is not valid TOML: {e}") from None
 
 
-def parse_override(item: str) -> tuple[str, str, Any]:
-    """``"snr=30"`` -> ``("env", "snr", 30)``; raises :class:`ConfigError` naming the problem."""
+def parse_override(item: str, agent: str = "ppo") -> tuple[str, str, Any]:
+    """``"snr=30"`` -> ``("env", "snr", 30)``; raises :class:`ConfigError` naming the problem.
+
+    A bare key is looked up in ``[env]``, then in the section of ``agent``'s hyperparameters."""
     if "=" not in item:
         raise ConfigError(f"override {item!r} must look like key=value")
     key, raw = (s.strip() for s in item.split("=", 1))
+    own = AGENTS.get(agent, "ppo")
     section = None
     if "." in key:
         section, key = key.split(".", 1)
-        if section not in ("env", "ppo"):
-            raise ConfigError(f"override section {section!r} must be 'env' or 'ppo'")
+        if section not in SECTION_FIELDS:
+            raise ConfigError(f"override section {section!r} must be one of "
+                              f"{', '.join(SECTION_FIELDS)}")
+        if section != "env" and section != own:
+            raise ConfigError(f"[{section}] parameters do not apply to agent {agent!r} "
+                              f"(its section is [{own}])")
     if section is None:
-        section = "env" if key in ENV_FIELDS else "ppo" if key in PPO_FIELDS else None
-    allowed = ENV_FIELDS if section == "env" else PPO_FIELDS
+        section = "env" if key in ENV_FIELDS else own if key in SECTION_FIELDS[own] else None
+    allowed = SECTION_FIELDS[section] if section else ()
     if section is None or key not in allowed:
         import difflib
 
-        other = "ppo" if section == "env" else "env"
-        if section is not None and key in (PPO_FIELDS if other == "ppo" else ENV_FIELDS):
+        other = own if section == "env" else "env"
+        if section is not None and key in SECTION_FIELDS[other]:
             raise ConfigError(f"{key!r} is a [{other}] parameter, not [{section}]: "
                               f"write {other}.{key}=... or just {key}=...")
-        close = difflib.get_close_matches(key, ENV_FIELDS + PPO_FIELDS, n=1)
+        close = difflib.get_close_matches(key, ENV_FIELDS + SECTION_FIELDS[own], n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ConfigError(f"unknown parameter {key!r}{hint}")
     if raw.lower() == "none":
@@ -130,34 +170,40 @@ def parse_override(item: str) -> tuple[str, str, Any]:
 
 
 def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
-            total_steps: int | None = None) -> RunConfig:
-    """Build and validate a :class:`RunConfig` from a raw dictionary and command-line changes."""
-    unknown = sorted(set(raw) - {"seeds", "env", "ppo"})
+            total_steps: int | None = None, agent: str | None = None) -> RunConfig:
+    """Build and validate a :class:`RunConfig` from a raw dictionary and command-line changes
+    (``agent``: the agent to train, overriding the file's ``agent`` key)."""
+    unknown = sorted(set(raw) - {"seeds", "agent", "env", "ppo", "offpolicy"})
     if unknown:
-        raise ConfigError(f"unknown config key(s) {unknown}; allowed: seeds, [env], [ppo]")
+        raise ConfigError(f"unknown config key(s) {unknown}; allowed: seeds, agent, [env], [ppo], "
+                          "[offpolicy]")
+    agent = raw.get("agent", "ppo") if agent is None else agent
+    if agent not in AGENTS:
+        raise ConfigError(f"agent must be one of {', '.join(AGENTS)}, got {agent!r}")
+    own = AGENTS[agent]
     env = dict(raw.get("env", {}))
-    ppo = dict(raw.get("ppo", {}))
-    for section, fields in (("env", env), ("ppo", ppo)):
-        allowed = ENV_FIELDS if section == "env" else PPO_FIELDS
-        bad = sorted(set(fields) - set(allowed))
+    algo = dict(raw.get(own, {}))
+    for section, fields in (("env", env), (own, algo)):
+        bad = sorted(set(fields) - set(SECTION_FIELDS[section]))
         if bad:
             raise ConfigError(f"unknown [{section}] parameter(s) {bad}")
     for item in overrides:
-        section, key, value = parse_override(item)
-        (env if section == "env" else ppo)[key] = value
+        section, key, value = parse_override(item, agent)
+        (env if section == "env" else algo)[key] = value
     # TOML has no null: "none" (any case) in either section means an absent optional value
-    env, ppo = ({k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in d.items()}
-                for d in (env, ppo))
+    env, algo = ({k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in d.items()}
+                 for d in (env, algo))
     if total_steps is not None:
-        ppo["total_timesteps"] = total_steps
-    if "hidden_sizes" in ppo:
-        h = ppo["hidden_sizes"]
-        if not isinstance(h, (list, tuple)) or not h or not all(
-                isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in h):
-            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, e.g. "
-                              f"[64, 64], got {h!r}")
-        ppo["hidden_sizes"] = tuple(h)
-    for section, d in (("env", env), ("ppo", ppo)):
+        algo["total_timesteps"] = total_steps
+    for name in TUPLE_FIELDS[own]:
+        if name in algo:
+            h = algo[name]
+            if not isinstance(h, (list, tuple)) or not h or not all(
+                    isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in h):
+                raise ConfigError(f"{name} must be a non-empty list of integers >= 1, e.g. "
+                                  f"[64, 64], got {h!r}")
+            algo[name] = tuple(h)
+    for section, d in (("env", env), (own, algo)):
         for k in FLOAT_FIELDS[section]:
             if isinstance(d.get(k), int) and not isinstance(d.get(k), bool):
                 d[k] = float(d[k])
@@ -171,6 +217,9 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         # or psd_exponent later cannot silently change it, and config.toml shows it.
         if env_params.action_scale_nm is None:
             env_params = env_params.replace(action_scale_nm=env_params.resolved_action_scale_nm)
-        return RunConfig(tuple(seeds), env_params, PPOConfig(**ppo))
+        if agent == "ppo":
+            return RunConfig(tuple(seeds), env_params, PPOConfig(**algo))
+        return RunConfig(tuple(seeds), env_params, agent=agent,
+                         offpolicy=OffPolicyConfig(algorithm=agent, **algo))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..agents import ppo
+from ..agents import offpolicy, ppo
 from ..env import core
 from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
 from ..env.params import EnvParams
@@ -28,16 +28,22 @@ from .config import ConfigError
 class Policy:
     """A trained deterministic policy (the actor's mean action) and the parameters it was trained on."""
 
-    def __init__(self, params, env_params: EnvParams, seed: int | None = None):
+    def __init__(self, params, env_params: EnvParams, seed: int | None = None,
+                 agent: str = "ppo", agent_config=None):
         self.params = params
         self.env_params = env_params
         self.seed = seed
-        self._act = jax.jit(ppo.deterministic_action)
+        self.agent = agent
+        #: ``act_fn(params, obs) -> action in [-1, 1]``: the agent's deterministic action, a
+        #: pure (hashable) function to jit or trace.
+        self.act_fn = (ppo.deterministic_action if agent == "ppo"
+                       else offpolicy.policy_function(agent_config))
+        self._act = jax.jit(self.act_fn)
         # For one observation at a time a numpy forward pass avoids JAX's dispatch cost (the
-        # latency a testbed sees); it is the same tanh MLP, in float32.
+        # latency a testbed sees); it is PPO's tanh MLP, in float32 (other agents: jitted).
         actor = params["actor"]
-        self._layers = [(np.asarray(actor[f"Dense_{i}"]["kernel"]), np.asarray(actor[f"Dense_{i}"]["bias"]))
-                        for i in range(len(actor))]
+        self._layers = ([(np.asarray(actor[f"Dense_{i}"]["kernel"]), np.asarray(actor[f"Dense_{i}"]["bias"]))
+                         for i in range(len(actor))] if agent == "ppo" else None)
 
     @property
     def action_scale_nm(self) -> float:
@@ -61,6 +67,8 @@ class Policy:
     def __call__(self, in_focus, diversity, previous_command) -> np.ndarray:
         """Next DM command in action units ``[-1, 1]^n_actuators``."""
         x = self.observation(in_focus, diversity, previous_command)
+        if self._layers is None:
+            return np.asarray(self._act(self.params, jnp.asarray(x[None], jnp.float32)))[0]
         for i, (w, b) in enumerate(self._layers):
             x = x @ w + b
             if i < len(self._layers) - 1:
@@ -87,7 +95,7 @@ def load_policies(run_dir) -> list[Policy]:
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
     params = load_policy_params(run_dir, cfg)
-    return [Policy(jax.tree.map(lambda x: x[i], params), cfg.env, seed)
+    return [Policy(jax.tree.map(lambda x: x[i], params), cfg.env, seed, cfg.agent, cfg.offpolicy)
             for i, seed in enumerate(cfg.seeds)]
 
 
@@ -99,9 +107,9 @@ def load_policy(run_dir, seed_index: int = 0) -> Policy:
     return policies[seed_index]
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
-def _episode(params, env_params: EnvParams, screens, noise_key):
-    return run_episode(lambda obs: ppo.deterministic_action(params, obs), env_params, screens, noise_key)
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _episode(act_fn, params, env_params: EnvParams, screens, noise_key):
+    return run_episode(lambda obs: act_fn(params, obs), env_params, screens, noise_key)
 
 
 def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
@@ -127,7 +135,7 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
             raise ConfigError(f"screens must be an integer >= 1, got {n_screens!r}")
         k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
         screens = core.sample_screen(k_screen, p, (n_screens,))
-    info0, infos = _episode(policy.params, p, screens, noise_key)
+    info0, infos = _episode(policy.act_fn, policy.params, p, screens, noise_key)
     sr = np.asarray(infos["strehl"])
     out = {
         "n_screens": int(sr.shape[1]),

@@ -41,11 +41,15 @@ import jax
 import numpy as np
 
 from .. import __version__
-from ..agents import ppo
+from ..agents import offpolicy, ppo
 from ..env.benchmark import benchmark_evaluator, summary_stats
 from .config import ConfigError, RunConfig, read_config_file, resolve
 
 CHECKPOINT_FORMAT = "wavefront-rl/ppo-checkpoint/1"
+#: Checkpoint format of each agent (PPO's is the one runs have always written).
+CHECKPOINT_FORMATS = {"ppo": CHECKPOINT_FORMAT, "td3": "wavefront-rl/offpolicy-checkpoint/1",
+                      "sac": "wavefront-rl/offpolicy-checkpoint/1",
+                      "naf": "wavefront-rl/offpolicy-checkpoint/1"}
 #: Columns of ``metrics.csv``. ``bench_*``: the deterministic policy on the 100 benchmark
 #: screens (:func:`wavefront_rl.env.benchmark.benchmark_metrics`), the Strehl under the run's
 #: ``strehl_definition`` and, as ``bench_strehl_on_axis_mean`` / ``bench_strehl_peak_mean``,
@@ -61,6 +65,29 @@ CSV_COLUMNS = (
     "clip_fraction", "learning_rate", "std", "std_tiptilt", "std_higher",
     "minibatch_steps",
 )
+#: Columns of ``metrics.csv`` for the off-policy agents (``td3``, ``sac``, ``naf``): the same
+#: benchmark and training columns, then their own (see :func:`wavefront_rl.agents.offpolicy.update`).
+OFFPOLICY_CSV_COLUMNS = CSV_COLUMNS[:18] + (
+    "critic_loss", "critic_error_fresh", "q_mean", "actor_loss", "entropy", "temperature",
+    "exploration_std", "critic_learning_rate", "actor_learning_rate", "gradient_steps",
+)
+
+
+def agent_module(cfg: RunConfig):
+    """The module that trains ``cfg.agent``: :mod:`~wavefront_rl.agents.ppo` or
+    :mod:`~wavefront_rl.agents.offpolicy` (same ``init`` / ``update`` / ``train`` interface)."""
+    return ppo if cfg.agent == "ppo" else offpolicy
+
+
+def policy_function(cfg: RunConfig):
+    """``policy(params, obs) -> action`` of the run's agent (hashable; what the benchmark runs):
+    PPO's unclipped mean, which the environment clips, or the off-policy deterministic action."""
+    return ppo.policy_mean if cfg.agent == "ppo" else offpolicy.policy_function(cfg.offpolicy)
+
+
+def csv_columns(cfg: RunConfig) -> tuple:
+    """The ``metrics.csv`` columns of the run's agent."""
+    return CSV_COLUMNS if cfg.agent == "ppo" else OFFPOLICY_CSV_COLUMNS
 
 
 def fingerprint(cfg: RunConfig) -> str:
@@ -77,11 +104,11 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: Path, state: ppo.TrainState, cfg: RunConfig,
+def save_checkpoint(run_dir: Path, state, cfg: RunConfig,
                     checkpoint_every: int | None = None) -> None:
     """Write the train state atomically, then its description (``checkpoint.json``)."""
     _atomic_write(run_dir / "checkpoint.msgpack", flax.serialization.to_bytes(state))
-    meta = {"format": CHECKPOINT_FORMAT, "update": int(np.asarray(state.update).max()),
+    meta = {"format": CHECKPOINT_FORMATS[cfg.agent], "update": int(np.asarray(state.update).max()),
             "fingerprint": _file_fingerprint(run_dir) or fingerprint(cfg), "version": __version__,
             "action_scale_nm": cfg.env.resolved_action_scale_nm,
             "strehl_definition": cfg.env.strehl_definition}
@@ -113,10 +140,10 @@ def _file_fingerprint(run_dir: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
 
 
-def init_state(cfg: RunConfig) -> ppo.TrainState:
+def init_state(cfg: RunConfig):
     """A fresh train state of a run, scored on the paper's benchmark after every update."""
-    return ppo.init(list(cfg.seeds), cfg.env, cfg.ppo,
-                    evaluate=benchmark_evaluator(ppo.policy_mean, cfg.env.canonical()))
+    return agent_module(cfg).init(list(cfg.seeds), cfg.env, cfg.algo,
+                                  evaluate=benchmark_evaluator(policy_function(cfg), cfg.env.canonical()))
 
 
 def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
@@ -129,9 +156,10 @@ def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ConfigError(f"{meta_path} is corrupt") from None
-    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMATS[cfg.agent]:
         fmt = meta.get("format") if isinstance(meta, dict) else None
-        raise ConfigError(f"{ckpt} is not a wavefront-rl PPO checkpoint (format {fmt!r})")
+        raise ConfigError(f"{ckpt} is not a wavefront-rl {cfg.agent.upper()} checkpoint "
+                          f"(format {fmt!r})")
     # A checkpoint belongs to the config.toml beside it: the fingerprint is that of the file as
     # the run wrote it, which also holds for runs written by an older version of to_toml.
     if meta.get("fingerprint") not in {fingerprint(cfg), _file_fingerprint(run_dir)}:
@@ -141,7 +169,7 @@ def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
     return meta
 
 
-def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
+def load_checkpoint(run_dir: Path, cfg: RunConfig):
     """Restore the whole train state, checking that it belongs to this run (to resume it)."""
     meta = read_checkpoint_meta(run_dir, cfg)
     ckpt = run_dir / "checkpoint.msgpack"
@@ -160,13 +188,14 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig) -> ppo.TrainState:
 
 
 POLICY_FORMAT = "wavefront-rl/ppo-policy/1"
+POLICY_FORMATS = {"ppo": POLICY_FORMAT, **{a: "wavefront-rl/offpolicy-policy/1" for a in ("td3", "sac", "naf")}}
 
 
-def save_policy(run_dir: Path, state: ppo.TrainState, cfg: RunConfig) -> None:
+def save_policy(run_dir: Path, state, cfg: RunConfig) -> None:
     """Write ``policy.msgpack``: the policy parameters of every seed with the update and config
     fingerprint, about 0.1 MB against the checkpoint's megabytes (what a committed result
     keeps; :func:`load_policy_params` reads it when there is no checkpoint)."""
-    blob = {"format": POLICY_FORMAT, "update": int(np.asarray(state.update).max()),
+    blob = {"format": POLICY_FORMATS[cfg.agent], "update": int(np.asarray(state.update).max()),
             "fingerprint": _file_fingerprint(run_dir) or fingerprint(cfg),
             "params": jax.tree.map(np.asarray, state.params)}
     _atomic_write(run_dir / "policy.msgpack", flax.serialization.msgpack_serialize(blob))
@@ -181,10 +210,20 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
     and no compilation.
     """
     ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
+    if ckpt.is_file() and policy.is_file() and cfg.agent != "ppo":
+        # an off-policy checkpoint holds the replay buffer (hundreds of MB): read the policy
+        # file instead when it is that of the checkpoint's update
+        try:
+            same = (flax.serialization.msgpack_restore(policy.read_bytes()).get("update")
+                    == read_checkpoint_meta(run_dir, cfg)["update"])
+        except Exception:
+            same = False
+        if same:
+            ckpt = run_dir / "checkpoint.msgpack.unused"
     if not ckpt.is_file() and policy.is_file():
         try:
             raw = flax.serialization.msgpack_restore(policy.read_bytes())
-            ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMAT
+            ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMATS[cfg.agent]
         except Exception:
             ok = False
         if not ok:
@@ -203,23 +242,44 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
             raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
     try:
         params, update = raw["params"], np.asarray(raw["update"])
-        n, obs, act = len(cfg.seeds), cfg.env.observation_size, cfg.env.n_actuators
-        sizes = (obs, *cfg.ppo.hidden_sizes)
-        for net, out in (("actor", act), ("critic", 1)):
-            layers = [params[net][f"Dense_{i}"] for i in range(len(sizes))]
-            for i, layer in enumerate(layers):
-                width = sizes[i + 1] if i + 1 < len(sizes) else out
-                ok = (np.shape(layer["kernel"]) == (n, sizes[i], width)
-                      and np.shape(layer["bias"]) == (n, width))
-                if not ok:
-                    raise ValueError(f"{net} layer {i} shape")
-        if np.shape(params["log_std"]) != (n, act):
-            raise ValueError("log_std shape")
+        if cfg.agent != "ppo":
+            params = _checked_offpolicy_params(params, cfg)
+        else:
+            _check_ppo_params(params, cfg)
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
         raise ConfigError(f"{path} is corrupt or does not match the run ({type(e).__name__}: {e})") from None
     if int(update.max()) != meta["update"]:
         raise ConfigError(f"{path} does not match checkpoint.json (update counter differs)")
     return jax.tree.map(np.asarray, params)
+
+
+def _checked_offpolicy_params(params, cfg: RunConfig):
+    """``params`` read from a file, in the structure and shapes of the run's off-policy agent
+    (``ValueError`` otherwise)."""
+    n, obs, act = len(cfg.seeds), cfg.env.observation_size, cfg.env.n_actuators
+    template = jax.eval_shape(jax.vmap(lambda k: offpolicy.init_params(k, obs, act, cfg.offpolicy)),
+                              jax.numpy.zeros((n, 2), jax.numpy.uint32))
+    restored = flax.serialization.from_state_dict(template, params)
+    for want, got in zip(jax.tree.leaves(template), jax.tree.leaves(restored)):
+        if tuple(want.shape) != tuple(np.shape(got)):
+            raise ValueError(f"a parameter has shape {np.shape(got)}, expected {want.shape}")
+    return restored
+
+
+def _check_ppo_params(params, cfg: RunConfig) -> None:
+    """``ValueError`` unless ``params`` has the shapes of the run's PPO networks."""
+    n, obs, act = len(cfg.seeds), cfg.env.observation_size, cfg.env.n_actuators
+    sizes = (obs, *cfg.ppo.hidden_sizes)
+    for net, out in (("actor", act), ("critic", 1)):
+        layers = [params[net][f"Dense_{i}"] for i in range(len(sizes))]
+        for i, layer in enumerate(layers):
+            width = sizes[i + 1] if i + 1 < len(sizes) else out
+            ok = (np.shape(layer["kernel"]) == (n, sizes[i], width)
+                  and np.shape(layer["bias"]) == (n, width))
+            if not ok:
+                raise ValueError(f"{net} layer {i} shape")
+    if np.shape(params["log_std"]) != (n, act):
+        raise ValueError("log_std shape")
 
 
 #: Metrics that are legitimately undefined for some configurations (no mode beyond tip/tilt);
@@ -231,12 +291,13 @@ class TrainingDiverged(ConfigError):
     """A metric became NaN or infinite: the run stops, keeping its last finite checkpoint."""
 
 
-def metrics_rows(metrics: dict, seeds, update: int, wall_s: float) -> list[dict]:
+def metrics_rows(metrics: dict, seeds, update: int, wall_s: float,
+                 columns: tuple = CSV_COLUMNS) -> list[dict]:
     """One ``metrics.csv`` row per seed; :class:`TrainingDiverged` on a non-finite metric."""
     rows = []
     for i, seed in enumerate(seeds):
         row = {"update": update, "seed": seed, "wall_s": f"{wall_s:.3f}"}
-        for k in CSV_COLUMNS[3:]:
+        for k in columns[3:]:
             if k != "wall_s":
                 x = float(np.asarray(metrics[k])[i])
                 if not np.isfinite(x):
@@ -296,11 +357,11 @@ def prepare_run_dir(output: Path, cfg: RunConfig) -> None:
 class _TensorBoard:
     """One TensorBoard writer per seed under ``run_dir/tensorboard``."""
 
-    SCALARS = tuple(c for c in CSV_COLUMNS if c not in ("update", "seed", "timesteps", "wall_s"))
-
-    def __init__(self, run_dir: Path, seeds, purge_step: int | None = None):
+    def __init__(self, run_dir: Path, seeds, purge_step: int | None = None,
+                 columns: tuple = CSV_COLUMNS):
         from tensorboardX import SummaryWriter
 
+        self.SCALARS = tuple(c for c in columns if c not in ("update", "seed", "timesteps", "wall_s"))
         self.writers = [SummaryWriter(str(run_dir / "tensorboard" / f"seed_{s}"), purge_step=purge_step)
                         for s in seeds]
 
@@ -342,10 +403,10 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
 def program_key(cfg: RunConfig) -> tuple:
     """Runs with equal keys can train side by side in one compiled program (:func:`train_runs`):
     they differ only in numbers the program traces (SNR, RMS, episode length, learning rate...)."""
-    return (cfg.env.structure_key, cfg.ppo.structure_key)
+    return (cfg.env.structure_key, cfg.agent, cfg.algo.structure_key)
 
 
-def _concat_states(template: ppo.TrainState, states: list) -> ppo.TrainState:
+def _concat_states(template, states: list):
     """The leaves of per-run states joined along the member axis, in ``template``'s structure."""
     leaves = [jax.tree.leaves(s) for s in states]
     joined = [np.concatenate([np.asarray(x) for x in xs]) for xs in zip(*leaves)]
@@ -379,13 +440,14 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
         except ImportError:
             raise ConfigError("TensorBoard logging needs tensorboardX: "
                               "pip install 'wavefront-rl[tensorboard]'") from None
-    ppo_cfg = runs[0][0].ppo
+    cfg0 = runs[0][0]
+    ppo_cfg, agent, columns = cfg0.algo, agent_module(cfg0), csv_columns(cfg0)
     seeds = [s for cfg, _ in runs for s in cfg.seeds]
     bounds = np.cumsum([0] + [len(cfg.seeds) for cfg, _ in runs])
     # built on the numbers' placeholders: the member's own numbers are traced in
-    evaluate = benchmark_evaluator(ppo.policy_mean, runs[0][0].env.canonical())
-    fresh = ppo.init(seeds, [cfg.env for cfg, _ in runs for _ in cfg.seeds],
-                     [cfg.ppo for cfg, _ in runs for _ in cfg.seeds], evaluate=evaluate)
+    evaluate = benchmark_evaluator(policy_function(cfg0), cfg0.env.canonical())
+    fresh = agent.init(seeds, [cfg.env for cfg, _ in runs for _ in cfg.seeds],
+                       [cfg.algo for cfg, _ in runs for _ in cfg.seeds], evaluate=evaluate)
     has_ckpt = [(d / "checkpoint.msgpack").is_file() or (d / "checkpoint.json").is_file()
                 for _, d in runs]
     if resume and any(has_ckpt):
@@ -412,14 +474,14 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     for (_, d), rows in zip(runs, rows_of):
         try:
             with open(d / "metrics.csv", "w", newline="") as f:
-                writer = csv.DictWriter(f, CSV_COLUMNS)
+                writer = csv.DictWriter(f, columns)
                 writer.writeheader()
                 writer.writerows(rows)
         except OSError as e:
             raise ConfigError(f"cannot write {d / 'metrics.csv'}: {e.strerror or e}") from None
     total = ppo_cfg.num_updates
     for cfg, d in runs:
-        print(f"{d}: {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
+        print(f"{d}: {cfg.agent.upper()}, {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
               f"per unit, Strehl {cfg.env.strehl_definition}, from update {done} of {total}", file=sys.stderr)
     if len(runs) > 1:
         print(f"{len(runs)} runs ({len(seeds)} members) in one program; traced numbers that differ: "
@@ -440,7 +502,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
 
     old = signal.signal(signal.SIGTERM, on_signal)
     csv_files = [open(d / "metrics.csv", "a", newline="") for _, d in runs]
-    writers = [csv.DictWriter(f, CSV_COLUMNS) for f in csv_files]
+    writers = [csv.DictWriter(f, columns) for f in csv_files]
     interrupted = False
     tbs = []
     if progress:
@@ -454,7 +516,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
         wall = wall0 + time.perf_counter() - t_start
         for i, (cfg, _) in enumerate(runs):
             part = {k: np.asarray(v)[bounds[i]:bounds[i + 1]] for k, v in metrics.items()}
-            rows = metrics_rows(part, cfg.seeds, u, wall)
+            rows = metrics_rows(part, cfg.seeds, u, wall, columns)
             writers[i].writerows(rows)
             csv_files[i].flush()
             if tbs:
@@ -478,12 +540,12 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     try:
         if tensorboard:  # events after the checkpoint are purged, like the CSV rows
             purge = done * ppo_cfg.batch_size + 1 if done else None
-            tbs = [_TensorBoard(d, cfg.seeds, purge_step=purge) for cfg, d in runs]
+            tbs = [_TensorBoard(d, cfg.seeds, purge_step=purge, columns=columns) for cfg, d in runs]
         todo = total - done if max_updates is None else min(total - done, max_updates)
         if stop_at_timesteps is not None:
             todo = min(todo, max(-(-stop_at_timesteps // ppo_cfg.batch_size) - done, 0))
-        # ppo.train keeps the next update in flight while this host-side callback runs
-        ppo.train(state, num_updates=todo, callback=on_update)
+        # train keeps the next update in flight while this host-side callback runs
+        agent.train(state, num_updates=todo, callback=on_update)
     except (KeyboardInterrupt, _Interrupted):
         interrupted = True
     except TrainingDiverged as e:
@@ -553,8 +615,9 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
     summary = {
         "updates": last_update,
         "timesteps": int(final[0]["timesteps"]) if final else 0,
-        "total_timesteps": cfg.ppo.total_timesteps,
-        "complete": last_update >= cfg.ppo.num_updates,
+        "total_timesteps": cfg.algo.total_timesteps,
+        "complete": last_update >= cfg.algo.num_updates,
+        "agent": cfg.agent,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "action_scale_nm": cfg.env.resolved_action_scale_nm,

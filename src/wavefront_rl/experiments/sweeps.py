@@ -215,7 +215,7 @@ def run_status(cfg: RunConfig, run_dir: Path) -> tuple[str, int]:
     if summary.is_file():
         try:
             if json.loads(summary.read_text()).get("complete"):
-                return "complete", cfg.ppo.num_updates
+                return "complete", cfg.algo.num_updates
         except json.JSONDecodeError:
             pass
     if (run_dir / "checkpoint.json").is_file():

@@ -1,0 +1,837 @@
+"""Sample-efficient off-policy actor-critics for the gamma = 0 problem (TD3- and SAC-style).
+
+With ``gamma = 0`` (the paper's choice) every step is a contextual bandit: the best action
+maximises the immediate reward, so the critic ``Q(o, a) = E[r | o, a]`` is a plain regression of
+the reward, with no bootstrapping, no target networks and no overestimation feedback loop. What
+makes these agents sample-efficient against PPO is that every transition is kept in a replay
+buffer and reused many times (the replay ratio ``gradient_steps * minibatch_size / num_envs``,
+about 10 by default), and that the actor follows the critic's action gradient instead of a
+likelihood-ratio estimate.
+
+Two families (``algorithm``):
+
+``"td3"``
+    Deterministic actor ``a = mu(o)`` (tanh output), Gaussian exploration noise of fixed std
+    ``exploration_std`` (action units), trained by the deterministic policy gradient: maximise
+    the critic ensemble's value at ``(o, mu(o))``, one actor step every ``policy_delay`` critic
+    steps (Fujimoto et al. 2018, TD3; its target networks and target-policy smoothing only serve
+    the bootstrap and are left out).
+``"sac"``
+    Stochastic tanh-squashed Gaussian actor, entropy-regularised, with the temperature tuned to
+    a target entropy (Haarnoja et al. 2018, SAC v2); the evaluation action is ``tanh(mean)``.
+    Exploration is learned instead of set.
+
+Both use an ensemble of ``n_critics`` layer-normalised MLP critics (layer normalisation keeps
+high replay ratios stable: Ball et al. 2023, Hiraoka et al. 2022, DroQ) whose mean (or min,
+``critic_reduce``) the actor maximises, observation preprocessing (square root or log of the
+intensities, running normalisation) and an MLP or small CNN encoder.
+
+One :func:`update` is ``steps_per_update`` iterations of: one step of the ``num_envs``
+environments with the exploring policy, the transitions added to the buffer, then
+``gradient_steps`` critic steps and ``gradient_steps / policy_delay`` actor steps on minibatches
+drawn from the buffer; then the evaluation the caller passed to :func:`init` (the paper's
+benchmark, in a training run). It is one jit-compiled XLA program (``lax.scan`` over
+iterations and gradient steps), ``vmap``-ed over members (seeds x numeric parameters) exactly as
+:mod:`wavefront_rl.agents.ppo`, whose :class:`~wavefront_rl.agents.ppo.TrainState` interface
+this module's mirrors (``update``, ``params``, ``numbers``, ``swept``, ``cfg.batch_size``...).
+
+The agent learns only from observations and rewards, through the same environment functions
+as PPO, so it can train through the Gymnasium interface against a real instrument too (slowly:
+one gradient step per few frames).
+
+Typical use::
+
+    from wavefront_rl.agents import offpolicy
+    from wavefront_rl.env.benchmark import benchmark_evaluator
+    from wavefront_rl.env.params import EnvParams
+
+    cfg = offpolicy.OffPolicyConfig(algorithm="td3")
+    env = EnvParams()
+    state = offpolicy.init([0, 1, 2], env, cfg,
+                           evaluate=benchmark_evaluator(offpolicy.policy_function(cfg, env), env))
+    state, history = offpolicy.train(state)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable, Optional, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from .._checks import is_int, is_real, require, to_python_scalars
+from . import replay
+from .loop import (evaluate_members, init_member_envs, member_list, run_updates, split_seed_key,
+                   stack_numbers, swept_numbers, update_members)
+from ..env import core
+from ..env.params import EnvParams
+
+ALGORITHMS = ("td3", "sac", "naf")
+REWARD_TRANSFORMS = ("identity", "log_strehl")
+OBS_TRANSFORMS = ("identity", "sqrt", "log")
+ENCODERS = ("mlp", "cnn")
+CRITIC_REDUCTIONS = ("mean", "min")
+LR_SCHEDULES = ("constant", "linear")
+#: OffPolicyConfig fields that are only numbers: traced, so members of one program may differ.
+NUMERIC_FIELDS = ("critic_learning_rate", "actor_learning_rate", "exploration_std")
+#: Floor of the log transform, in units of the channel's normalisation peak.
+LOG_FLOOR = 1e-3
+#: Floor of the Strehl ratio read back from the reward by the ``log_strehl`` transform.
+STREHL_FLOOR = 1e-3
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class OffPolicyConfig:
+    """Hyperparameters of the off-policy agents (defaults: tuned on the reference problem,
+    see docs/agents.md).
+
+    Parameters
+    ----------
+    algorithm : {"td3", "sac"}
+        Deterministic policy gradient with fixed exploration noise, or entropy-regularised
+        stochastic actor with a learned temperature.
+    num_envs : int
+        Environments per seed, stepped together. Default 100.
+    steps_per_update : int
+        Iterations (one step of every environment, then the gradient steps) per
+        :func:`update`, i.e. per row of ``metrics.csv``. Default 100, so an update is
+        ``num_envs * steps_per_update = 10 000`` environment steps.
+    gradient_steps : int
+        Critic steps per iteration (per ``num_envs`` new transitions). Default 8.
+    policy_delay : int
+        Critic steps per actor step; must divide ``gradient_steps``. Default 2.
+    minibatch_size : int
+        Transitions per gradient step. Default 256.
+    buffer_size : int
+        Replay capacity in transitions (the oldest are overwritten). Default 100 000.
+    learning_starts : int
+        Environment steps collected before the first gradient step. Default 2 000.
+    critic_learning_rate, actor_learning_rate : float
+        Adam learning rates (the temperature uses the actor's). Default 3e-4 both.
+    lr_schedule : {"constant", "linear"}
+        ``"linear"`` decays both rates to 0 at ``total_timesteps``. Default "linear".
+    critic_hidden_sizes, actor_hidden_sizes : tuple of int
+        Hidden widths (ReLU). Default ``(256, 256)`` both.
+    n_critics : int
+        Critics in the ensemble (independent inits, same minibatches). Default 2.
+    critic_reduce : {"mean", "min"}
+        How the actor combines the ensemble. Default "mean" (no bootstrap to bias).
+    critic_layer_norm : bool
+        LayerNorm after every hidden layer of the critics. Default True.
+    exploration_std : float
+        TD3: std of the Gaussian action noise, action units (the DM scale is
+        ``action_scale_nm`` nm per unit). Default 0.05.
+    target_entropy : float or None
+        SAC: target entropy per action dimension (nats); None: ``-1`` per dimension, the usual
+        ``-n_actions``. Lower asks for a narrower policy.
+    init_temperature : float
+        SAC: initial entropy temperature ``alpha``. Default 0.01.
+    obs_transform : {"identity", "sqrt", "log"}
+        Applied to the image pixels before normalisation: ``sign(x) sqrt(|x|)``, or
+        ``log10(max(x, 1e-3))`` (intensities are in units of the unaberrated peak).
+        Default "sqrt".
+    normalize_observations : bool
+        Running mean / std normalisation of the (transformed) observation, updated from the
+        training observations, clipped to +-10 std. Default True.
+    normalize_rewards : bool
+        Fit the critics to the reward standardised by its running mean and std (the argmax
+        is unchanged). Early rewards all lie near -1 (SR ~ 0.01 at 125 nm) and differ by a few
+        thousandths, below an unscaled critic's error; PPO gets the same effect from its
+        per-minibatch advantage normalisation. Default True.
+    residual_actor : bool
+        The actor outputs a change of the previous command (the last entries of the
+        observation) instead of the command itself: ``mu = tanh(atanh(0.999 prev) + net(o))``.
+        Keeping the command then costs nothing and the network learns only the correction
+        from the images. Default True.
+    reward_transform : {"identity", "log_strehl"}
+        ``"log_strehl"``: the critics regress ``ln SR`` with ``SR = 1 - (-r)^(5/2)`` (the
+        inverse of the environment's reward, floored at 1e-3), which the Marechal
+        approximation ``SR ~ exp(-phase variance)`` makes a quadratic function of the command:
+        the shape NAF's critic assumes. Uses the reward only. Default "identity".
+    encoder : {"mlp", "cnn"}
+        ``"cnn"``: two 3x3 convolutions (16 and 32 channels, the second with stride 2) over the
+        two images before the MLP, for actor and critic alike. Default "mlp".
+    total_timesteps : int
+        Environment steps per seed. Default 1 000 000.
+    """
+
+    algorithm: str = "td3"
+    num_envs: int = 100
+    steps_per_update: int = 100
+    gradient_steps: int = 8
+    policy_delay: int = 2
+    minibatch_size: int = 256
+    buffer_size: int = 100_000
+    learning_starts: int = 2_000
+    critic_learning_rate: float = 3e-4
+    actor_learning_rate: float = 3e-4
+    lr_schedule: str = "linear"
+    critic_hidden_sizes: tuple[int, ...] = (256, 256)
+    actor_hidden_sizes: tuple[int, ...] = (256, 256)
+    n_critics: int = 2
+    critic_reduce: str = "mean"
+    critic_layer_norm: bool = True
+    exploration_std: float = 0.05
+    target_entropy: Optional[float] = None
+    init_temperature: float = 0.01
+    obs_transform: str = "sqrt"
+    normalize_observations: bool = True
+    normalize_rewards: bool = True
+    residual_actor: bool = True
+    reward_transform: str = "identity"
+    encoder: str = "mlp"
+    total_timesteps: int = 1_000_000
+
+    def __post_init__(self):
+        for name in ("critic_hidden_sizes", "actor_hidden_sizes"):
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+        to_python_scalars(self)
+        _validate_config(self)
+
+    def replace(self, **changes) -> "OffPolicyConfig":
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def batch_size(self) -> int:
+        """Environment steps per update, ``num_envs * steps_per_update``."""
+        return self.num_envs * self.steps_per_update
+
+    @property
+    def num_updates(self) -> int:
+        """Updates of a full training, ``ceil(total_timesteps / batch_size)``."""
+        return -(-self.total_timesteps // self.batch_size)
+
+    @property
+    def replay_ratio(self) -> float:
+        """Times each transition is drawn on average, ``gradient_steps * minibatch_size / num_envs``."""
+        return self.gradient_steps * self.minibatch_size / self.num_envs
+
+    def numbers(self) -> dict:
+        """The :data:`NUMERIC_FIELDS` as float32 numpy scalars (traced by the trainer)."""
+        return {k: np.asarray(getattr(self, k), np.float32) for k in NUMERIC_FIELDS}
+
+    @property
+    def structure_key(self) -> tuple:
+        """Every field but the numeric ones: configs with the same key share a program."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in NUMERIC_FIELDS)
+
+
+def _validate_config(c: OffPolicyConfig) -> None:
+    """Raise ``ValueError`` naming the first bad parameter and its allowed range."""
+    require(c.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}", c.algorithm)
+    for name in ("num_envs", "steps_per_update", "gradient_steps", "policy_delay", "n_critics"):
+        v = getattr(c, name)
+        require(is_int(v) and v >= 1, name, "an integer >= 1", v)
+    require(c.gradient_steps % c.policy_delay == 0, "policy_delay",
+            f"a divisor of gradient_steps = {c.gradient_steps}", c.policy_delay)
+    require(is_int(c.minibatch_size) and c.minibatch_size >= 1, "minibatch_size",
+            "an integer >= 1", c.minibatch_size)
+    require(is_int(c.buffer_size) and c.buffer_size >= c.num_envs, "buffer_size",
+            f"an integer >= num_envs = {c.num_envs}", c.buffer_size)
+    require(is_int(c.learning_starts) and 0 <= c.learning_starts <= c.buffer_size,
+            "learning_starts", f"an integer in [0, buffer_size = {c.buffer_size}]",
+            c.learning_starts)
+    for name in ("critic_learning_rate", "actor_learning_rate"):
+        v = getattr(c, name)
+        require(is_real(v) and 0 < v < 1, name, "a number in (0, 1)", v)
+    require(c.lr_schedule in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}",
+            c.lr_schedule)
+    for name in ("critic_hidden_sizes", "actor_hidden_sizes"):
+        v = getattr(c, name)
+        require(isinstance(v, tuple) and len(v) >= 1 and all(is_int(h) and h >= 1 for h in v),
+                name, "a non-empty tuple of integers >= 1", v)
+    require(c.critic_reduce in CRITIC_REDUCTIONS, "critic_reduce",
+            f"one of {CRITIC_REDUCTIONS}", c.critic_reduce)
+    require(isinstance(c.critic_layer_norm, bool), "critic_layer_norm", "a bool",
+            c.critic_layer_norm)
+    require(is_real(c.exploration_std) and 0 <= c.exploration_std <= 1, "exploration_std",
+            "a number in [0, 1] (action units)", c.exploration_std)
+    require(c.target_entropy is None or (is_real(c.target_entropy) and -20 <= c.target_entropy <= 2),
+            "target_entropy", "None or a number in [-20, 2] (nats per action dimension)",
+            c.target_entropy)
+    require(is_real(c.init_temperature) and c.init_temperature > 0, "init_temperature",
+            "a finite number > 0", c.init_temperature)
+    require(c.obs_transform in OBS_TRANSFORMS, "obs_transform", f"one of {OBS_TRANSFORMS}",
+            c.obs_transform)
+    for name in ("normalize_observations", "normalize_rewards", "residual_actor"):
+        require(isinstance(getattr(c, name), bool), name, "a bool", getattr(c, name))
+    require(c.encoder in ENCODERS, "encoder", f"one of {ENCODERS}", c.encoder)
+    require(c.reward_transform in REWARD_TRANSFORMS, "reward_transform",
+            f"one of {REWARD_TRANSFORMS}", c.reward_transform)
+    require(is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
+            "total_timesteps",
+            f"an integer in [num_envs * steps_per_update = {c.batch_size}, 2**31)",
+            c.total_timesteps)
+
+
+# --------------------------------------------------------------------------------------------
+# Observation preprocessing and networks
+# --------------------------------------------------------------------------------------------
+
+
+def _n_image(obs_size: int, n_actions: int) -> int:
+    return obs_size - n_actions
+
+
+def transform_observation(obs, n_actions: int, cfg: OffPolicyConfig):
+    """The image pixels of ``obs (..., obs_size)`` through ``cfg.obs_transform`` (the previous
+    command, the last ``n_actions`` entries, is left as it is)."""
+    if cfg.obs_transform == "identity":
+        return obs
+    n_img = _n_image(obs.shape[-1], n_actions)
+    img, cmd = obs[..., :n_img], obs[..., n_img:]
+    if cfg.obs_transform == "sqrt":
+        img = jnp.sign(img) * jnp.sqrt(jnp.abs(img))
+    else:
+        img = jnp.log10(jnp.maximum(img, LOG_FLOOR))
+    return jnp.concatenate([img, cmd], axis=-1)
+
+
+def init_normalizer(obs_size: int) -> dict:
+    """Running statistics ``{"mean", "m2", "count"}`` of nothing yet."""
+    return {"mean": jnp.zeros((obs_size,), jnp.float32), "m2": jnp.zeros((obs_size,), jnp.float32),
+            "count": jnp.zeros((), jnp.float32)}
+
+
+def update_normalizer(stats: dict, x) -> dict:
+    """Merge a batch ``x (n, obs_size)`` into the running statistics (Chan et al.'s parallel
+    update of the mean and the sum of squared deviations)."""
+    n = jnp.float32(x.shape[0])
+    mean_b = x.mean(axis=0)
+    m2_b = ((x - mean_b) ** 2).sum(axis=0)
+    count = stats["count"] + n
+    delta = mean_b - stats["mean"]
+    mean = stats["mean"] + delta * n / count
+    m2 = stats["m2"] + m2_b + delta**2 * stats["count"] * n / count
+    return {"mean": mean, "m2": m2, "count": count}
+
+
+def transform_reward(reward, cfg: OffPolicyConfig):
+    """The reward through ``cfg.reward_transform`` (``"log_strehl"``: ``ln SR`` read back from
+    ``r = -(1 - SR)^(2/5)``)."""
+    if cfg.reward_transform == "identity":
+        return reward
+    strehl = 1.0 - jnp.power(jnp.clip(-reward, 0.0, 1.0), 2.5)
+    return jnp.log(jnp.maximum(strehl, STREHL_FLOOR))
+
+
+def scale_reward(reward_norm: dict, reward, cfg: OffPolicyConfig):
+    """The critic's regression target: the (transformed) reward standardised by its running
+    statistics (``cfg.normalize_rewards``), else the transformed reward itself."""
+    y = transform_reward(reward, cfg)
+    if not cfg.normalize_rewards:
+        return y
+    # before any statistics exist (the first iteration's diagnostics) the scale is 1
+    var = jnp.where(reward_norm["count"] >= 2,
+                    reward_norm["m2"][0] / jnp.maximum(reward_norm["count"], 1.0), 1.0)
+    return (y - reward_norm["mean"][0]) * jax.lax.rsqrt(var + 1e-12)
+
+
+def preprocess(obs_norm: dict, obs, n_actions: int, cfg: OffPolicyConfig):
+    """What the networks see: the transformed observation, normalised by the running
+    statistics (``cfg.normalize_observations``) and clipped to +-10 std."""
+    x = transform_observation(obs, n_actions, cfg)
+    if cfg.normalize_observations:
+        var = obs_norm["m2"] / jnp.maximum(obs_norm["count"], 1.0)
+        x = jnp.clip((x - obs_norm["mean"]) * jax.lax.rsqrt(var + 1e-8), -10.0, 10.0)
+    return x
+
+
+class Encoder(nn.Module):
+    """``"mlp"``: the observation as it is; ``"cnn"``: two convolutions over the two images
+    (``(2, M, M)`` channels), flattened, then the previous command appended."""
+
+    kind: str
+    n_actions: int
+
+    @nn.compact
+    def __call__(self, x):
+        if self.kind == "mlp":
+            return x
+        n_img = _n_image(x.shape[-1], self.n_actions)
+        m = int(round(math.sqrt(n_img // 2)))
+        img = x[..., :n_img].reshape(x.shape[:-1] + (2, m, m))
+        img = jnp.moveaxis(img, -3, -1)  # channels last
+        img = nn.relu(nn.Conv(16, (3, 3))(img))
+        img = nn.relu(nn.Conv(32, (3, 3), strides=(2, 2))(img))
+        return jnp.concatenate([img.reshape(x.shape[:-1] + (-1,)), x[..., n_img:]], axis=-1)
+
+
+class Actor(nn.Module):
+    """ReLU MLP; TD3, NAF: the action before its ``tanh``; SAC: pre-squash ``(mean, log_std)``
+    (see :func:`actor_outputs` for the residual form)."""
+
+    hidden_sizes: tuple[int, ...]
+    n_actions: int
+    algorithm: str
+    encoder: str
+
+    @nn.compact
+    def __call__(self, x):
+        x = Encoder(self.encoder, self.n_actions)(x)
+        for width in self.hidden_sizes:
+            x = nn.relu(nn.Dense(width)(x))
+        # a small last layer: the first commands are near zero (a flat mirror)
+        small = nn.initializers.variance_scaling(1e-4, "fan_in", "uniform")
+        if self.algorithm != "sac":  # TD3, NAF: the deterministic action before its tanh
+            return nn.Dense(self.n_actions, kernel_init=small)(x)
+        mean = nn.Dense(self.n_actions, kernel_init=small)(x)
+        log_std = nn.Dense(self.n_actions, kernel_init=small,
+                           bias_init=nn.initializers.constant(-2.0))(x)
+        return mean, jnp.clip(log_std, -10.0, 2.0)
+
+
+class Critic(nn.Module):
+    """``Q(o, a)``: ReLU MLP on the encoded observation and the action, LayerNorm optional."""
+
+    hidden_sizes: tuple[int, ...]
+    layer_norm: bool
+    encoder: str
+    n_actions: int
+
+    @nn.compact
+    def __call__(self, x, action):
+        x = jnp.concatenate([Encoder(self.encoder, self.n_actions)(x), action], axis=-1)
+        for width in self.hidden_sizes:
+            x = nn.Dense(width)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return nn.Dense(1)(x)[..., 0]
+
+
+def _actor(cfg: OffPolicyConfig, n_actions: int) -> Actor:
+    return Actor(cfg.actor_hidden_sizes, n_actions, cfg.algorithm, cfg.encoder)
+
+
+def actor_outputs(actor_params, x, prev, cfg: OffPolicyConfig):
+    """The actor on preprocessed observations ``x``: TD3 / NAF ``mu(o)`` in ``[-1, 1]``; SAC
+    ``(mean, log_std)`` before the squash.
+
+    With ``cfg.residual_actor`` the network outputs a change of the previous command ``prev``
+    (the raw last ``n_actions`` observation entries): ``mu = tanh(atanh(0.999 prev) + net(x))``,
+    so that keeping the command costs the network nothing and it only has to learn the
+    correction from the images (``prev=None``: no residual)."""
+    out = _actor(cfg, n_actions_of(actor_params)).apply({"params": actor_params}, x)
+    base = (0.0 if (prev is None or not cfg.residual_actor)
+            else jnp.arctanh(0.999 * jnp.clip(prev, -1.0, 1.0)))
+    if cfg.algorithm == "sac":
+        return out[0] + base, out[1]
+    return jnp.tanh(out + base)
+
+
+def n_actions_of(actor_params) -> int:
+    """Width of the actor's output layer (its last ``Dense``)."""
+    dense = sorted((k for k in actor_params if k.startswith("Dense_")), key=lambda k: int(k[6:]))
+    return int(actor_params[dense[-1]]["kernel"].shape[-1])
+
+
+def _critic(cfg: OffPolicyConfig, n_actions: int) -> Critic:
+    return Critic(cfg.critic_hidden_sizes, cfg.critic_layer_norm, cfg.encoder, n_actions)
+
+
+def init_params(key, obs_size: int, n_actions: int, cfg: OffPolicyConfig) -> dict:
+    """Fresh parameters of one seed: ``{"actor", "critic" (stacked ensemble), "log_alpha",
+    "obs_norm"}``."""
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    act = jnp.zeros((1, n_actions), jnp.float32)
+    actor = _actor(cfg, n_actions).init(k_actor, obs)["params"]
+    if cfg.algorithm == "naf":  # value networks V(o) (the critic on an empty action) + precision
+        critic = {"value": jax.vmap(lambda k: _critic(cfg, n_actions).init(k, obs, act[:, :0])["params"])(
+                      jax.random.split(k_critic, cfg.n_critics)),
+                  "log_precision": jnp.zeros((n_actions,), jnp.float32)}
+    else:
+        critic = jax.vmap(lambda k: _critic(cfg, n_actions).init(k, obs, act)["params"])(
+            jax.random.split(k_critic, cfg.n_critics))
+    return {"actor": actor, "critic": critic,
+            "log_alpha": jnp.asarray(math.log(cfg.init_temperature), jnp.float32),
+            "obs_norm": init_normalizer(obs_size), "reward_norm": init_normalizer(1)}
+
+
+def q_values(critic_params, x, action, cfg: OffPolicyConfig, actor_params=None, prev=None):
+    """Every critic's ``Q`` of preprocessed observations ``x``: ``(n_critics, ...)``.
+
+    NAF (``actor_params`` needed): ``Q(o, a) = V(o) - sum_i p_i (a_i - mu_i(o))^2``, the
+    quadratic advantage of Gu et al. (2016) with a learned diagonal precision ``p``, constant
+    over observations (an ideal DM on orthonormal modes has the same curvature everywhere)."""
+    n_actions = action.shape[-1]
+    if cfg.algorithm != "naf":
+        return jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action))(
+            critic_params)
+    v = jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action[..., :0]))(
+        critic_params["value"])
+    mu = actor_outputs(actor_params, x, prev, cfg)
+    adv = -jnp.sum(jnp.exp(critic_params["log_precision"]) * (action - mu) ** 2, axis=-1)
+    return v + adv
+
+
+def reduce_q(q, cfg: OffPolicyConfig):
+    return q.mean(axis=0) if cfg.critic_reduce == "mean" else q.min(axis=0)
+
+
+def _squash_log_prob(u, mean, log_std):
+    """Log-density of ``a = tanh(u)``, ``u ~ N(mean, std)``, summed over the last axis."""
+    z = (u - mean) * jnp.exp(-log_std)
+    log_gauss = jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
+    # log(1 - tanh(u)^2), written stably
+    log_det = jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+    return log_gauss - log_det
+
+
+def deterministic_action(params, obs, cfg: OffPolicyConfig):
+    """The evaluation action for raw observations ``(..., obs_size)``: TD3's ``mu(o)``, SAC's
+    ``tanh(mean)``, in ``[-1, 1]``."""
+    n_actions = n_actions_of(params["actor"])
+    x = preprocess(params["obs_norm"], obs, n_actions, cfg)
+    out = actor_outputs(params["actor"], x, obs[..., -n_actions:], cfg)
+    return out if cfg.algorithm != "sac" else jnp.tanh(out[0])
+
+
+@functools.lru_cache(maxsize=64)
+def policy_function(cfg: OffPolicyConfig):
+    """``policy(params, obs)``: :func:`deterministic_action` for ``cfg``, the same (hashable)
+    object for the same configuration (what :func:`benchmark_evaluator` needs)."""
+    return functools.partial(deterministic_action, cfg=cfg)
+
+
+# --------------------------------------------------------------------------------------------
+# Train state
+# --------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class TrainState:
+    """Everything needed to resume a run bitwise (leading axis: members, once :func:`init`-ed).
+
+    Attributes
+    ----------
+    params : dict
+        ``{"actor", "critic", "log_alpha", "obs_norm"}``: networks, SAC temperature (log) and
+        the running observation statistics (part of the policy: the actor sees normalised
+        observations).
+    opt_state : dict
+        Adam states ``{"actor", "critic", "alpha"}``, learning rates in ``hyperparams``.
+    buffer : replay.ReplayBuffer
+        ``{"obs", "action", "reward"}`` of the last ``buffer_size`` transitions.
+    env_state, obs, key, update, numbers, env_params, cfg, evaluate, swept, horizon
+        As :class:`wavefront_rl.agents.ppo.TrainState`.
+    """
+
+    params: Any
+    opt_state: Any
+    buffer: replay.ReplayBuffer
+    env_state: core.EnvState
+    obs: jax.Array
+    key: jax.Array
+    update: jax.Array
+    numbers: Any
+    env_params: EnvParams = struct.field(pytree_node=False)
+    cfg: OffPolicyConfig = struct.field(pytree_node=False)
+    evaluate: Optional[Callable[..., dict]] = struct.field(pytree_node=False, default=None)
+    swept: tuple = struct.field(pytree_node=False, default=())
+    horizon: int = struct.field(pytree_node=False, default=4)
+
+    @property
+    def num_seeds(self) -> int:
+        return int(self.update.shape[0])
+
+    @property
+    def timesteps(self):
+        """Environment steps done so far, per member."""
+        return self.update * self.cfg.batch_size
+
+
+def _optimizer() -> optax.GradientTransformation:
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1.0)
+
+
+def init(seeds: Sequence[int], env_params=EnvParams(), cfg=OffPolicyConfig(),
+         evaluate: Optional[Callable[..., dict]] = None) -> TrainState:
+    """Initial train state of several members (leading axis ``len(seeds)``); the arguments are
+    those of :func:`wavefront_rl.agents.ppo.init` (``cfg``: :class:`OffPolicyConfig`)."""
+    seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
+    require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
+            seeds)
+    require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
+            "integers in [0, 2**32)", seeds)
+    n = len(seeds)
+    envs = member_list(env_params, n, EnvParams, "env_params")
+    envs = [e if e.action_scale_nm is not None
+            else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
+    cfgs = member_list(cfg, n, OffPolicyConfig, "cfg")
+    require(len(set(zip(seeds, envs, cfgs))) == n, "seeds",
+            "distinct for members with the same parameters", seeds)
+    if evaluate is not None and not callable(evaluate):
+        raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
+    numbers = {"env": stack_numbers([e.numbers() for e in envs]),
+               "offpolicy": stack_numbers([c.numbers() for c in cfgs])}
+    horizon = max(e.episode_length for e in envs)
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    obs_size, n_act = envs[0].observation_size, envs[0].n_actuators
+    static_cfg = cfgs[0].replace(**{k: getattr(OffPolicyConfig, k) for k in NUMERIC_FIELDS})
+    params = jax.vmap(lambda k: init_params(split_seed_key(k)[0], obs_size, n_act, static_cfg))(keys)
+    tx = _optimizer()
+    opt_state = jax.vmap(lambda p: {"actor": tx.init(p["actor"]), "critic": tx.init(p["critic"]),
+                                    "alpha": tx.init(p["log_alpha"])})(params)
+    example = {"obs": jnp.zeros((obs_size,), jnp.float32),
+               "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
+    buffer = jax.vmap(lambda _: replay.init(static_cfg.buffer_size, example))(jnp.arange(n))
+    env_state, obs, key = init_member_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
+                                           envs[0].canonical(), static_cfg.num_envs)
+    return TrainState(params, opt_state, buffer, env_state, obs, key, jnp.zeros((n,), jnp.int32),
+                      jax.tree.map(jnp.asarray, numbers), envs[0].canonical(), static_cfg,
+                      evaluate, swept_numbers(numbers), horizon)
+
+
+def seed_params(state: TrainState, i: int):
+    """Policy parameters of member number ``i`` of a batched state."""
+    return jax.tree.map(lambda x: x[i], state.params)
+
+
+# --------------------------------------------------------------------------------------------
+# Losses
+# --------------------------------------------------------------------------------------------
+
+
+def critic_loss(critic_params, x, action, reward, cfg: OffPolicyConfig, actor_params=None,
+                prev=None):
+    """Mean over the ensemble of the squared error of ``Q(o, a)`` against the (scaled) reward;
+    for NAF also a function of the actor, ``mu`` being the centre of its quadratic."""
+    q = q_values(critic_params, x, action, cfg, actor_params, prev)
+    return jnp.mean((q - reward) ** 2), q.mean()
+
+
+def actor_loss(actor_params, critic_params, log_alpha, x, key, cfg: OffPolicyConfig,
+               n_actions: int, prev=None):
+    """TD3: ``-Q(o, mu(o))``; SAC: ``alpha log pi(a|o) - Q(o, a)``, ``a`` reparametrised.
+    Returns ``(loss, log_prob)`` (``log_prob`` zero for TD3)."""
+    out = actor_outputs(actor_params, x, prev, cfg)
+    if cfg.algorithm == "td3":
+        q = reduce_q(q_values(critic_params, x, out, cfg), cfg)
+        return -q.mean(), jnp.zeros(x.shape[:-1])
+    mean, log_std = out
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    a = jnp.tanh(u)
+    log_prob = _squash_log_prob(u, mean, log_std)
+    q = reduce_q(q_values(critic_params, x, a, cfg), cfg)
+    return jnp.mean(jnp.exp(log_alpha) * log_prob - q), log_prob
+
+
+def target_entropy(cfg: OffPolicyConfig, n_actions: int) -> float:
+    per_dim = -1.0 if cfg.target_entropy is None else cfg.target_entropy
+    return per_dim * n_actions
+
+
+# --------------------------------------------------------------------------------------------
+# One update: steps_per_update x (environment step, buffer, gradient steps), then evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def _explore(params, x, prev, key, cfg: OffPolicyConfig, exploration_std):
+    out = actor_outputs(params["actor"], x, prev, cfg)
+    if cfg.algorithm != "sac":
+        noise = exploration_std * jax.random.normal(key, out.shape)
+        return jnp.clip(out + noise, -1.0, 1.0), jnp.full(out.shape[:-1], exploration_std)
+    mean, log_std = out
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return jnp.tanh(u), jnp.exp(log_std).mean(axis=-1)
+
+
+def learning_rates(update_index, cfg: OffPolicyConfig, hyper: dict) -> tuple:
+    """``(critic_lr, actor_lr)`` of an update (linear schedule: progress after it)."""
+    if cfg.lr_schedule == "constant":
+        frac = jnp.float32(1.0)
+    else:
+        done = (update_index + 1).astype(jnp.float32) * cfg.batch_size
+        frac = jnp.maximum(1.0 - done / cfg.total_timesteps, 0.0)
+    return hyper["critic_learning_rate"] * frac, hyper["actor_learning_rate"] * frac
+
+
+def _set_lr(opt_state, lr):
+    return opt_state._replace(hyperparams=dict(opt_state.hyperparams,
+                                               learning_rate=jnp.asarray(lr, jnp.float32)))
+
+
+def _gradient_block(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_actions: int, ready):
+    """``policy_delay`` critic steps then one actor (and temperature) step; parameters change
+    only if ``ready`` (enough transitions collected)."""
+    tx = _optimizer()
+    k_critic, k_actor, k_pi = jax.random.split(key, 3)
+
+    def critic_step(carry, k):
+        critic, opt = carry
+        b = replay.sample(buffer, k, cfg.minibatch_size)
+        x = preprocess(params["obs_norm"], b["obs"], n_actions, cfg)
+        target = scale_reward(params["reward_norm"], b["reward"], cfg)
+        (loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            critic, x, b["action"], target, cfg)
+        updates, opt = tx.update(grads, opt, critic)
+        return (optax.apply_updates(critic, updates), opt), (loss, q_mean)
+
+    if cfg.algorithm == "naf":
+        return _naf_block(params, opt_state, buffer, k_critic, cfg, n_actions, ready)
+    (critic, critic_opt), (c_loss, q_mean) = jax.lax.scan(
+        critic_step, (params["critic"], opt_state["critic"]),
+        jax.random.split(k_critic, cfg.policy_delay))
+
+    b = replay.sample(buffer, k_actor, cfg.minibatch_size)
+    x = preprocess(params["obs_norm"], b["obs"], n_actions, cfg)
+    (a_loss, log_prob), grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        params["actor"], critic, params["log_alpha"], x, k_pi, cfg, n_actions,
+        b["obs"][..., -n_actions:])
+    updates, actor_opt = tx.update(grads, opt_state["actor"], params["actor"])
+    actor = optax.apply_updates(params["actor"], updates)
+    log_alpha, alpha_opt = params["log_alpha"], opt_state["alpha"]
+    if cfg.algorithm == "sac":
+        h = target_entropy(cfg, n_actions)
+        g = jax.grad(lambda la: -la * jnp.mean(jax.lax.stop_gradient(log_prob) + h))(log_alpha)
+        upd, alpha_opt = tx.update(g, alpha_opt, log_alpha)
+        log_alpha = optax.apply_updates(log_alpha, upd)
+
+    new_params = dict(params, actor=actor, critic=critic, log_alpha=log_alpha)
+    new_opt = {"actor": actor_opt, "critic": critic_opt, "alpha": alpha_opt}
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+    aux = {"critic_loss": c_loss.mean(), "q_mean": q_mean.mean(), "actor_loss": a_loss,
+           "entropy": -log_prob.mean()}
+    return keep(new_params, params), keep(new_opt, opt_state), aux
+
+
+def _naf_block(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_actions: int, ready):
+    """NAF: ``policy_delay`` steps of the one regression loss, through the value networks, the
+    precision and the actor (``mu`` is the critic's argmax) at once."""
+    tx = _optimizer()
+
+    def step(carry, k):
+        critic, actor, c_opt, a_opt = carry
+        b = replay.sample(buffer, k, cfg.minibatch_size)
+        x = preprocess(params["obs_norm"], b["obs"], n_actions, cfg)
+        target = scale_reward(params["reward_norm"], b["reward"], cfg)
+        (loss, q_mean), (g_c, g_a) = jax.value_and_grad(
+            lambda c, a: critic_loss(c, x, b["action"], target, cfg, a, b["obs"][..., -n_actions:]),
+            argnums=(0, 1),
+            has_aux=True)(critic, actor)
+        u_c, c_opt = tx.update(g_c, c_opt, critic)
+        u_a, a_opt = tx.update(g_a, a_opt, actor)
+        return (optax.apply_updates(critic, u_c), optax.apply_updates(actor, u_a), c_opt,
+                a_opt), (loss, q_mean)
+
+    (critic, actor, c_opt, a_opt), (c_loss, q_mean) = jax.lax.scan(
+        step, (params["critic"], params["actor"], opt_state["critic"], opt_state["actor"]),
+        jax.random.split(key, cfg.policy_delay))
+    new_params = dict(params, actor=actor, critic=critic)
+    new_opt = dict(opt_state, actor=a_opt, critic=c_opt)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ready, a, b), new, old)
+    aux = {"critic_loss": c_loss.mean(), "q_mean": q_mean.mean(), "actor_loss": jnp.float32(0.0),
+           "entropy": jnp.float32(0.0)}
+    return keep(new_params, params), keep(new_opt, opt_state), aux
+
+
+def _update_one(state: TrainState, t):
+    """One update of one member; ``t`` the in-episode step shared by its environments."""
+    cfg = state.cfg
+    env = state.env_params.with_numbers(state.numbers["env"])
+    hyper = state.numbers["offpolicy"]
+    n, n_act = cfg.num_envs, env.n_actuators
+    critic_lr, actor_lr = learning_rates(state.update, cfg, hyper)
+    opt_state = {"actor": _set_lr(state.opt_state["actor"], actor_lr),
+                 "critic": _set_lr(state.opt_state["critic"], critic_lr),
+                 "alpha": _set_lr(state.opt_state["alpha"], actor_lr)}
+    step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env))
+    n_blocks = cfg.gradient_steps // cfg.policy_delay
+    key, k_iter = jax.random.split(state.key)
+
+    def iteration(carry, k):
+        params, opt_state, buffer, env_state, obs, t = carry
+        k_act, k_step, k_reset, k_grad = jax.random.split(k, 4)
+        if cfg.normalize_observations:
+            params = dict(params, obs_norm=update_normalizer(
+                params["obs_norm"], transform_observation(obs, n_act, cfg)))
+        x = preprocess(params["obs_norm"], obs, n_act, cfg)
+        action, std = _explore(params, x, obs[..., -n_act:], k_act, cfg, hyper["exploration_std"])
+        next_obs, next_state, reward, terminated, truncated, info = step_envs(
+            jax.random.split(k_step, n), env_state, action)
+        # the critic's error on transitions it has not been trained on yet
+        q_fresh = reduce_q(q_values(params["critic"], x, action, cfg, params["actor"],
+                                    obs[..., -n_act:]), cfg)
+        target_fresh = scale_reward(params["reward_norm"], reward, cfg)
+        if cfg.normalize_rewards:
+            params = dict(params, reward_norm=update_normalizer(
+                params["reward_norm"], transform_reward(reward, cfg)[:, None]))
+        buffer = replay.add(buffer, {"obs": obs, "action": action, "reward": reward})
+        t_next = t + 1
+        episode_over = t_next >= env.episode_length
+        next_obs, next_state = core.autoreset(k_reset, terminated | truncated, next_obs,
+                                              next_state, env, any_done=episode_over)
+        t_next = jnp.where(episode_over, 0, t_next)
+        ready = buffer.size >= max(cfg.learning_starts, 1)
+
+        def block(c, kk):
+            p, o, a = _gradient_block(c[0], c[1], buffer, kk, cfg, n_act, ready)
+            return (p, o), a
+
+        (params, opt_state), aux = jax.lax.scan(block, (params, opt_state),
+                                                jax.random.split(k_grad, n_blocks))
+        aux = jax.tree.map(jnp.mean, aux)
+        aux.update(train_reward_mean=reward.mean(), train_strehl_mean=info["strehl"].mean(),
+                   critic_error_fresh=jnp.sqrt(jnp.mean((q_fresh - target_fresh) ** 2)),
+                   exploration_std=std.mean())
+        return (params, opt_state, buffer, next_state, next_obs, t_next), aux
+
+    carry = (state.params, opt_state, state.buffer, state.env_state, state.obs, t)
+    (params, opt_state, buffer, env_state, obs, _), aux = jax.lax.scan(
+        iteration, carry, jax.random.split(k_iter, cfg.steps_per_update))
+    metrics = {k: v.mean() for k, v in aux.items()}
+    metrics.update(timesteps=(state.update + 1) * cfg.batch_size,
+                   critic_learning_rate=critic_lr, actor_learning_rate=actor_lr,
+                   temperature=jnp.exp(params["log_alpha"]),
+                   gradient_steps=jnp.float32(cfg.steps_per_update * cfg.gradient_steps))
+    if state.evaluate is not None:
+        metrics.update(state.evaluate(params, env, state.horizon))
+    new_state = state.replace(params=params, opt_state=opt_state, buffer=buffer,
+                              env_state=env_state, obs=obs, key=key, update=state.update + 1)
+    return new_state, metrics
+
+
+@jax.jit
+def update(state: TrainState):
+    """One update of every member (see the module docstring).
+
+    Returns ``(state, metrics)``; ``metrics`` (leading axis members): ``timesteps``,
+    ``train_reward_mean``, ``train_strehl_mean`` (of the exploring policy), ``critic_loss``
+    (reward MSE on replayed minibatches), ``critic_error_fresh`` (RMS error of ``Q`` on each
+    iteration's new transitions before it trains on them: the critic's generalisation error),
+    ``q_mean``, ``actor_loss``, ``entropy`` (SAC: ``-log pi`` of its samples), ``temperature``,
+    ``exploration_std`` (TD3: the noise std; SAC: the mean policy std before the squash), the
+    two learning rates, ``gradient_steps`` (critic steps in the update) and the entries of
+    ``state.evaluate``.
+    """
+    return update_members(_update_one, state)
+
+
+@jax.jit
+def evaluate(state: TrainState):
+    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
+    return evaluate_members(state)
+
+
+def train(state: TrainState, num_updates: Optional[int] = None,
+          callback: Optional[Callable[[TrainState, dict], Optional[bool]]] = None):
+    """Run :func:`update` until ``cfg.num_updates`` (or ``num_updates`` more) on the host: see
+    :func:`wavefront_rl.agents.loop.run_updates`."""
+    done = int(np.asarray(state.update).max())
+    return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)

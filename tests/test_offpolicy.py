@@ -1,0 +1,218 @@
+"""The off-policy agents (TD3, SAC, NAF): replay buffer, critic regression, learning, resume,
+configuration errors and the run directory they share with PPO."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from wavefront_rl.agents import offpolicy, replay
+from wavefront_rl.cli import main
+from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
+from wavefront_rl.experiments.run import read_metrics
+
+#: A run of the quick problem (3 modes) that trains in seconds: 8 environments, 5 iterations
+#: per update (40 steps), small networks.
+TINY_OFF = ["--config", "quick", "--no-progress", "--set", "num_envs=8", "--set", "steps_per_update=5",
+            "--set", "critic_hidden_sizes=[32, 32]", "--set", "actor_hidden_sizes=[32, 32]",
+            "--set", "buffer_size=2000", "--set", "learning_starts=16", "--set", "minibatch_size=32",
+            "--set", "gradient_steps=2"]
+
+
+# --------------------------------------------------------------------------------------------
+# Replay buffer
+# --------------------------------------------------------------------------------------------
+
+
+def test_replay_buffer_keeps_and_samples_what_was_put_in():
+    buf = replay.init(5, {"x": jnp.zeros((2,)), "r": jnp.zeros(())})
+    assert int(buf.size) == 0
+    buf = replay.add(buf, {"x": jnp.arange(6.0).reshape(3, 2), "r": jnp.array([0.0, 1.0, 2.0])})
+    assert int(buf.size) == 3 and int(buf.position) == 3
+    np.testing.assert_array_equal(buf.data["r"][:3], [0, 1, 2])
+    # wrapping round: the two oldest are overwritten, in order
+    buf = replay.add(buf, {"x": 10 + jnp.arange(8.0).reshape(4, 2), "r": jnp.array([3.0, 4, 5, 6])})
+    assert int(buf.size) == 5 and int(buf.position) == 2
+    np.testing.assert_array_equal(buf.data["r"], [5, 6, 2, 3, 4])
+    np.testing.assert_array_equal(buf.data["x"][0], [14, 15])
+    # samples are whole transitions among the valid ones, every one of them reachable
+    s = replay.sample(buf, jax.random.PRNGKey(0), 2000)
+    r = np.asarray(s["r"])
+    assert set(r.tolist()) == {2.0, 3.0, 4.0, 5.0, 6.0}
+    stored = {float(rr): tuple(np.asarray(x)) for rr, x in zip(buf.data["r"], buf.data["x"])}
+    for rr, x in zip(r[:50], np.asarray(s["x"])[:50]):
+        assert stored[float(rr)] == tuple(x)
+    # before the buffer is full only the written entries are drawn
+    small = replay.add(replay.init(100, {"r": jnp.zeros(())}), {"r": jnp.array([7.0, 8.0])})
+    assert set(np.asarray(replay.sample(small, jax.random.PRNGKey(1), 500)["r"]).tolist()) == {7.0, 8.0}
+    with pytest.raises(ValueError, match="does not fit"):
+        replay.add(replay.init(2, {"r": jnp.zeros(())}), {"r": jnp.zeros((3,))})
+
+
+# --------------------------------------------------------------------------------------------
+# Critics regress a known reward
+# --------------------------------------------------------------------------------------------
+
+
+def _fit(loss_fn, params, data_fn, steps=1500, lr=3e-3):
+    tx = optax.adam(lr)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(params, opt, key):
+        batch = data_fn(key)
+        loss, g = jax.value_and_grad(loss_fn)(params, *batch)
+        u, opt = tx.update(g, opt, params)
+        return optax.apply_updates(params, u), opt, loss
+
+    for k in jax.random.split(jax.random.PRNGKey(3), steps):
+        params, opt, loss = step(params, opt, k)
+    return params
+
+
+@pytest.mark.parametrize("algorithm", ["td3", "naf"])
+def test_critic_regresses_a_known_reward(algorithm):
+    """Reward ``-|a - W o|^2`` of random observations: the critic explains > 95 % of its variance
+    on fresh samples; NAF's actor (the centre of its quadratic) recovers ``W o``."""
+    n_obs, n_act = 6, 3
+    w = jax.random.normal(jax.random.PRNGKey(1), (n_obs, n_act)) * 0.15
+    cfg = offpolicy.OffPolicyConfig(algorithm=algorithm, critic_hidden_sizes=(64, 64),
+                                    actor_hidden_sizes=(64, 64), obs_transform="identity",
+                                    normalize_observations=False, residual_actor=False, num_envs=8,
+                                    total_timesteps=8000)
+
+    def data(key):
+        k1, k2 = jax.random.split(key)
+        o = jax.random.normal(k1, (256, n_obs))
+        a = jax.random.uniform(k2, (256, n_act), minval=-1, maxval=1)
+        return o, a, -jnp.sum((a - o @ w) ** 2, axis=-1)
+
+    params = offpolicy.init_params(jax.random.PRNGKey(0), n_obs, n_act, cfg)
+    sub = {"critic": params["critic"], "actor": params["actor"]}
+
+    def loss(p, o, a, r):
+        return offpolicy.critic_loss(p["critic"], o, a, r, cfg, p["actor"])[0]
+
+    sub = _fit(loss, sub, data)
+    o, a, r = data(jax.random.PRNGKey(99))
+    q = offpolicy.q_values(sub["critic"], o, a, cfg, sub["actor"]).mean(axis=0)
+    r2 = 1 - np.var(np.asarray(q - r)) / np.var(np.asarray(r))
+    assert r2 > 0.95, r2
+    if algorithm == "naf":
+        mu = offpolicy.deterministic_action(dict(params, actor=sub["actor"]), o, cfg)
+        best = np.asarray(o @ w)
+        inside = np.all(np.abs(best) < 0.9, axis=-1)  # where tanh can reach the optimum
+        err = np.sqrt(np.mean((np.asarray(mu) - best)[inside] ** 2))
+        assert inside.mean() > 0.5 and err < 0.05, err
+
+
+def test_log_strehl_transform_inverts_the_reward():
+    cfg = offpolicy.OffPolicyConfig(reward_transform="log_strehl")
+    sr = jnp.array([1.0, 0.9, 0.5, 0.01])
+    r = -jnp.power(1 - sr, 0.4)
+    np.testing.assert_allclose(offpolicy.transform_reward(r, cfg), np.log(np.asarray(sr)), rtol=1e-4,
+                               atol=1e-6)
+    # an SR read back as 0 is floored, never -inf
+    assert np.isfinite(offpolicy.transform_reward(jnp.array([-1.0]), cfg)).all()
+
+
+def test_running_normalizer_matches_numpy():
+    x = np.random.default_rng(0).normal(3.0, 2.0, (300, 4)).astype(np.float32)
+    stats = offpolicy.init_normalizer(4)
+    for chunk in np.split(x, 6):
+        stats = offpolicy.update_normalizer(stats, jnp.asarray(chunk))
+    np.testing.assert_allclose(stats["mean"], x.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats["m2"] / stats["count"], x.var(0), rtol=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# Learning, resume, errors
+# --------------------------------------------------------------------------------------------
+
+
+def test_naf_improves_the_quick_problem(tmp_path):
+    """NAF on the 3-mode quick problem: the benchmark SR climbs well above its start (the zero
+    command scores 0.31) within 60 k steps."""
+    out = tmp_path / "naf"
+    assert main(["train", "--config", "quick", "--agent", "naf", "--total-steps", "60000",
+                 "--no-progress", "--set", "steps_per_update=20", "--output", str(out)]) == 0
+    rows = read_metrics(out)
+    first, last = float(rows[0]["bench_strehl_mean"]), float(rows[-1]["bench_strehl_mean"])
+    assert last > 0.8 and last > first + 0.3, (first, last)
+
+
+@pytest.mark.parametrize("agent", ["td3", "sac", "naf"])
+def test_offpolicy_resume_is_bitwise_identical(tmp_path, agent):
+    """Two updates straight against one, then --resume: the same metrics.csv (wall time apart)
+    and the same parameters, optimiser states and replay buffer."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    base = ["train", *TINY_OFF, "--agent", agent, "--total-steps", "80"]
+    assert main([*base, "--output", str(a)]) == 0
+    assert main([*base, "--output", str(b), "--stop-at-steps", "40"]) == 0
+    assert len(read_metrics(b)) == 1
+    assert main(["train", "--resume", str(b), "--no-progress"]) == 0
+    ra, rb = read_metrics(a), read_metrics(b)
+    assert len(ra) == len(rb) == 2
+    for x, y in zip(ra, rb):
+        assert {k: v for k, v in x.items() if k != "wall_s"} == {k: v for k, v in y.items() if k != "wall_s"}
+    assert (a / "checkpoint.msgpack").read_bytes() == (b / "checkpoint.msgpack").read_bytes()
+    summary = json.loads((a / "summary.json").read_text())
+    assert summary["agent"] == agent and summary["complete"]
+    # the policy loads without the checkpoint, as a committed result keeps it
+    (a / "checkpoint.msgpack").unlink()
+    from wavefront_rl import load_policy
+
+    policy = load_policy(a)
+    cmd = policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3))
+    assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
+
+
+def test_bad_offpolicy_hyperparameters_get_clear_errors():
+    with pytest.raises(ValueError, match="policy_delay must be a divisor of gradient_steps = 3"):
+        offpolicy.OffPolicyConfig(gradient_steps=3, policy_delay=2)
+    with pytest.raises(ValueError, match="algorithm must be one of"):
+        offpolicy.OffPolicyConfig(algorithm="ddpg")
+    with pytest.raises(ValueError, match="exploration_std must be a number in \\[0, 1\\]"):
+        offpolicy.OffPolicyConfig(exploration_std=2.0)
+    with pytest.raises(ValueError, match="buffer_size must be an integer >= num_envs = 100"):
+        offpolicy.OffPolicyConfig(buffer_size=50)
+    with pytest.raises(ValueError, match="learning_starts must be an integer in \\[0, buffer_size"):
+        offpolicy.OffPolicyConfig(learning_starts=10**6)
+    raw = read_config_file("quick")
+    with pytest.raises(ConfigError, match=r"\[ppo\] parameters do not apply to agent 'td3'"):
+        resolve(raw, ["ppo.learning_rate=0.1"], agent="td3")
+    with pytest.raises(ConfigError, match="'gradient_steps' is a \\[offpolicy\\] parameter"):
+        resolve(raw, ["env.gradient_steps=2"], agent="naf")
+    with pytest.raises(ConfigError, match="agent must be one of"):
+        resolve(raw, agent="dqn")
+    with pytest.raises(ConfigError, match="critic_hidden_sizes must be a non-empty list"):
+        resolve(raw, ["critic_hidden_sizes=64"], agent="sac")
+
+
+def test_offpolicy_cli_errors_are_one_line(capsys, tmp_path):
+    assert main(["train", *TINY_OFF, "--agent", "td3", "--set", "policy_delay=3",
+                 "--output", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wavefront-rl: error:") and "policy_delay" in err and "Traceback" not in err
+
+
+def test_ppo_config_files_keep_their_fingerprint():
+    """Adding agents must not change what a PPO run writes (its checkpoints stay valid)."""
+    cfg = resolve(read_config_file("reference"))
+    text = cfg.to_toml()
+    assert "agent" not in text and "[offpolicy]" not in text and "[ppo]" in text
+    off = resolve(read_config_file("reference"), agent="naf")
+    assert 'agent = "naf"' in off.to_toml() and "[ppo]" not in off.to_toml()
+    assert resolve(read_config_file(str(_write(off.to_toml())))) == off
+
+
+def _write(text):
+    import tempfile
+
+    f = tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False)
+    f.write(text)
+    f.close()
+    return f.name
