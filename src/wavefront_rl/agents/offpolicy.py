@@ -131,7 +131,8 @@ class OffPolicyConfig:
         LayerNorm after every hidden layer of the critics. Default True.
     exploration_std : float
         TD3: std of the Gaussian action noise, action units (the DM scale is
-        ``action_scale_nm`` nm per unit). Default 0.05.
+        ``action_scale_nm`` nm per unit). Default 0.1 (for NAF, 0.1 learned faster than
+        0.05 and 0.2 on the reference problem).
     target_entropy : float or None
         SAC: target entropy per action dimension (nats); None: ``-1`` per dimension, the usual
         ``-n_actions``. Lower asks for a narrower policy.
@@ -158,7 +159,7 @@ class OffPolicyConfig:
         ``"log_strehl"``: the critics regress ``ln SR`` with ``SR = 1 - (-r)^(5/2)`` (the
         inverse of the environment's reward, floored at 1e-3), which the Marechal
         approximation ``SR ~ exp(-phase variance)`` makes a quadratic function of the command:
-        the shape NAF's critic assumes. Uses the reward only. Default "identity".
+        the shape NAF's critic assumes. Uses the reward only. Default "log_strehl".
     encoder : {"mlp", "cnn"}
         ``"cnn"``: two 3x3 convolutions (16 and 32 channels, the second with stride 2) over the
         two images before the MLP, for actor and critic alike. Default "mlp".
@@ -182,14 +183,14 @@ class OffPolicyConfig:
     n_critics: int = 2
     critic_reduce: str = "mean"
     critic_layer_norm: bool = True
-    exploration_std: float = 0.05
+    exploration_std: float = 0.1
     target_entropy: Optional[float] = None
     init_temperature: float = 0.01
     obs_transform: str = "sqrt"
     normalize_observations: bool = True
     normalize_rewards: bool = True
     residual_actor: bool = True
-    reward_transform: str = "identity"
+    reward_transform: str = "log_strehl"
     encoder: str = "mlp"
     total_timesteps: int = 1_000_000
 
