@@ -469,10 +469,15 @@ def q_values(critic_params, x, action, cfg: OffPolicyConfig, actor_params=None, 
 
     NAF (``actor_params`` needed): ``Q(o, a) = V(o) - sum_i p_i (a_i - mu_i(o))^2``, the
     quadratic advantage of Gu et al. (2016) with a learned diagonal precision ``p``, constant
-    over observations (an ideal DM on orthonormal modes has the same curvature everywhere)."""
+    over observations (an ideal DM on orthonormal modes has the same curvature everywhere).
+
+    TD3 / SAC with ``cfg.residual_actor`` and ``prev`` given: the critic sees the change of
+    command ``a - prev`` rather than ``a`` (what moves the residual wavefront, whatever the
+    previous command was)."""
     n_actions = action.shape[-1]
     if cfg.algorithm != "naf":
-        return jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action))(
+        a_in = action - prev if (cfg.residual_actor and prev is not None) else action
+        return jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, a_in))(
             critic_params)
     v = jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action[..., :0]))(
         critic_params["value"])
@@ -623,13 +628,13 @@ def actor_loss(actor_params, critic_params, log_alpha, x, key, cfg: OffPolicyCon
     Returns ``(loss, log_prob)`` (``log_prob`` zero for TD3)."""
     out = actor_outputs(actor_params, x, prev, cfg)
     if cfg.algorithm == "td3":
-        q = reduce_q(q_values(critic_params, x, out, cfg), cfg)
+        q = reduce_q(q_values(critic_params, x, out, cfg, prev=prev), cfg)
         return -q.mean(), jnp.zeros(x.shape[:-1])
     mean, log_std = out
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
     a = jnp.tanh(u)
     log_prob = _squash_log_prob(u, mean, log_std)
-    q = reduce_q(q_values(critic_params, x, a, cfg), cfg)
+    q = reduce_q(q_values(critic_params, x, a, cfg, prev=prev), cfg)
     return jnp.mean(jnp.exp(log_alpha) * log_prob - q), log_prob
 
 
@@ -680,7 +685,7 @@ def _gradient_block(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_acti
         x = preprocess(params["obs_norm"], b["obs"], n_actions, cfg)
         target = scale_reward(params["reward_norm"], b["reward"], cfg)
         (loss, q_mean), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            critic, x, b["action"], target, cfg)
+            critic, x, b["action"], target, cfg, None, b["obs"][..., -n_actions:])
         updates, opt = tx.update(grads, opt, critic)
         return (optax.apply_updates(critic, updates), opt), (loss, q_mean)
 
