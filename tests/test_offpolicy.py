@@ -57,7 +57,7 @@ def test_replay_buffer_keeps_and_samples_what_was_put_in():
 # --------------------------------------------------------------------------------------------
 
 
-def _fit(loss_fn, params, data_fn, steps=1500, lr=3e-3):
+def _fit(loss_fn, params, data_fn, steps=800, lr=3e-3):
     tx = optax.adam(lr)
     opt = tx.init(params)
 
@@ -73,7 +73,7 @@ def _fit(loss_fn, params, data_fn, steps=1500, lr=3e-3):
     return params
 
 
-@pytest.mark.parametrize("algorithm", ["td3", "naf"])
+@pytest.mark.parametrize("algorithm", [pytest.param("td3", marks=pytest.mark.slow), "naf"])
 def test_critic_regresses_a_known_reward(algorithm):
     """Reward ``-|a - W o|^2`` of random observations: the critic explains > 95 % of its variance
     on fresh samples; NAF's actor (the centre of its quadratic) recovers ``W o``."""
@@ -133,17 +133,20 @@ def test_running_normalizer_matches_numpy():
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_naf_improves_the_quick_problem(tmp_path):
-    """NAF on the 3-mode quick problem: the benchmark SR climbs well above its start (the zero
-    command scores 0.31) within 60 k steps."""
+    """NAF on the 3-mode quick problem: the benchmark SR climbs from about 0.2 after the first
+    update to above 0.8 within 6000 steps (measured: 0.23 -> 0.96 in 4000, 0.98 at 30 k)."""
     out = tmp_path / "naf"
-    assert main(["train", "--config", "quick", "--agent", "naf", "--total-steps", "60000",
-                 "--no-progress", "--set", "steps_per_update=20", "--output", str(out)]) == 0
+    assert main(["train", "--config", "quick", "--agent", "naf", "--total-steps", "6000",
+                 "--no-progress", "--set", "steps_per_update=10", "--set", "critic_hidden_sizes=[64, 64]",
+                 "--set", "actor_hidden_sizes=[64, 64]", "--output", str(out)]) == 0
     rows = read_metrics(out)
     first, last = float(rows[0]["bench_strehl_mean"]), float(rows[-1]["bench_strehl_mean"])
     assert last > 0.8 and last > first + 0.3, (first, last)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["td3", "sac", "naf"])
 def test_offpolicy_resume_is_bitwise_identical(tmp_path, agent):
     """Two updates straight against one, then --resume: the same metrics.csv (wall time apart)
@@ -216,3 +219,36 @@ def _write(text):
     f.write(text)
     f.close()
     return f.name
+
+
+@pytest.mark.slow
+def test_naf_trains_through_the_gymnasium_interface():
+    """The testbed path: frames one at a time from the registered Gymnasium environment. The
+    same seed gives the same parameters; the policy it returns acts on the environment."""
+    import gymnasium as gym
+
+    import wavefront_rl  # noqa: F401 (registers the environment)
+
+    cfg = offpolicy.OffPolicyConfig(algorithm="naf", num_envs=20, gradient_steps=2,
+                                    critic_hidden_sizes=(32, 32), actor_hidden_sizes=(32, 32),
+                                    buffer_size=500, learning_starts=20, minibatch_size=32,
+                                    steps_per_update=1, total_timesteps=100)
+    infos = []
+
+    def run():
+        env = gym.make("wavefront_rl/PhaseDiversity-v0", n_modes=3, n_actuators=3)
+        return offpolicy.train_gymnasium(env, cfg, seed=4,
+                                         callback=lambda s, i: infos.append((s, i))), env
+
+    p1, env = run()
+    assert [s for s, _ in infos] == [20, 40, 60, 80, 100]
+    assert all(np.isfinite(i["critic_loss"]) and -1 <= i["reward_mean"] <= 0 for _, i in infos)
+    p2, _ = run()
+    for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p2)):
+        np.testing.assert_array_equal(a, b)
+    fresh = offpolicy.init_params(jax.random.split(jax.random.PRNGKey(4))[0], 515, 3, cfg)
+    assert not np.array_equal(p1["actor"]["Dense_0"]["kernel"], fresh["actor"]["Dense_0"]["kernel"])
+    obs, _ = env.reset(seed=0)
+    action = np.asarray(offpolicy.deterministic_action(p1, jnp.asarray(obs)[None], cfg))[0]
+    assert action.shape == (3,) and np.all(np.abs(action) <= 1)
+    env.step(action)

@@ -841,3 +841,100 @@ def train(state: TrainState, num_updates: Optional[int] = None,
     :func:`wavefront_rl.agents.loop.run_updates`."""
     done = int(np.asarray(state.update).max())
     return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)
+
+
+# --------------------------------------------------------------------------------------------
+# Training through the Gymnasium interface (a testbed: one frame at a time, on the host)
+# --------------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnums=(4,))
+def _host_act(params, obs, key, exploration_std, cfg: OffPolicyConfig):
+    """Update the observation statistics with ``obs (1, obs_size)`` and draw an exploring action."""
+    n_act = n_actions_of(params["actor"])
+    if cfg.normalize_observations:
+        params = dict(params, obs_norm=update_normalizer(params["obs_norm"],
+                                                         transform_observation(obs, n_act, cfg)))
+    x = preprocess(params["obs_norm"], obs, n_act, cfg)
+    action, _ = _explore(params, x, obs[..., -n_act:], key, cfg, exploration_std)
+    return params, action
+
+
+@functools.partial(jax.jit, static_argnums=(6,))
+def _host_learn(params, opt_state, buffer, transitions, key, lrs, cfg: OffPolicyConfig):
+    """Add ``transitions`` to the buffer and run one iteration's gradient blocks."""
+    n_act = n_actions_of(params["actor"])
+    if cfg.normalize_rewards:
+        params = dict(params, reward_norm=update_normalizer(
+            params["reward_norm"], transform_reward(transitions["reward"], cfg)[:, None]))
+    buffer = replay.add(buffer, transitions)
+    opt_state = {"actor": _set_lr(opt_state["actor"], lrs[1]),
+                 "critic": _set_lr(opt_state["critic"], lrs[0]),
+                 "alpha": _set_lr(opt_state["alpha"], lrs[1])}
+    ready = buffer.size >= max(cfg.learning_starts, 1)
+
+    def block(c, k):
+        p, o, a = _gradient_block(c[0], c[1], buffer, k, cfg, n_act, ready)
+        return (p, o), a
+
+    (params, opt_state), aux = jax.lax.scan(
+        block, (params, opt_state), jax.random.split(key, cfg.gradient_steps // cfg.policy_delay))
+    return params, opt_state, buffer, jax.tree.map(jnp.mean, aux)
+
+
+def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf"),
+                    total_steps: Optional[int] = None, seed: int = 0,
+                    callback: Optional[Callable[[int, dict], Optional[bool]]] = None):
+    """Train on any Gymnasium environment with this package's observation layout (the two
+    images then the previous command) and ``Box(-1, 1, (n_actions,))`` actions, one frame at a
+    time: a testbed behind a Gymnasium wrapper, or ``gym.make("wavefront_rl/PhaseDiversity-v0")``.
+
+    The algorithm is that of :func:`update` with one environment: every step draws an exploring
+    action, and every ``cfg.num_envs`` steps the transitions join the buffer and
+    ``cfg.gradient_steps`` critic steps run (the same compiled functions). Episodes end when
+    the environment says so (terminated or truncated). The learning-rate schedule runs over
+    ``total_steps`` (default ``cfg.total_timesteps``).
+
+    ``callback(steps, info)`` after each learning iteration (``info``: the iteration's losses
+    and the mean reward of its transitions); return ``False`` to stop. Returns the parameters
+    (``deterministic_action(params, obs, cfg)`` is the trained policy).
+    """
+    total = cfg.total_timesteps if total_steps is None else total_steps
+    require(is_int(total) and total >= 1, "total_steps", "an integer >= 1", total)
+    obs_space, act_space = env.observation_space, env.action_space
+    n_act, obs_size = int(np.prod(act_space.shape)), int(np.prod(obs_space.shape))
+    key = jax.random.PRNGKey(seed)
+    k_net, key = jax.random.split(key)
+    params = init_params(k_net, obs_size, n_act, cfg)
+    tx = _optimizer()
+    opt_state = {"actor": tx.init(params["actor"]), "critic": tx.init(params["critic"]),
+                 "alpha": tx.init(params["log_alpha"])}
+    example = {"obs": jnp.zeros((obs_size,), jnp.float32),
+               "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
+    buffer = replay.init(cfg.buffer_size, example)
+    obs, _ = env.reset(seed=seed)
+    pending = {"obs": [], "action": [], "reward": []}
+    hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
+    for step in range(total):
+        key, k_act, k_learn = jax.random.split(key, 3)
+        o = jnp.asarray(obs, jnp.float32).reshape(1, -1)
+        params, action = _host_act(params, o, k_act, hyper["exploration_std"], cfg)
+        a = np.asarray(action[0])
+        obs, reward, terminated, truncated, _ = env.step(a)
+        pending["obs"].append(np.asarray(o[0]))
+        pending["action"].append(a)
+        pending["reward"].append(np.float32(reward))
+        if terminated or truncated:
+            obs, _ = env.reset()
+        if len(pending["reward"]) == cfg.num_envs:
+            frac = 1.0 if cfg.lr_schedule == "constant" else max(1.0 - (step + 1) / total, 0.0)
+            lrs = (jnp.float32(cfg.critic_learning_rate * frac), jnp.float32(cfg.actor_learning_rate * frac))
+            batch = {k: jnp.asarray(np.stack(v)) for k, v in pending.items()}
+            params, opt_state, buffer, aux = _host_learn(params, opt_state, buffer, batch, k_learn,
+                                                         lrs, cfg)
+            info = {k: float(v) for k, v in aux.items()}
+            info["reward_mean"] = float(np.mean(pending["reward"]))
+            pending = {"obs": [], "action": [], "reward": []}
+            if callback is not None and callback(step + 1, info) is False:
+                break
+    return params

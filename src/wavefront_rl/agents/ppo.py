@@ -62,7 +62,6 @@ Typical use::
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 

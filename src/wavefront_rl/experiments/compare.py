@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..agents import ppo
 from ..env import core
 from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
 from ..env.params import EnvParams
