@@ -24,9 +24,11 @@ TINY = ["--config", "quick", "--no-progress", "--set", "ppo.num_envs=8", "--set"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tiny_run, tmp_path_factory):
+    """A copy of the session's shared tiny run (conftest.py): no training of its own, and the
+    tests that train it again reuse its compiled update."""
     out = tmp_path_factory.mktemp("reliability") / "run"
-    assert main(["train", *TINY, "--total-steps", "2000", "--output", str(out)]) == 0
+    shutil.copytree(tiny_run, out)
     return out
 
 
@@ -190,10 +192,10 @@ def test_non_finite_metric_fails_the_run(tmp_path, monkeypatch, capsys):
 
     real = run_mod.metrics_rows
 
-    def poisoned(metrics, seeds, update, wall_s):
+    def poisoned(metrics, seeds, update, wall_s, *columns):
         if update == 2:
             metrics = dict(metrics, policy_loss=np.full(len(seeds), np.nan))
-        return real(metrics, seeds, update, wall_s)
+        return real(metrics, seeds, update, wall_s, *columns)
 
     monkeypatch.setattr(run_mod, "metrics_rows", poisoned)
     out = tmp_path / "run"
