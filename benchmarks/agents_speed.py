@@ -123,7 +123,7 @@ def main(argv=None):
             for t in thresholds:
                 s = steps_to(run_dir, t)
                 cells.append("-" if s is None else
-                             f"{s / cfg.algo.batch_size * r['update_s']:8.0f} s ({s / 1e6:.2f} M)")
+                             f"{s / cfg.algo.batch_size * r['update_s']:8.0f} s ({s / 1e6:.3g} M)")
             print(f"{label:34s} " + " ".join(f"{c:>22s}" for c in cells))
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from wavefront_rl.experiments.figures import read_run
 from wavefront_rl.experiments.run import load_run_config, read_metrics
 
-THRESHOLDS = (0.9, 0.95, 0.99, 0.995)
+THRESHOLDS = (0.9, 0.95, 0.98, 0.985, 0.99)
 
 
 def curve(run_dir: Path, n_seeds: int):

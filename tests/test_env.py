@@ -95,6 +95,7 @@ def test_episodes_truncate_and_screens_are_static():
     assert np.abs(info2["aberration_nm"] - first).max() > 1.0  # a new screen at each reset
 
 
+@pytest.mark.slow  # op-by-op (eager) core calls: about 14 s of CPU; make test-all and CI run it
 def test_functional_core_and_wrappers_agree():
     params = EnvParams()
     env = PhaseDiversityEnv()

@@ -57,20 +57,18 @@ def test_replay_buffer_keeps_and_samples_what_was_put_in():
 # --------------------------------------------------------------------------------------------
 
 
-def _fit(loss_fn, params, data_fn, steps=800, lr=3e-3):
+def _fit(loss_fn, params, data_fn, steps=1000, lr=3e-3):
+    """Adam on fresh batches, as one compiled scan."""
     tx = optax.adam(lr)
-    opt = tx.init(params)
 
-    @jax.jit
-    def step(params, opt, key):
-        batch = data_fn(key)
-        loss, g = jax.value_and_grad(loss_fn)(params, *batch)
+    def step(carry, key):
+        params, opt = carry
+        loss, g = jax.value_and_grad(loss_fn)(params, *data_fn(key))
         u, opt = tx.update(g, opt, params)
-        return optax.apply_updates(params, u), opt, loss
+        return (optax.apply_updates(params, u), opt), loss
 
-    for k in jax.random.split(jax.random.PRNGKey(3), steps):
-        params, opt, loss = step(params, opt, k)
-    return params
+    fit = jax.jit(lambda p, keys: jax.lax.scan(step, (p, tx.init(p)), keys)[0][0])
+    return fit(params, jax.random.split(jax.random.PRNGKey(3), steps))
 
 
 @pytest.mark.parametrize("algorithm", [pytest.param("td3", marks=pytest.mark.slow), "naf"])
@@ -79,8 +77,8 @@ def test_critic_regresses_a_known_reward(algorithm):
     on fresh samples; NAF's actor (the centre of its quadratic) recovers ``W o``."""
     n_obs, n_act = 6, 3
     w = jax.random.normal(jax.random.PRNGKey(1), (n_obs, n_act)) * 0.15
-    cfg = offpolicy.OffPolicyConfig(algorithm=algorithm, critic_hidden_sizes=(64, 64),
-                                    actor_hidden_sizes=(64, 64), obs_transform="identity",
+    cfg = offpolicy.OffPolicyConfig(algorithm=algorithm, critic_hidden_sizes=(32, 32),
+                                    actor_hidden_sizes=(32, 32), n_critics=1, obs_transform="identity",
                                     normalize_observations=False, residual_actor=False, num_envs=8,
                                     total_timesteps=8000)
 

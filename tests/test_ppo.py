@@ -16,14 +16,14 @@ from wavefront_rl.env.params import EnvParams
 from wavefront_rl.experiments.policy import Policy
 
 ENV = EnvParams(n_modes=3, n_actuators=3)  # SNR 100, episode length 4
-UPDATES = 40
+UPDATES = 30
 CFG = ppo.PPOConfig(num_envs=8, num_steps=50, minibatch_size=100, total_timesteps=400 * UPDATES)
 EVAL = benchmark_evaluator(ppo.policy_mean, ENV)  # what a training run scores itself with
 
 
 @pytest.fixture(scope="module")
 def trained():
-    """Two seeds trained for the full CFG (40 updates of 400 steps), with their history."""
+    """Two seeds trained for the full CFG (30 updates of 400 steps), with their history."""
     state0 = ppo.init([0, 1], ENV, CFG, evaluate=EVAL)
     state, history = ppo.train(state0)
     return state0, state, history
@@ -107,6 +107,7 @@ def test_gaussian_log_prob_and_entropy():
     assert float(ppo.gaussian_entropy(jnp.asarray(log_std))) == pytest.approx(ref_h, rel=1e-6)
 
 
+@pytest.mark.slow  # imports torch and SB3 (about 10 s on 2 cores); make test-all and CI run it
 def test_policy_and_loss_gradient_match_sb3():
     """Our network, log-prob, entropy and loss gradient equal SB3's ActorCriticPolicy's."""
     torch = pytest.importorskip("torch")
@@ -304,7 +305,7 @@ def test_training_improves_benchmark_strehl(trained):
     assert len(history) == UPDATES and np.all(np.asarray(state.update) == UPDATES)
     before = ppo.evaluate(state0)["bench_strehl_mean"]
     after = np.mean([h["bench_strehl_mean"] for h in history[-5:]], axis=0)
-    # measured: 0.589 before, ~0.87-0.89 over the last 5 updates for both seeds
+    # measured: 0.23 before, 0.86 and 0.90 over the last 5 of 30 updates (seeds 0, 1)
     assert np.all(after > np.asarray(before) + 0.2), (before, after)
     assert history[0]["learning_rate"][0] == pytest.approx(1e-3 * (1 - 400 / (400 * UPDATES)))
     assert history[-1]["learning_rate"][0] == 0.0
@@ -385,6 +386,7 @@ def test_resume_is_bitwise(trained):
     assert not np.array_equal(np.asarray(first.params["log_std"]), np.asarray(resumed.params["log_std"]))
 
 
+@pytest.mark.slow  # a third compiled program (one seed): about 12 s of CPU; make test-all and CI run it
 def test_seed_batch_independence(trained):
     """Seed 1 trained alongside seed 0 equals seed 1 trained alone (up to float rounding)."""
     state0, _, _ = trained
