@@ -11,7 +11,10 @@ fields = {f.name: f for f in dataclasses.fields(op.OffPolicyConfig)}
 conv = {}
 for k, v in kw.items():
     d = getattr(op.OffPolicyConfig, k)
-    conv[k] = type(d)(v) if not isinstance(d, tuple) else tuple(int(x) for x in v.split(","))
+    if isinstance(d, bool):
+        conv[k] = v == "True"
+    else:
+        conv[k] = type(d)(v) if not isinstance(d, tuple) else tuple(int(x) for x in v.split(","))
 cfg = op.OffPolicyConfig(total_timesteps=steps, **conv)
 env = EnvParams()
 env = env.replace(action_scale_nm=env.resolved_action_scale_nm)
