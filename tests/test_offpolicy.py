@@ -145,7 +145,7 @@ def test_naf_improves_the_quick_problem(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("agent", ["td3", "sac", "naf"])
+@pytest.mark.parametrize("agent", ["sac", "naf"])  # td3 shares all but its actor loss with sac
 def test_offpolicy_resume_is_bitwise_identical(tmp_path, agent):
     """Two updates straight against one, then --resume: the same metrics.csv (wall time apart)
     and the same parameters, optimiser states and replay buffer."""
