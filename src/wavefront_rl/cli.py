@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from .experiments.config import ConfigError, named_configs, read_config_file, resolve
+from .experiments.config import AGENTS, ConfigError, named_configs, read_config_file, resolve
 
 
 def _seeds(text: str) -> list[int]:
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train PPO agents (default: the paper's reference case)")
     t.add_argument("--config",
                    help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
-    t.add_argument("--agent", choices=("ppo", "td3", "sac", "naf"),
+    t.add_argument("--agent", choices=tuple(AGENTS),
                    help="the agent to train (default: the config's, else ppo; docs/agents.md)")
     t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides total_timesteps)")
     g = t.add_mutually_exclusive_group()

@@ -85,6 +85,30 @@ def member_list(value, n: int, cls, name: str) -> list:
     return items
 
 
+def members(seeds, env_params, cfg, cfg_cls, evaluate=None) -> tuple[list, list, list]:
+    """The checked ``(seeds, envs, cfgs)`` of an agent's ``init``: one of each per member,
+    sharing their structure, the DM gain of each environment resolved (an ``action_scale_nm``
+    of ``None`` becomes :attr:`~wavefront_rl.env.params.EnvParams.resolved_action_scale_nm`);
+    ``ValueError`` / ``TypeError`` naming the bad argument otherwise."""
+    from ..env.params import EnvParams
+
+    seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
+    require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
+            seeds)
+    require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
+            "integers in [0, 2**32)", seeds)
+    n = len(seeds)
+    envs = member_list(env_params, n, EnvParams, "env_params")
+    envs = [e if e.action_scale_nm is not None
+            else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
+    cfgs = member_list(cfg, n, cfg_cls, "cfg")
+    require(len(set(zip((int(s) for s in seeds), envs, cfgs))) == n, "seeds",
+            "distinct for members with the same parameters", seeds)
+    if evaluate is not None and not callable(evaluate):
+        raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
+    return seeds, envs, cfgs
+
+
 def stack_numbers(dicts: list[dict]) -> dict:
     """Per-member ``{name: value}`` dicts as one dict of stacked numpy arrays."""
     return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}

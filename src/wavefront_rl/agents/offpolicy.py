@@ -68,7 +68,7 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from . import replay
-from .loop import (evaluate_members, init_member_envs, member_list, run_updates, split_seed_key,
+from .loop import (evaluate_members, init_member_envs, members, run_updates, split_seed_key,
                    stack_numbers, swept_numbers, update_members)
 from ..env import core
 from ..env.params import EnvParams
@@ -570,20 +570,8 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=OffPolicyConfig(),
          evaluate: Optional[Callable[..., dict]] = None) -> TrainState:
     """Initial train state of several members (leading axis ``len(seeds)``); the arguments are
     those of :func:`wavefront_rl.agents.ppo.init` (``cfg``: :class:`OffPolicyConfig`)."""
-    seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
-    require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
-            seeds)
-    require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
-            "integers in [0, 2**32)", seeds)
+    seeds, envs, cfgs = members(seeds, env_params, cfg, OffPolicyConfig, evaluate)
     n = len(seeds)
-    envs = member_list(env_params, n, EnvParams, "env_params")
-    envs = [e if e.action_scale_nm is not None
-            else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
-    cfgs = member_list(cfg, n, OffPolicyConfig, "cfg")
-    require(len(set(zip(seeds, envs, cfgs))) == n, "seeds",
-            "distinct for members with the same parameters", seeds)
-    if evaluate is not None and not callable(evaluate):
-        raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
     numbers = {"env": stack_numbers([e.numbers() for e in envs]),
                "offpolicy": stack_numbers([c.numbers() for c in cfgs])}
     horizon = max(e.episode_length for e in envs)
@@ -673,11 +661,34 @@ def _set_lr(opt_state, lr):
                                                learning_rate=jnp.asarray(lr, jnp.float32)))
 
 
+def _with_learning_rates(opt_state: dict, critic_lr, actor_lr) -> dict:
+    """The three Adam states with these rates (the temperature follows the actor's)."""
+    return {"actor": _set_lr(opt_state["actor"], actor_lr),
+            "critic": _set_lr(opt_state["critic"], critic_lr),
+            "alpha": _set_lr(opt_state["alpha"], actor_lr)}
+
+
+def _gradient_steps(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_actions: int):
+    """One iteration's ``gradient_steps / policy_delay`` gradient blocks on the buffer (none
+    applied before it holds ``learning_starts`` transitions); aux metrics averaged."""
+    ready = buffer.size >= max(cfg.learning_starts, 1)
+
+    def block(c, k):
+        p, o, a = _gradient_block(c[0], c[1], buffer, k, cfg, n_actions, ready)
+        return (p, o), a
+
+    (params, opt_state), aux = jax.lax.scan(
+        block, (params, opt_state), jax.random.split(key, cfg.gradient_steps // cfg.policy_delay))
+    return params, opt_state, jax.tree.map(jnp.mean, aux)
+
+
 def _gradient_block(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_actions: int, ready):
     """``policy_delay`` critic steps then one actor (and temperature) step; parameters change
     only if ``ready`` (enough transitions collected)."""
     tx = _optimizer()
     k_critic, k_actor, k_pi = jax.random.split(key, 3)
+    if cfg.algorithm == "naf":
+        return _naf_block(params, opt_state, buffer, k_critic, cfg, n_actions, ready)
 
     def critic_step(carry, k):
         critic, opt = carry
@@ -689,8 +700,6 @@ def _gradient_block(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_acti
         updates, opt = tx.update(grads, opt, critic)
         return (optax.apply_updates(critic, updates), opt), (loss, q_mean)
 
-    if cfg.algorithm == "naf":
-        return _naf_block(params, opt_state, buffer, k_critic, cfg, n_actions, ready)
     (critic, critic_opt), (c_loss, q_mean) = jax.lax.scan(
         critic_step, (params["critic"], opt_state["critic"]),
         jax.random.split(k_critic, cfg.policy_delay))
@@ -754,11 +763,8 @@ def _update_one(state: TrainState, t):
     hyper = state.numbers["offpolicy"]
     n, n_act = cfg.num_envs, env.n_actuators
     critic_lr, actor_lr = learning_rates(state.update, cfg, hyper)
-    opt_state = {"actor": _set_lr(state.opt_state["actor"], actor_lr),
-                 "critic": _set_lr(state.opt_state["critic"], critic_lr),
-                 "alpha": _set_lr(state.opt_state["alpha"], actor_lr)}
+    opt_state = _with_learning_rates(state.opt_state, critic_lr, actor_lr)
     step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env))
-    n_blocks = cfg.gradient_steps // cfg.policy_delay
     key, k_iter = jax.random.split(state.key)
 
     def iteration(carry, k):
@@ -784,15 +790,7 @@ def _update_one(state: TrainState, t):
         next_obs, next_state = core.autoreset(k_reset, terminated | truncated, next_obs,
                                               next_state, env, any_done=episode_over)
         t_next = jnp.where(episode_over, 0, t_next)
-        ready = buffer.size >= max(cfg.learning_starts, 1)
-
-        def block(c, kk):
-            p, o, a = _gradient_block(c[0], c[1], buffer, kk, cfg, n_act, ready)
-            return (p, o), a
-
-        (params, opt_state), aux = jax.lax.scan(block, (params, opt_state),
-                                                jax.random.split(k_grad, n_blocks))
-        aux = jax.tree.map(jnp.mean, aux)
+        params, opt_state, aux = _gradient_steps(params, opt_state, buffer, k_grad, cfg, n_act)
         aux.update(train_reward_mean=reward.mean(), train_strehl_mean=info["strehl"].mean(),
                    critic_error_fresh=jnp.sqrt(jnp.mean((q_fresh - target_fresh) ** 2)),
                    exploration_std=std.mean())
@@ -868,18 +866,9 @@ def _host_learn(params, opt_state, buffer, transitions, key, lrs, cfg: OffPolicy
         params = dict(params, reward_norm=update_normalizer(
             params["reward_norm"], transform_reward(transitions["reward"], cfg)[:, None]))
     buffer = replay.add(buffer, transitions)
-    opt_state = {"actor": _set_lr(opt_state["actor"], lrs[1]),
-                 "critic": _set_lr(opt_state["critic"], lrs[0]),
-                 "alpha": _set_lr(opt_state["alpha"], lrs[1])}
-    ready = buffer.size >= max(cfg.learning_starts, 1)
-
-    def block(c, k):
-        p, o, a = _gradient_block(c[0], c[1], buffer, k, cfg, n_act, ready)
-        return (p, o), a
-
-    (params, opt_state), aux = jax.lax.scan(
-        block, (params, opt_state), jax.random.split(key, cfg.gradient_steps // cfg.policy_delay))
-    return params, opt_state, buffer, jax.tree.map(jnp.mean, aux)
+    opt_state = _with_learning_rates(opt_state, *lrs)
+    params, opt_state, aux = _gradient_steps(params, opt_state, buffer, key, cfg, n_act)
+    return params, opt_state, buffer, aux
 
 
 def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf"),

@@ -73,7 +73,7 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .loop import (evaluate_members, init_member_envs, member_list, run_updates, split_seed_key,
+from .loop import (evaluate_members, init_member_envs, members, run_updates, split_seed_key,
                    stack_numbers, swept_numbers, update_members)
 from ..env import core
 from ..env.params import EnvParams
@@ -537,21 +537,8 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
         ``benchmark_evaluator(ppo.policy_mean, env_params)`` for the paper's benchmark. It must be hashable and the same object for the same evaluation, since it
         is part of the compiled program's static structure.
     """
-    seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
-    require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
-             seeds)
-    require(all(is_int(s) and 0 <= s < 2**32 for s in seeds), "seeds",
-             "integers in [0, 2**32)", seeds)
+    seeds, envs, cfgs = members(seeds, env_params, cfg, PPOConfig, evaluate)
     n = len(seeds)
-    envs = member_list(env_params, n, EnvParams, "env_params")
-    envs = [e if e.action_scale_nm is not None
-            else e.replace(action_scale_nm=e.resolved_action_scale_nm) for e in envs]
-    cfgs = member_list(cfg, n, PPOConfig, "cfg")
-    members = [(int(s), e, c) for s, e, c in zip(seeds, envs, cfgs)]
-    require(len(set(members)) == n, "seeds", "distinct for members with the same parameters",
-            seeds)
-    if evaluate is not None and not callable(evaluate):
-        raise TypeError(f"evaluate must be callable or None, got {type(evaluate).__name__}")
     numbers = {"env": stack_numbers([e.numbers() for e in envs]),
                "ppo": stack_numbers([c.numbers() for c in cfgs])}
     swept = swept_numbers(numbers)

@@ -43,13 +43,12 @@ import numpy as np
 from .. import __version__
 from ..agents import offpolicy, ppo
 from ..env.benchmark import benchmark_evaluator, summary_stats
-from .config import ConfigError, RunConfig, read_config_file, resolve
+from .config import AGENTS, ConfigError, RunConfig, read_config_file, resolve
 
 CHECKPOINT_FORMAT = "wavefront-rl/ppo-checkpoint/1"
 #: Checkpoint format of each agent (PPO's is the one runs have always written).
-CHECKPOINT_FORMATS = {"ppo": CHECKPOINT_FORMAT, "td3": "wavefront-rl/offpolicy-checkpoint/1",
-                      "sac": "wavefront-rl/offpolicy-checkpoint/1",
-                      "naf": "wavefront-rl/offpolicy-checkpoint/1"}
+CHECKPOINT_FORMATS = {a: CHECKPOINT_FORMAT if a == "ppo" else "wavefront-rl/offpolicy-checkpoint/1"
+                      for a in AGENTS}
 #: Columns of ``metrics.csv``. ``bench_*``: the deterministic policy on the 100 benchmark
 #: screens (:func:`wavefront_rl.env.benchmark.benchmark_metrics`), the Strehl under the run's
 #: ``strehl_definition`` and, as ``bench_strehl_on_axis_mean`` / ``bench_strehl_peak_mean``,
@@ -188,7 +187,7 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig):
 
 
 POLICY_FORMAT = "wavefront-rl/ppo-policy/1"
-POLICY_FORMATS = {"ppo": POLICY_FORMAT, **{a: "wavefront-rl/offpolicy-policy/1" for a in ("td3", "sac", "naf")}}
+POLICY_FORMATS = {a: POLICY_FORMAT if a == "ppo" else "wavefront-rl/offpolicy-policy/1" for a in AGENTS}
 
 
 def save_policy(run_dir: Path, state, cfg: RunConfig) -> None:
@@ -210,22 +209,20 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
     and no compilation.
     """
     ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
-    if ckpt.is_file() and policy.is_file() and cfg.agent != "ppo":
-        # an off-policy checkpoint holds the replay buffer (hundreds of MB): read the policy
-        # file instead when it is that of the checkpoint's update
+    policy_raw = None
+    if policy.is_file():
         try:
-            same = (flax.serialization.msgpack_restore(policy.read_bytes()).get("update")
-                    == read_checkpoint_meta(run_dir, cfg)["update"])
+            policy_raw = flax.serialization.msgpack_restore(policy.read_bytes())
         except Exception:
-            same = False
-        if same:
-            ckpt = run_dir / "checkpoint.msgpack.unused"
-    if not ckpt.is_file() and policy.is_file():
-        try:
-            raw = flax.serialization.msgpack_restore(policy.read_bytes())
-            ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMATS[cfg.agent]
-        except Exception:
-            ok = False
+            policy_raw = None
+    # the policy file when there is no checkpoint; for an off-policy agent also when it is the
+    # checkpoint's update, since that checkpoint holds the replay buffer (hundreds of MB)
+    use_policy = policy.is_file() and (not ckpt.is_file() or (
+        cfg.agent != "ppo" and isinstance(policy_raw, dict)
+        and policy_raw.get("update") == read_checkpoint_meta(run_dir, cfg)["update"]))
+    if use_policy:
+        raw = policy_raw
+        ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMATS[cfg.agent]
         if not ok:
             raise ConfigError(f"{policy} is corrupt or not a wavefront-rl policy file")
         if raw.get("fingerprint") not in {fingerprint(cfg), _file_fingerprint(run_dir)}:
