@@ -8,6 +8,7 @@ already computes.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable, Optional
 
@@ -15,6 +16,50 @@ import jax
 import numpy as np
 
 from .._checks import is_int, require
+
+
+class AgentConfigMethods:
+    """What an agent's frozen config dataclass shares: copies, update count, traced numbers.
+
+    The subclass sets ``numeric_fields`` (its fields that are traced numbers, so members of one
+    program may differ in them) and a ``batch_size`` property (environment steps per update).
+    """
+
+    numeric_fields: tuple = ()
+
+    def replace(self, **changes):
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def num_updates(self) -> int:
+        """Updates of a full training, ``ceil(total_timesteps / batch_size)``."""
+        return -(-self.total_timesteps // self.batch_size)
+
+    def numbers(self) -> dict:
+        """The ``numeric_fields`` as float32 numpy scalars (traced by the trainer)."""
+        return {k: np.asarray(getattr(self, k), np.float32) for k in self.numeric_fields}
+
+    @property
+    def structure_key(self) -> tuple:
+        """Every field but the numeric ones: configs with the same key share a program."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in self.numeric_fields)
+
+
+class MemberStateMethods:
+    """What the agents' train states share (fields ``update`` with a leading member axis and
+    ``cfg`` with a ``batch_size``)."""
+
+    @property
+    def num_seeds(self) -> int:
+        """Members (seeds or sweep cells) trained together."""
+        return int(self.update.shape[0])
+
+    @property
+    def timesteps(self):
+        """Environment steps done so far, per member."""
+        return self.update * self.cfg.batch_size
 
 
 def run_updates(update: Callable[[Any], tuple[Any, dict]], state, remaining: int,

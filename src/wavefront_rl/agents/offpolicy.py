@@ -68,8 +68,9 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from . import replay
-from .loop import (evaluate_members, init_member_envs, members, run_updates, split_seed_key,
-                   stack_numbers, swept_numbers, update_members)
+from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members,
+                   init_member_envs, members, run_updates, split_seed_key, stack_numbers,
+                   swept_numbers, update_members)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -92,7 +93,7 @@ STREHL_FLOOR = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
-class OffPolicyConfig:
+class OffPolicyConfig(AgentConfigMethods):
     """Hyperparameters of the off-policy agents (defaults: tuned on the reference problem,
     see docs/agents.md).
 
@@ -194,6 +195,8 @@ class OffPolicyConfig:
     encoder: str = "mlp"
     total_timesteps: int = 1_000_000
 
+    numeric_fields = NUMERIC_FIELDS  # class attribute (unannotated: not a field)
+
     def __post_init__(self):
         for name in ("critic_hidden_sizes", "actor_hidden_sizes"):
             if isinstance(getattr(self, name), list):
@@ -201,34 +204,15 @@ class OffPolicyConfig:
         to_python_scalars(self)
         _validate_config(self)
 
-    def replace(self, **changes) -> "OffPolicyConfig":
-        """A validated copy with some fields changed."""
-        return dataclasses.replace(self, **changes)
-
     @property
     def batch_size(self) -> int:
         """Environment steps per update, ``num_envs * steps_per_update``."""
         return self.num_envs * self.steps_per_update
 
     @property
-    def num_updates(self) -> int:
-        """Updates of a full training, ``ceil(total_timesteps / batch_size)``."""
-        return -(-self.total_timesteps // self.batch_size)
-
-    @property
     def replay_ratio(self) -> float:
         """Times each transition is drawn on average, ``gradient_steps * minibatch_size / num_envs``."""
         return self.gradient_steps * self.minibatch_size / self.num_envs
-
-    def numbers(self) -> dict:
-        """The :data:`NUMERIC_FIELDS` as float32 numpy scalars (traced by the trainer)."""
-        return {k: np.asarray(getattr(self, k), np.float32) for k in NUMERIC_FIELDS}
-
-    @property
-    def structure_key(self) -> tuple:
-        """Every field but the numeric ones: configs with the same key share a program."""
-        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
-                     if f.name not in NUMERIC_FIELDS)
 
 
 def _validate_config(c: OffPolicyConfig) -> None:
@@ -521,7 +505,7 @@ def policy_function(cfg: OffPolicyConfig):
 
 
 @struct.dataclass
-class TrainState:
+class TrainState(MemberStateMethods):
     """Everything needed to resume a run bitwise (leading axis: members, once :func:`init`-ed).
 
     Attributes
@@ -551,15 +535,6 @@ class TrainState:
     evaluate: Optional[Callable[..., dict]] = struct.field(pytree_node=False, default=None)
     swept: tuple = struct.field(pytree_node=False, default=())
     horizon: int = struct.field(pytree_node=False, default=4)
-
-    @property
-    def num_seeds(self) -> int:
-        return int(self.update.shape[0])
-
-    @property
-    def timesteps(self):
-        """Environment steps done so far, per member."""
-        return self.update * self.cfg.batch_size
 
 
 def _optimizer() -> optax.GradientTransformation:

@@ -73,8 +73,9 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .loop import (evaluate_members, init_member_envs, members, run_updates, split_seed_key,
-                   stack_numbers, swept_numbers, update_members)
+from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members,
+                   init_member_envs, members, run_updates, split_seed_key, stack_numbers,
+                   swept_numbers, update_members)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -88,7 +89,7 @@ NUMERIC_FIELDS = ("learning_rate", "clip_range")
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(AgentConfigMethods):
     """PPO hyperparameters (defaults: the paper's, i.e. SB3's PPO defaults except where noted).
 
     Parameters
@@ -161,15 +162,13 @@ class PPOConfig:
     normalize_advantage: bool = True
     target_kl: Optional[float] = None
 
+    numeric_fields = NUMERIC_FIELDS  # class attribute (unannotated: not a field)
+
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):
             object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
         to_python_scalars(self)
         _validate_config(self)
-
-    def replace(self, **changes) -> "PPOConfig":
-        """A validated copy with some fields changed."""
-        return dataclasses.replace(self, **changes)
 
     @property
     def batch_size(self) -> int:
@@ -179,21 +178,6 @@ class PPOConfig:
     @property
     def num_minibatches(self) -> int:
         return self.batch_size // self.minibatch_size
-
-    @property
-    def num_updates(self) -> int:
-        """Updates of a full training, ``ceil(total_timesteps / batch_size)`` (SB3's loop)."""
-        return -(-self.total_timesteps // self.batch_size)
-
-    def numbers(self) -> dict:
-        """The :data:`NUMERIC_FIELDS` as float32 numpy scalars (traced by the trainer)."""
-        return {k: np.asarray(getattr(self, k), np.float32) for k in NUMERIC_FIELDS}
-
-    @property
-    def structure_key(self) -> tuple:
-        """Every field but the numeric ones: configs with the same key share a program."""
-        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
-                     if f.name not in NUMERIC_FIELDS)
 
 
 def _validate_config(c: PPOConfig) -> None:
@@ -443,7 +427,7 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 @struct.dataclass
-class TrainState:
+class TrainState(MemberStateMethods):
     """Everything needed to resume a run bitwise (leading axis: seeds, once :func:`init`-ed).
 
     Attributes
@@ -491,15 +475,6 @@ class TrainState:
     evaluate: Optional[Callable[..., dict]] = struct.field(pytree_node=False, default=None)
     swept: tuple = struct.field(pytree_node=False, default=())
     horizon: int = struct.field(pytree_node=False, default=4)
-
-    @property
-    def num_seeds(self) -> int:
-        return int(self.update.shape[0])
-
-    @property
-    def timesteps(self):
-        """Environment steps done so far, per seed."""
-        return self.update * self.cfg.batch_size
 
 
 def _init_networks(key, env_params: EnvParams, cfg: PPOConfig):
