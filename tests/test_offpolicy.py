@@ -171,6 +171,27 @@ def test_offpolicy_resume_is_bitwise_identical(tmp_path, agent):
     assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
 
 
+def test_exploration_ladder_gives_each_environment_its_own_noise():
+    """exploration_std_min: stds geometric from exploration_std down to it, and the noise the
+    environments actually get has those stds."""
+    cfg = offpolicy.OffPolicyConfig(algorithm="naf", num_envs=5, exploration_std=0.1,
+                                    exploration_std_min=0.001, critic_hidden_sizes=(16,),
+                                    actor_hidden_sizes=(16,))
+    ladder = np.asarray(offpolicy.exploration_ladder(0.1, cfg))
+    np.testing.assert_allclose(ladder, [0.1, 0.1 ** 1.5, 0.01, 0.01 ** 1.25, 0.001], rtol=1e-5)
+    np.testing.assert_allclose(offpolicy.exploration_ladder(0.1, cfg.replace(exploration_std_min=None)),
+                               np.full(5, 0.1))
+    n_act, obs_size = 21, 2 * 16 * 16 + 21
+    params = offpolicy.init_params(jax.random.PRNGKey(0), obs_size, n_act, cfg)
+    x = jnp.zeros((5, obs_size))
+    prev = jnp.zeros((5, n_act))
+    mu = offpolicy.actor_outputs(params["actor"], x, prev, cfg)
+    draw = jax.vmap(lambda k: offpolicy._explore(params, x, prev, k, cfg, jnp.asarray(ladder))[0])
+    actions = draw(jax.random.split(jax.random.PRNGKey(1), 400))   # (400, 5, 21)
+    measured = np.asarray(jnp.std(actions - mu, axis=(0, 2)))
+    np.testing.assert_allclose(measured, ladder, rtol=0.05)
+
+
 def test_bad_offpolicy_hyperparameters_get_clear_errors():
     with pytest.raises(ValueError, match="policy_delay must be a divisor of gradient_steps = 3"):
         offpolicy.OffPolicyConfig(gradient_steps=3, policy_delay=2)
@@ -178,6 +199,10 @@ def test_bad_offpolicy_hyperparameters_get_clear_errors():
         offpolicy.OffPolicyConfig(algorithm="ddpg")
     with pytest.raises(ValueError, match="exploration_std must be a number in \\[0, 1\\]"):
         offpolicy.OffPolicyConfig(exploration_std=2.0)
+    with pytest.raises(ValueError, match=r"exploration_std_min must be None or a number in \(0, exploration_std = 0.1\]"):
+        offpolicy.OffPolicyConfig(exploration_std_min=0.2)
+    with pytest.raises(ValueError, match="exploration_std_min must be None for sac"):
+        offpolicy.OffPolicyConfig(algorithm="sac", exploration_std_min=0.01)
     with pytest.raises(ValueError, match="buffer_size must be an integer >= num_envs = 100"):
         offpolicy.OffPolicyConfig(buffer_size=50)
     with pytest.raises(ValueError, match="learning_starts must be an integer in \\[0, buffer_size"):

@@ -99,9 +99,10 @@ class OffPolicyConfig(AgentConfigMethods):
 
     Parameters
     ----------
-    algorithm : {"td3", "sac"}
-        Deterministic policy gradient with fixed exploration noise, or entropy-regularised
-        stochastic actor with a learned temperature.
+    algorithm : {"td3", "sac", "naf"}
+        Deterministic policy gradient with Gaussian exploration noise, entropy-regularised
+        stochastic actor with a learned temperature, or the quadratic-advantage critic whose
+        maximiser is the policy (docs/agents.md). Default "td3" (the CLI's ``--agent`` sets it).
     num_envs : int
         Environments per seed, stepped together. Default 100.
     steps_per_update : int
@@ -134,6 +135,16 @@ class OffPolicyConfig(AgentConfigMethods):
         TD3: std of the Gaussian action noise, action units (the DM scale is
         ``action_scale_nm`` nm per unit). Default 0.1 (for NAF, 0.1 learned faster than
         0.05 and 0.2 on the reference problem).
+    exploration_std_min : float or None
+        TD3 and NAF: give each of the ``num_envs`` environments its own noise std, spaced
+        geometrically from ``exploration_std`` (environment 0) down to this value (the last),
+        as Ape-X gives each actor its own epsilon (Horgan et al. 2018). The noise of a step
+        sets the residual the next step starts from, so with one std the critic never sees
+        states closer to the correction than that noise (31 nm RMS at 0.1 on the reference
+        problem) while the deterministic policy's last steps end near 9 nm; the quiet
+        environments fill that gap. Through :func:`train_gymnasium` (one environment) the
+        std changes per episode, cycling through the same ladder. Default None: every
+        environment uses ``exploration_std``.
     target_entropy : float or None
         SAC: target entropy per action dimension (nats); None: ``-1`` per dimension, the usual
         ``-n_actions``. Lower asks for a narrower policy.
@@ -185,6 +196,7 @@ class OffPolicyConfig(AgentConfigMethods):
     critic_reduce: str = "mean"
     critic_layer_norm: bool = True
     exploration_std: float = 0.1
+    exploration_std_min: Optional[float] = None
     target_entropy: Optional[float] = None
     init_temperature: float = 0.01
     obs_transform: str = "sqrt"
@@ -245,6 +257,13 @@ def _validate_config(c: OffPolicyConfig) -> None:
             c.critic_layer_norm)
     require(is_real(c.exploration_std) and 0 <= c.exploration_std <= 1, "exploration_std",
             "a number in [0, 1] (action units)", c.exploration_std)
+    if c.exploration_std_min is not None:
+        require(c.algorithm != "sac", "exploration_std_min",
+                "None for sac (its policy's own std explores)", c.exploration_std_min)
+        require(is_real(c.exploration_std_min) and 0 < c.exploration_std_min <= c.exploration_std,
+                "exploration_std_min",
+                f"None or a number in (0, exploration_std = {c.exploration_std}]",
+                c.exploration_std_min)
     require(c.target_entropy is None or (is_real(c.target_entropy) and -20 <= c.target_entropy <= 2),
             "target_entropy", "None or a number in [-20, 2] (nats per action dimension)",
             c.target_entropy)
@@ -611,11 +630,23 @@ def target_entropy(cfg: OffPolicyConfig, n_actions: int) -> float:
 # --------------------------------------------------------------------------------------------
 
 
+def exploration_ladder(exploration_std, cfg: OffPolicyConfig):
+    """Noise std of each of the ``cfg.num_envs`` environments, shape ``(num_envs,)``:
+    ``exploration_std`` for all, or geometrically spaced from it down to
+    ``cfg.exploration_std_min`` (``exploration_std`` may be traced)."""
+    std = jnp.asarray(exploration_std, jnp.float32)
+    if cfg.exploration_std_min is None or cfg.num_envs == 1:
+        return jnp.full((cfg.num_envs,), std)
+    frac = jnp.arange(cfg.num_envs, dtype=jnp.float32) / (cfg.num_envs - 1)
+    return std * (cfg.exploration_std_min / std) ** frac
+
+
 def _explore(params, x, prev, key, cfg: OffPolicyConfig, exploration_std):
     out = actor_outputs(params["actor"], x, prev, cfg)
     if cfg.algorithm != "sac":
-        noise = exploration_std * jax.random.normal(key, out.shape)
-        return jnp.clip(out + noise, -1.0, 1.0), jnp.full(out.shape[:-1], exploration_std)
+        std = jnp.broadcast_to(jnp.asarray(exploration_std)[..., None], out.shape)
+        noise = std * jax.random.normal(key, out.shape)
+        return jnp.clip(out + noise, -1.0, 1.0), std[..., 0]
     mean, log_std = out
     u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
     return jnp.tanh(u), jnp.exp(log_std).mean(axis=-1)
@@ -749,7 +780,8 @@ def _update_one(state: TrainState, t):
             params = dict(params, obs_norm=update_normalizer(
                 params["obs_norm"], transform_observation(obs, n_act, cfg)))
         x = preprocess(params["obs_norm"], obs, n_act, cfg)
-        action, std = _explore(params, x, obs[..., -n_act:], k_act, cfg, hyper["exploration_std"])
+        action, std = _explore(params, x, obs[..., -n_act:], k_act, cfg,
+                               exploration_ladder(hyper["exploration_std"], cfg))
         next_obs, next_state, reward, terminated, truncated, info = step_envs(
             jax.random.split(k_step, n), env_state, action)
         # the critic's error on transitions it has not been trained on yet
@@ -878,11 +910,13 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     buffer = replay.init(cfg.buffer_size, example)
     obs, _ = env.reset(seed=seed)
     pending = {"obs": [], "action": [], "reward": []}
-    hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
+    ladder = np.asarray(exploration_ladder(cfg.exploration_std, cfg))
+    episode = 0
     for step in range(total):
         key, k_act, k_learn = jax.random.split(key, 3)
         o = jnp.asarray(obs, jnp.float32).reshape(1, -1)
-        params, action = _host_act(params, o, k_act, hyper["exploration_std"], cfg)
+        params, action = _host_act(params, o, k_act, jnp.float32(ladder[episode % len(ladder)]),
+                                   cfg)
         a = np.asarray(action[0])
         obs, reward, terminated, truncated, _ = env.step(a)
         pending["obs"].append(np.asarray(o[0]))
@@ -890,6 +924,7 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
         pending["reward"].append(np.float32(reward))
         if terminated or truncated:
             obs, _ = env.reset()
+            episode += 1
         if len(pending["reward"]) == cfg.num_envs:
             frac = 1.0 if cfg.lr_schedule == "constant" else max(1.0 - (step + 1) / total, 0.0)
             lrs = (jnp.float32(cfg.critic_learning_rate * frac), jnp.float32(cfg.actor_learning_rate * frac))
