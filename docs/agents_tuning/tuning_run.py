@@ -13,6 +13,8 @@ for k, v in kw.items():
     d = getattr(op.OffPolicyConfig, k)
     if isinstance(d, bool):
         conv[k] = v == "True"
+    elif d is None:  # optional numbers (exploration_std_min, target_entropy)
+        conv[k] = None if v == "None" else float(v)
     else:
         conv[k] = type(d)(v) if not isinstance(d, tuple) else tuple(int(x) for x in v.split(","))
 cfg = op.OffPolicyConfig(total_timesteps=steps, **conv)
