@@ -652,13 +652,13 @@ def _explore(params, x, prev, key, cfg: OffPolicyConfig, exploration_std):
     return jnp.tanh(u), jnp.exp(log_std).mean(axis=-1)
 
 
-def learning_rates(update_index, cfg: OffPolicyConfig, hyper: dict) -> tuple:
-    """``(critic_lr, actor_lr)`` of an update (linear schedule: progress after it)."""
+def learning_rates(steps_done, total_steps, cfg: OffPolicyConfig, hyper: dict) -> tuple:
+    """``(critic_lr, actor_lr)`` once ``steps_done`` of ``total_steps`` environment steps are
+    collected (``"linear"``: both rates times ``1 - steps_done / total_steps``, floored at 0)."""
     if cfg.lr_schedule == "constant":
         frac = jnp.float32(1.0)
     else:
-        done = (update_index + 1).astype(jnp.float32) * cfg.batch_size
-        frac = jnp.maximum(1.0 - done / cfg.total_timesteps, 0.0)
+        frac = jnp.maximum(1.0 - jnp.asarray(steps_done, jnp.float32) / total_steps, 0.0)
     return hyper["critic_learning_rate"] * frac, hyper["actor_learning_rate"] * frac
 
 
@@ -768,7 +768,9 @@ def _update_one(state: TrainState, t):
     env = state.env_params.with_numbers(state.numbers["env"])
     hyper = state.numbers["offpolicy"]
     n, n_act = cfg.num_envs, env.n_actuators
-    critic_lr, actor_lr = learning_rates(state.update, cfg, hyper)
+    # the rates of an update: its progress once it is done
+    critic_lr, actor_lr = learning_rates((state.update + 1) * cfg.batch_size,
+                                         cfg.total_timesteps, cfg, hyper)
     opt_state = _with_learning_rates(state.opt_state, critic_lr, actor_lr)
     step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env))
     key, k_iter = jax.random.split(state.key)
@@ -910,6 +912,7 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     buffer = replay.init(cfg.buffer_size, example)
     obs, _ = env.reset(seed=seed)
     pending = {"obs": [], "action": [], "reward": []}
+    hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
     ladder = np.asarray(exploration_ladder(cfg.exploration_std, cfg))
     episode = 0
     for step in range(total):
@@ -926,8 +929,7 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
             obs, _ = env.reset()
             episode += 1
         if len(pending["reward"]) == cfg.num_envs:
-            frac = 1.0 if cfg.lr_schedule == "constant" else max(1.0 - (step + 1) / total, 0.0)
-            lrs = (jnp.float32(cfg.critic_learning_rate * frac), jnp.float32(cfg.actor_learning_rate * frac))
+            lrs = learning_rates(step + 1, total, cfg, hyper)
             batch = {k: jnp.asarray(np.stack(v)) for k, v in pending.items()}
             params, opt_state, buffer, aux = _host_learn(params, opt_state, buffer, batch, k_learn,
                                                          lrs, cfg)
