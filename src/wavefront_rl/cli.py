@@ -34,7 +34,8 @@ def _seeds(text: str) -> list[int]:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wavefront-rl", description="Focal-plane wavefront correction with RL.")
     sub = ap.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("train", help="train PPO agents (default: the paper's reference case)")
+    t = sub.add_parser("train", help="train an agent (PPO by default, or --agent td3|sac|naf) on "
+                                     "the paper's reference case or another configuration")
     t.add_argument("--config",
                    help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
     t.add_argument("--agent", choices=tuple(AGENTS),
