@@ -12,8 +12,10 @@ For every seed of the run, on the benchmark and on N fresh screens:
   Strehl a Mahajan law ``exp(-(2 pi sigma / lambda)^2)`` gives for it;
 * the noise floor of the reward: at a perfect correction, the spread of the Strehl measured
   on the noisy image (SNR of the run), i.e. how well one reward can tell SR 0.99 from 1;
-* the policy's learned exploration std (action units and nm), tip/tilt and the rest apart,
-  from the last row of metrics.csv.
+* the policy's exploration std (action units and nm; PPO's learned one with tip/tilt and the
+  rest apart), from the last row of metrics.csv.
+
+Works for every agent (``--agent ppo|td3|sac|naf`` runs).
 """
 
 import argparse
@@ -24,7 +26,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wavefront_rl.agents import ppo
 from wavefront_rl.env import core
 from wavefront_rl.env.benchmark import benchmark_metrics
 from wavefront_rl.experiments.policy import evaluate_policy, load_policies
@@ -58,7 +59,7 @@ def main():
         noise_free = evaluate_policy(policy, p.replace(snr=None))
         # the training's own benchmark diagnostics (same screens and noise as bench above)
         bench_diag = jax.jit(benchmark_metrics, static_argnums=(0, 1))(
-            lambda o: ppo.policy_mean(policy.params, o), p)
+            lambda o: policy.act_fn(policy.params, o), p)
         diag = {k: float(bench_diag[f"bench_{k}"]) for k in
                 ("residual_rms_nm", "residual_rms_nm_no_tiptilt", "image_offset_px")}
         row = last_rows[str(policy.seed)]
@@ -75,10 +76,13 @@ def main():
             "residual_rms_nm_tiptilt": float(np.sqrt(max(res ** 2 - diag["residual_rms_nm_no_tiptilt"] ** 2, 0))),
             "mahajan_strehl_of_mean_residual": float(np.exp(-(2 * np.pi * res / p.wavelength_nm) ** 2)),
             "image_offset_px": diag["image_offset_px"],
-            "std_tiptilt": float(row["std_tiptilt"]), "std_higher": float(row["std_higher"] or "nan"),
-            "std_tiptilt_nm": float(row["std_tiptilt"]) * scale,
-            "std_higher_nm": float(row["std_higher"] or "nan") * scale,
         })
+        # PPO learns its exploration std (tip/tilt and the rest apart); TD3 / NAF add a fixed
+        # one (the mean over the environments); SAC's is in the same column
+        std_tt = float(row.get("std_tiptilt") or row.get("exploration_std") or "nan")
+        std_hi = float(row.get("std_higher") or row.get("exploration_std") or "nan")
+        out["seeds"][-1].update(std_tiptilt=std_tt, std_higher=std_hi, std_tiptilt_nm=std_tt * scale,
+                                std_higher_nm=std_hi * scale)
         s = out["seeds"][-1]
         print(f"seed {policy.seed}: SR per step (benchmark) "
               + " ".join(f"{x:.4f}" for x in s["benchmark_strehl_per_step"])
