@@ -190,6 +190,11 @@ def test_exploration_ladder_gives_each_environment_its_own_noise():
     actions = draw(jax.random.split(jax.random.PRNGKey(1), 400))   # (400, 5, 21)
     measured = np.asarray(jnp.std(actions - mu, axis=(0, 2)))
     np.testing.assert_allclose(measured, ladder, rtol=0.05)
+    # exploration_std_final: linear in the progress, like the learning rates, then held
+    sched = cfg.replace(exploration_std_final=0.01, exploration_std_min=None)
+    got = [float(offpolicy.scheduled_exploration_std(d, 1000, sched, 0.1)) for d in (0, 500, 1000, 2000)]
+    np.testing.assert_allclose(got, [0.1, 0.055, 0.01, 0.01], rtol=1e-6)
+    assert float(offpolicy.scheduled_exploration_std(500, 1000, cfg, 0.1)) == pytest.approx(0.1)
 
 
 def test_bad_offpolicy_hyperparameters_get_clear_errors():
@@ -201,6 +206,10 @@ def test_bad_offpolicy_hyperparameters_get_clear_errors():
         offpolicy.OffPolicyConfig(exploration_std=2.0)
     with pytest.raises(ValueError, match=r"exploration_std_min must be None or a number in \(0, exploration_std = 0.1\]"):
         offpolicy.OffPolicyConfig(exploration_std_min=0.2)
+    with pytest.raises(ValueError, match=r"exploration_std_final must be None or a number in \[0, exploration_std = 0.1\]"):
+        offpolicy.OffPolicyConfig(exploration_std_final=0.5)
+    with pytest.raises(ValueError, match="exploration_std_min must be at most exploration_std_final = 0.01"):
+        offpolicy.OffPolicyConfig(exploration_std_final=0.01, exploration_std_min=0.05)
     with pytest.raises(ValueError, match="exploration_std_min must be None for sac"):
         offpolicy.OffPolicyConfig(algorithm="sac", exploration_std_min=0.01)
     with pytest.raises(ValueError, match="buffer_size must be an integer >= num_envs = 100"):
@@ -255,7 +264,8 @@ def test_naf_trains_through_the_gymnasium_interface():
     cfg = offpolicy.OffPolicyConfig(algorithm="naf", num_envs=20, gradient_steps=2,
                                     critic_hidden_sizes=(32, 32), actor_hidden_sizes=(32, 32),
                                     buffer_size=500, learning_starts=20, minibatch_size=32,
-                                    steps_per_update=1, total_timesteps=100)
+                                    steps_per_update=1, total_timesteps=100,
+                                    exploration_std_final=0.05, exploration_std_min=0.01)
     infos = []
 
     def run():

@@ -135,6 +135,12 @@ class OffPolicyConfig(AgentConfigMethods):
         TD3: std of the Gaussian action noise, action units (the DM scale is
         ``action_scale_nm`` nm per unit). Default 0.1 (for NAF, 0.1 learned faster than
         0.05 and 0.2 on the reference problem).
+    exploration_std_final : float or None
+        TD3 and NAF: the noise std decays linearly with training progress (as the linear
+        learning-rate schedule does) from ``exploration_std`` to this value at
+        ``total_timesteps``, so that late in training, when the learning rates are small, the
+        critic sees the states near the correction that the deterministic policy reaches.
+        Default None: constant.
     exploration_std_min : float or None
         TD3 and NAF: give each of the ``num_envs`` environments its own noise std, spaced
         geometrically from ``exploration_std`` (environment 0) down to this value (the last),
@@ -144,7 +150,8 @@ class OffPolicyConfig(AgentConfigMethods):
         problem) while the deterministic policy's last steps end near 9 nm; the quiet
         environments fill that gap. Through :func:`train_gymnasium` (one environment) the
         std changes per episode, cycling through the same ladder. Default None: every
-        environment uses ``exploration_std``.
+        environment uses ``exploration_std``. With ``exploration_std_final`` the ladder's top
+        follows that schedule and its bottom stays here.
     target_entropy : float or None
         SAC: target entropy per action dimension (nats); None: ``-1`` per dimension, the usual
         ``-n_actions``. Lower asks for a narrower policy.
@@ -196,6 +203,7 @@ class OffPolicyConfig(AgentConfigMethods):
     critic_reduce: str = "mean"
     critic_layer_norm: bool = True
     exploration_std: float = 0.1
+    exploration_std_final: Optional[float] = None
     exploration_std_min: Optional[float] = None
     target_entropy: Optional[float] = None
     init_temperature: float = 0.01
@@ -257,6 +265,13 @@ def _validate_config(c: OffPolicyConfig) -> None:
             c.critic_layer_norm)
     require(is_real(c.exploration_std) and 0 <= c.exploration_std <= 1, "exploration_std",
             "a number in [0, 1] (action units)", c.exploration_std)
+    if c.exploration_std_final is not None:
+        require(c.algorithm != "sac", "exploration_std_final",
+                "None for sac (its policy's own std explores)", c.exploration_std_final)
+        require(is_real(c.exploration_std_final) and 0 <= c.exploration_std_final <= c.exploration_std,
+                "exploration_std_final",
+                f"None or a number in [0, exploration_std = {c.exploration_std}]",
+                c.exploration_std_final)
     if c.exploration_std_min is not None:
         require(c.algorithm != "sac", "exploration_std_min",
                 "None for sac (its policy's own std explores)", c.exploration_std_min)
@@ -264,6 +279,10 @@ def _validate_config(c: OffPolicyConfig) -> None:
                 "exploration_std_min",
                 f"None or a number in (0, exploration_std = {c.exploration_std}]",
                 c.exploration_std_min)
+        if c.exploration_std_final is not None:
+            require(c.exploration_std_min <= c.exploration_std_final, "exploration_std_min",
+                    f"at most exploration_std_final = {c.exploration_std_final}",
+                    c.exploration_std_min)
     require(c.target_entropy is None or (is_real(c.target_entropy) and -20 <= c.target_entropy <= 2),
             "target_entropy", "None or a number in [-20, 2] (nats per action dimension)",
             c.target_entropy)
@@ -630,6 +649,16 @@ def target_entropy(cfg: OffPolicyConfig, n_actions: int) -> float:
 # --------------------------------------------------------------------------------------------
 
 
+def scheduled_exploration_std(steps_done, total_steps, cfg: OffPolicyConfig, exploration_std):
+    """The noise std once ``steps_done`` of ``total_steps`` environment steps are collected:
+    ``exploration_std``, or linear from it to ``cfg.exploration_std_final`` at the end."""
+    std = jnp.asarray(exploration_std, jnp.float32)
+    if cfg.exploration_std_final is None:
+        return std
+    progress = jnp.minimum(jnp.asarray(steps_done, jnp.float32) / total_steps, 1.0)
+    return std + (cfg.exploration_std_final - std) * progress
+
+
 def exploration_ladder(exploration_std, cfg: OffPolicyConfig):
     """Noise std of each of the ``cfg.num_envs`` environments, shape ``(num_envs,)``:
     ``exploration_std`` for all, or geometrically spaced from it down to
@@ -768,6 +797,9 @@ def _update_one(state: TrainState, t):
     env = state.env_params.with_numbers(state.numbers["env"])
     hyper = state.numbers["offpolicy"]
     n, n_act = cfg.num_envs, env.n_actuators
+    # the noise of an update: its progress when it starts
+    exploration_std = scheduled_exploration_std(state.update * cfg.batch_size,
+                                                cfg.total_timesteps, cfg, hyper["exploration_std"])
     # the rates of an update: its progress once it is done
     critic_lr, actor_lr = learning_rates((state.update + 1) * cfg.batch_size,
                                          cfg.total_timesteps, cfg, hyper)
@@ -783,7 +815,7 @@ def _update_one(state: TrainState, t):
                 params["obs_norm"], transform_observation(obs, n_act, cfg)))
         x = preprocess(params["obs_norm"], obs, n_act, cfg)
         action, std = _explore(params, x, obs[..., -n_act:], k_act, cfg,
-                               exploration_ladder(hyper["exploration_std"], cfg))
+                               exploration_ladder(exploration_std, cfg))
         next_obs, next_state, reward, terminated, truncated, info = step_envs(
             jax.random.split(k_step, n), env_state, action)
         # the critic's error on transitions it has not been trained on yet
@@ -913,13 +945,13 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     obs, _ = env.reset(seed=seed)
     pending = {"obs": [], "action": [], "reward": []}
     hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
-    ladder = np.asarray(exploration_ladder(cfg.exploration_std, cfg))
     episode = 0
     for step in range(total):
         key, k_act, k_learn = jax.random.split(key, 3)
         o = jnp.asarray(obs, jnp.float32).reshape(1, -1)
-        params, action = _host_act(params, o, k_act, jnp.float32(ladder[episode % len(ladder)]),
-                                   cfg)
+        ladder = exploration_ladder(scheduled_exploration_std(step, total, cfg,
+                                                              hyper["exploration_std"]), cfg)
+        params, action = _host_act(params, o, k_act, ladder[episode % cfg.num_envs], cfg)
         a = np.asarray(action[0])
         obs, reward, terminated, truncated, _ = env.step(a)
         pending["obs"].append(np.asarray(o[0]))
