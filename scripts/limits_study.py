@@ -10,6 +10,9 @@ For every seed of the run, on the benchmark and on N fresh screens:
   the observation noise of SNR 100 costs at the end of the episode;
 * the residual after the episode, tip/tilt and higher-order modes apart, in nm RMS, and the
   Strehl a Mahajan law ``exp(-(2 pi sigma / lambda)^2)`` gives for it;
+* the residual of every mode (Noll 2 onwards) after the reset and after each step, RMS over
+  the benchmark screens in nm, and how much of it the last step removes: a policy limited by a
+  few hard screens and one limited by its precision everywhere look different here;
 * the noise floor of the reward: at a perfect correction, the spread of the Strehl measured
   on the noisy image (SNR of the run), i.e. how well one reward can tell SR 0.99 from 1;
 * the policy's exploration std (action units and nm; PPO's learned one with tip/tilt and the
@@ -27,9 +30,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import benchmark_metrics
+from wavefront_rl.env.benchmark import benchmark_constants, benchmark_metrics, run_episode
 from wavefront_rl.experiments.policy import evaluate_policy, load_policies
 from wavefront_rl.experiments.run import read_metrics
+
+
+def per_mode_residual_nm(policy):
+    """``(episode_length + 1, n_modes)``: RMS over the benchmark screens of each mode's
+    residual (nm) after the reset (row 0) and after each step, with the benchmark's noise."""
+    p = policy.env_params
+    screens, noise_key = benchmark_constants(p)
+    act = lambda o: policy.act_fn(policy.params, o)
+    _, infos = jax.jit(lambda s, k: run_episode(act, p, s, k))(jnp.asarray(screens),
+                                                               jnp.asarray(noise_key))
+    commands = jnp.clip(infos["action"], -1.0, 1.0)
+    residuals = jnp.concatenate([jnp.asarray(screens)[None],
+                                 screens[None] + jax.vmap(lambda a: core.dm_shape_nm(a, p))(commands)])
+    return np.sqrt(np.mean(np.asarray(residuals) ** 2, axis=1))
 
 
 def reward_noise_floor(params, n=20000):
@@ -83,6 +100,10 @@ def main():
         std_hi = float(row.get("std_higher") or row.get("exploration_std") or "nan")
         out["seeds"][-1].update(std_tiptilt=std_tt, std_higher=std_hi, std_tiptilt_nm=std_tt * scale,
                                 std_higher_nm=std_hi * scale)
+        modes = per_mode_residual_nm(policy)
+        out["seeds"][-1].update(
+            residual_rms_nm_per_mode_per_step=np.round(modes, 3).tolist(),
+            last_step_residual_ratio_per_mode=np.round(modes[-1] / modes[-2], 3).tolist())
         s = out["seeds"][-1]
         print(f"seed {policy.seed}: SR per step (benchmark) "
               + " ".join(f"{x:.4f}" for x in s["benchmark_strehl_per_step"])
@@ -90,6 +111,9 @@ def main():
               f"{res:.2f} nm (tip/tilt {s['residual_rms_nm_tiptilt']:.2f}, rest "
               f"{s['residual_rms_nm_no_tiptilt']:.2f}); std {s['std_tiptilt_nm']:.2f} / "
               f"{s['std_higher_nm']:.2f} nm")
+        print("  residual per mode after the episode (nm, Noll 2 on): "
+              + " ".join(f"{x:.1f}" for x in modes[-1])
+              + f"; the last step keeps {np.median(modes[-1] / modes[-2]):.2f} of it (median over modes)")
     f = out["reward_noise_floor"]
     print(f"perfect correction at SNR {p.snr}: measured SR {f['strehl_measured_mean']:.4f} "
           f"+- {f['strehl_measured_std']:.4f}")
