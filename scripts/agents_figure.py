@@ -63,7 +63,9 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_s, ax_t) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120)
+    # top row: the whole curves; bottom row: the same, zoomed on the last few percent
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.6), dpi=120, height_ratios=(1, 0.8))
+    (ax_s, ax_t), (zoom_s, zoom_t) = axes
     lines = ["| agent (run) | seeds | steps | final SR mean (25-75 %) | steps to " +
              " / ".join(format(t, "g") for t in THRESHOLDS) + " | seconds to " +
              " / ".join(format(t, "g") for t in THRESHOLDS) + " |",
@@ -75,9 +77,9 @@ def main(argv=None):
         rate = speed.get(cfg.agent, {}).get("steps_per_s_per_seed")
         seconds = steps / rate if rate else wall
         label = f"{cfg.agent.upper()} ({run_dir.name}, {n} seeds)"
-        for ax, x in ((ax_s, steps), (ax_t, seconds)):
-            ax.fill_between(x, p25, p75, alpha=0.25)
-            ax.plot(x, mean, lw=1.5, label=label)
+        for ax, x in ((ax_s, steps), (ax_t, seconds), (zoom_s, steps), (zoom_t, seconds)):
+            color = ax.plot(x, mean, lw=1.5, label=label)[0].get_color()
+            ax.fill_between(x, p25, p75, alpha=0.25, color=color)
         reach = [first_reach(steps, mean, t) for t in THRESHOLDS]
         secs = ["-" if s is None else f"{(s / rate if rate else wall[list(steps).index(s)]):.0f}"
                 for s in reach]
@@ -85,21 +87,28 @@ def main(argv=None):
                      f"{mean[-1]:.4f} ({p25[-1]:.4f}-{p75[-1]:.4f}) | "
                      + " / ".join("-" if s is None else f"{s / 1e6:.3g} M" for s in reach)
                      + " | " + " / ".join(secs) + " |")
-    for ax, xlabel in ((ax_s, "environment steps per seed"),
-                       (ax_t, "wall-clock seconds (2-core CPU" +
-                        (", throughput measured side by side)" if speed else ")"))):
-        ax.axhline(0.99, color="grey", ls=":", lw=1)
+    time_label = "wall-clock seconds (2-core CPU" + (", throughput measured side by side)" if speed else ")")
+    for ax, xlabel, ylim in ((ax_s, "environment steps per seed", (0, 1.02)),
+                             (ax_t, time_label, (0, 1.02)),
+                             (zoom_s, "environment steps per seed", (0.95, 1.0)),
+                             (zoom_t, time_label, (0.95, 1.0))):
+        ax.axhline(0.99, color="grey", ls=":", lw=1, label="SR 0.99")
         ax.axhline(1.0, color="red", ls="--", lw=1, label="optimal")
         ax.set_xscale("log")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("mean benchmark SR (100 screens)")
-        ax.set_ylim(0, 1.02)
+        ax.set_ylim(*ylim)
         ax.grid(alpha=0.3, which="both")
+    for ax in (zoom_s, zoom_t):
+        ax.set_xlim(left=5e4 if ax is zoom_s else 100)
     if args.max_steps:
         ax_s.set_xlim(right=args.max_steps)
+        zoom_s.set_xlim(right=args.max_steps)
     ax_s.legend(loc="lower right", fontsize=8)
     ax_s.set_title("SR against environment steps")
     ax_t.set_title("SR against wall-clock time")
+    zoom_s.set_title("the same, SR 0.95 to 1", fontsize=10)
+    zoom_t.set_title("the same, SR 0.95 to 1", fontsize=10)
     fig.tight_layout()
     args.output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.output)
