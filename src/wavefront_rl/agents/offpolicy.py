@@ -140,7 +140,8 @@ class OffPolicyConfig(AgentConfigMethods):
         learning-rate schedule does) from ``exploration_std`` to this value at
         ``total_timesteps``, so that late in training, when the learning rates are small, the
         critic sees the states near the correction that the deterministic policy reaches.
-        Default None: constant.
+        Default None: constant. (NAF, reference problem: 0.898 against 0.921 at 150 k steps
+        decaying to 0.01, with better training frames; docs/agents.md.)
     exploration_std_min : float or None
         TD3 and NAF: give each of the ``num_envs`` environments its own noise std, spaced
         geometrically from ``exploration_std`` (environment 0) down to this value (the last),
@@ -151,7 +152,8 @@ class OffPolicyConfig(AgentConfigMethods):
         environments fill that gap. Through :func:`train_gymnasium` (one environment) the
         std changes per episode, cycling through the same ladder. Default None: every
         environment uses ``exploration_std``. With ``exploration_std_final`` the ladder's top
-        follows that schedule and its bottom stays here.
+        follows that schedule and its bottom stays here. (NAF, reference problem: a ladder
+        down to 0.01 learned slower, 0.644 against 0.850 at 70 k steps; docs/agents.md.)
     target_entropy : float or None
         SAC: target entropy per action dimension (nats); None: ``-1`` per dimension, the usual
         ``-n_actions``. Lower asks for a narrower policy.
