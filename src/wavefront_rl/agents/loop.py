@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from .._checks import is_int, require
+from ..env.params import EnvParams
 
 
 class AgentConfigMethods:
@@ -135,8 +136,6 @@ def members(seeds, env_params, cfg, cfg_cls, evaluate=None) -> tuple[list, list,
     sharing their structure, the DM gain of each environment resolved (an ``action_scale_nm``
     of ``None`` becomes :attr:`~wavefront_rl.env.params.EnvParams.resolved_action_scale_nm`);
     ``ValueError`` / ``TypeError`` naming the bad argument otherwise."""
-    from ..env.params import EnvParams
-
     seeds = list(seeds) if not isinstance(seeds, (int, np.integer)) else seeds
     require(isinstance(seeds, list) and len(seeds) >= 1, "seeds", "a non-empty list of ints",
             seeds)

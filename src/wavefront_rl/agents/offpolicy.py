@@ -889,15 +889,20 @@ def train(state: TrainState, num_updates: Optional[int] = None,
 # --------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnums=(4,))
-def _host_act(params, obs, key, exploration_std, cfg: OffPolicyConfig):
-    """Update the observation statistics with ``obs (1, obs_size)`` and draw an exploring action."""
+@functools.partial(jax.jit, static_argnums=(7,))
+def _host_act(params, obs, key, exploration_std, steps_done, total_steps, episode,
+              cfg: OffPolicyConfig):
+    """Update the observation statistics with ``obs (1, obs_size)`` and draw an exploring
+    action, its noise std that of frame ``steps_done`` of ``total_steps`` in episode
+    ``episode`` (the schedule and the ladder, computed here so a frame costs one dispatch)."""
+    std = exploration_ladder(scheduled_exploration_std(steps_done, total_steps, cfg,
+                                                       exploration_std), cfg)[episode % cfg.num_envs]
     n_act = n_actions_of(params["actor"])
     if cfg.normalize_observations:
         params = dict(params, obs_norm=update_normalizer(params["obs_norm"],
                                                          transform_observation(obs, n_act, cfg)))
     x = preprocess(params["obs_norm"], obs, n_act, cfg)
-    action, _ = _explore(params, x, obs[..., -n_act:], key, cfg, exploration_std)
+    action, _ = _explore(params, x, obs[..., -n_act:], key, cfg, std)
     return params, action
 
 
@@ -951,9 +956,8 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     for step in range(total):
         key, k_act, k_learn = jax.random.split(key, 3)
         o = jnp.asarray(obs, jnp.float32).reshape(1, -1)
-        ladder = exploration_ladder(scheduled_exploration_std(step, total, cfg,
-                                                              hyper["exploration_std"]), cfg)
-        params, action = _host_act(params, o, k_act, ladder[episode % cfg.num_envs], cfg)
+        params, action = _host_act(params, o, k_act, hyper["exploration_std"], step, total,
+                                   episode, cfg)
         a = np.asarray(action[0])
         obs, reward, terminated, truncated, _ = env.step(a)
         pending["obs"].append(np.asarray(o[0]))

@@ -210,16 +210,17 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
     """
     ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
     policy_raw = None
-    if policy.is_file():
+    if policy.is_file() and (cfg.agent != "ppo" or not ckpt.is_file()):  # else unused
         try:
             policy_raw = flax.serialization.msgpack_restore(policy.read_bytes())
         except Exception:
             policy_raw = None
     # the policy file when there is no checkpoint; for an off-policy agent also when it is the
     # checkpoint's update, since that checkpoint holds the replay buffer (hundreds of MB)
-    use_policy = policy.is_file() and (not ckpt.is_file() or (
+    ckpt_meta = read_checkpoint_meta(run_dir, cfg) if ckpt.is_file() else None
+    use_policy = policy.is_file() and (ckpt_meta is None or (
         cfg.agent != "ppo" and isinstance(policy_raw, dict)
-        and policy_raw.get("update") == read_checkpoint_meta(run_dir, cfg)["update"]))
+        and policy_raw.get("update") == ckpt_meta["update"]))
     if use_policy:
         raw = policy_raw
         ok = isinstance(raw, dict) and raw.get("format") == POLICY_FORMATS[cfg.agent]
@@ -231,7 +232,7 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
         meta = {"update": raw["update"]}
         path = policy
     else:
-        meta = read_checkpoint_meta(run_dir, cfg)
+        meta = read_checkpoint_meta(run_dir, cfg) if ckpt_meta is None else ckpt_meta
         path = ckpt
         try:
             raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
