@@ -23,7 +23,7 @@ EVAL = benchmark_evaluator(ppo.policy_mean, ENV.canonical())
 def test_every_sweep_resolves_and_plans(name, tmp_path):
     sweep = sweeps.get_sweep(name)
     for quick in (False, True):
-        planned, programs = sweeps.plan(sweep, tmp_path, quick=quick)
+        planned, programs = sweeps.plan(sweep, tmp_path, quick=quick, all_runs=True)
         assert [p.status for p in planned] == ["new"] * len(sweep.runs)
         # every run in exactly one program; members of a program share shapes and code
         names = sorted(p.run.name for prog in programs for p in prog)
@@ -38,7 +38,7 @@ def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
     _, programs = sweeps.plan(sweeps.get_sweep("snr"), tmp_path)
     assert sorted(len(p) for p in programs) == [1, 1, 5]
     # the 50 cells of the episode-length table (RMS x length) are one program
-    _, programs = sweeps.plan(sweeps.get_sweep("pv_table"), tmp_path)
+    _, programs = sweeps.plan(sweeps.get_sweep("pv_table"), tmp_path, all_runs=True)
     assert [len(p) for p in programs] == [50]
 
 

@@ -103,6 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--stop-at-steps", type=int, metavar="N",
                    help="stop every run once N steps per seed are done (resumable: run the sweep "
                         "again to go on); the learning-rate schedules still run to their full length")
+    w.add_argument("--all-runs", action="store_true",
+                   help="train every run, not only those the sweep needs now (pv_table trains "
+                        "the cells that decide each row's shortest OK length first)")
+    w.add_argument("--no-early-stop", action="store_true",
+                   help="train every run to its end, also those a sweep's early-stop rule "
+                        "stopped once their verdict was clear (pv_table)")
     w.add_argument("--dry-run", action="store_true", help="show what would be trained, train nothing")
     w.add_argument("--no-analyses", action="store_true", help="train only, skip the sweep's analyses")
     w.add_argument("--no-progress", action="store_true")
@@ -132,14 +138,21 @@ def _sweep(args) -> int:
             raise ConfigError(f"{name} must be an integer >= 1, got {v}")
     output = args.output or Path("runs/quick" if args.quick else "results")
     if args.dry_run:
-        planned, programs = sweeps.plan(sweep, output, args.seeds, args.total_steps, args.quick)
+        from .experiments.early_stop import read_decision
+
+        planned, programs = sweeps.plan(sweep, output, args.seeds, args.total_steps, args.quick,
+                                        early_stop=not args.no_early_stop, all_runs=args.all_runs)
         for p in planned:
-            print(f"{p.run.name:28s} {p.status:9s} update {p.update:5d}/{p.cfg.algo.num_updates}  {p.run_dir}")
+            d = read_decision(p.run_dir) if p.status == "decided" else None
+            extra = f"  {d['verdict']} (SR {d['strehl_avg']:.4f})" if d else ""
+            print(f"{p.run.name:28s} {p.status:9s} update {p.update:5d}/{p.cfg.algo.num_updates}  "
+                  f"{p.run_dir}{extra}")
         print(f"{len(programs)} program(s) to train")
         return 0
     planned = sweeps.run_sweep(args.name, output, args.seeds, args.total_steps, args.quick,
                                args.executor, args.address, progress=not args.no_progress,
-                               analyses=not args.no_analyses, stop_at_steps=args.stop_at_steps)
+                               analyses=not args.no_analyses, stop_at_steps=args.stop_at_steps,
+                               early_stop=not args.no_early_stop, all_runs=args.all_runs)
     for p in planned:
         print(f"{p.run.name:28s} {p.status:9s} {p.run_dir}")
     return 0

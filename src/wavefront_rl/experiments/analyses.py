@@ -65,6 +65,7 @@ from ..optics.instrument import (images_peak_units, normalize_channels, pupil_ph
 from ..optics.noise import peak_photons
 from . import sweeps
 from .config import ConfigError
+from .early_stop import read_decision
 
 #: The analyses a sweep may name, in the order :func:`run_analyses` runs them.
 ANALYSES = ("pv_wrappings", "rms_generalisation", "pixel_snr", "snr_generalisation",
@@ -308,7 +309,16 @@ def _pv_cell(output, rms: float, length: int, require_complete: bool) -> tuple[d
         run = _sweep_run("pv_table", name)
     except KeyError:
         return cell, {"run": name, "available": False, "reason": "not a pv_table cell"}
-    avail = run_availability(output, run, require_complete)
+    avail = run_availability(output, run, require_complete=False)
+    decision = read_decision(Path(output) / name) if avail["available"] else None
+    if decision is not None:  # stopped once its verdict was clear (early_stop.py)
+        cell.update(final_strehl_mean=decision["strehl_avg"], verdict=decision["verdict"],
+                    complete=avail["complete"], updates=avail["updates"],
+                    timesteps=avail["timesteps"], stopped_early_at_steps=decision["timesteps"])
+        return cell, avail
+    if require_complete and not avail["complete"] and avail["available"]:
+        avail = {**avail, "available": False,
+                 "reason": "incomplete (no summary.json with \"complete\": true)"}
     summary = avail.get("summary") or {}
     across = summary.get("final_benchmark_strehl_across_seeds") if avail["available"] else None
     if across and across.get("mean") is not None:
@@ -360,8 +370,12 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
         the last histogram bin's few screens), ``min_episode_length_paper_rule``
         (``wrappings_of_max_pv + 1``), and with ``output``: ``cells`` (per episode length:
         ``run``, ``final_strehl_mean``, ``verdict`` ``"OK"`` (> 0.95) / ``"X"`` / ``null``
-        untested), ``min_episode_length_our_rule`` (smallest length whose cell is OK, ``null``
-        if none is) and ``rules_agree`` (``null`` when ours is ``null``). Also ``n_screens``,
+        untested; a cell stopped once its verdict was clear has that verdict, its averaged SR
+        at the stop as ``final_strehl_mean`` and ``stopped_early_at_steps``), ``min_episode_length_our_rule`` (the shortest OK length once
+        the row's cells decide it, :func:`~wavefront_rl.experiments.sweeps.table_boundary`:
+        a longer episode taken to do no worse; ``null`` until then or if no length is OK),
+        ``boundary_status`` (``"found"``, ``"none"``, ``"not monotone"``, ``"open"``) and
+        ``rules_agree`` (``null`` when ours is ``null``). Also ``n_screens``,
         ``seed``, ``batch_size``, ``n_pupil``, ``wavelength_nm``, ``ok_threshold``.
         ``status`` stays ``"ok"`` when cells are missing (the histogram needs no run); they are
         listed in ``missing_runs``.
@@ -398,10 +412,12 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
                 if not avail["available"]:
                     out["missing_runs"].append(avail["run"])
                     out["missing_reasons"][avail["run"]] = avail["reason"]
-            ok = [c["episode_length"] for c in rec["cells"] if c["verdict"] == "OK"]
-            ours = min(ok) if ok else None
-            rec["min_episode_length_our_rule"] = ours
-            rec["rules_agree"] = None if ours is None else ours == rec["min_episode_length_paper_rule"]
+            ours, status = sweeps.table_boundary(
+                {c["episode_length"]: c["verdict"] for c in rec["cells"] if c["verdict"]})
+            rec["min_episode_length_our_rule"] = ours if status != "open" else None
+            rec["boundary_status"] = status
+            rec["rules_agree"] = (None if rec["min_episode_length_our_rule"] is None
+                                  else ours == rec["min_episode_length_paper_rule"])
         out["per_rms"].append(rec)
     return out
 

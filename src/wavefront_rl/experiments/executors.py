@@ -35,24 +35,37 @@ def train_program(program: list, progress: bool = True, stop_at_steps: int | Non
                       stop_at_timesteps=stop_at_steps)
 
 
+def per_program_stops(stop_at_steps, n_programs: int) -> list:
+    """``stop_at_steps`` as one value per program: ``None`` or an int for all, or a sequence
+    of ``n_programs`` of them."""
+    if stop_at_steps is None or isinstance(stop_at_steps, int):
+        return [stop_at_steps] * n_programs
+    stops = list(stop_at_steps)
+    if len(stops) != n_programs:
+        raise ConfigError(f"stop_at_steps must give one value per program ({n_programs}), "
+                          f"got {len(stops)}")
+    return stops
+
+
 def run_programs(programs: list[list[tuple[RunConfig, Path]]], executor: str = "local",
                  address: str | None = None, progress: bool = True,
-                 stop_at_steps: int | None = None) -> list[list[dict]]:
+                 stop_at_steps=None) -> list[list[dict]]:
     """Train every program; returns their summaries, in order.
 
     ``executor``: ``"local"`` (one after the other, here) or ``"ray"`` (one Ray task per
     program on the cluster at ``address``, or a local Ray when ``None``). ``stop_at_steps``:
-    see :func:`train_program`.
+    see :func:`train_program`; one value for every program or a sequence with one per program.
     """
     if executor not in EXECUTORS:
         raise ConfigError(f"executor must be one of {EXECUTORS}, got {executor!r}")
+    stops = per_program_stops(stop_at_steps, len(programs))
     if executor == "ray":
         from .ray_executor import run_programs_ray
 
-        return run_programs_ray(programs, address=address, stop_at_steps=stop_at_steps)
+        return run_programs_ray(programs, address=address, stop_at_steps=stops)
     results = []
-    for i, program in enumerate(programs):
+    for i, (program, stop) in enumerate(zip(programs, stops)):
         names = ", ".join(Path(d).name for _, d in program)
         print(f"[program {i + 1}/{len(programs)}] {names}", file=sys.stderr, flush=True)
-        results.append(train_program(program, progress=progress, stop_at_steps=stop_at_steps))
+        results.append(train_program(program, progress=progress, stop_at_steps=stop))
     return results

@@ -542,8 +542,10 @@ def pv_rows(data: dict) -> list:
 
 def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTHS) -> list:
     """The rows of the episode-length table, cells from the run directories
-    ``pv_rms<RMS>_length<n>`` where they exist (complete runs only; in-progress ones as
-    ``(SR, "running")``), else from ``pv_json``; ``rms_values``: rows to show even when empty."""
+    ``pv_rms<RMS>_length<n>`` where they exist (complete runs, and runs stopped early with a
+    recorded verdict, listed in the row's ``stopped_early`` as ``{length: steps}``; in-progress
+    ones as ``(SR, "running")``), else from ``pv_json``; ``rms_values``: rows to show even when
+    empty."""
     data = _as_data(pv_json)
     rows = {}
     if data is not None:
@@ -555,13 +557,20 @@ def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTH
         rows.setdefault(float(rms), {"rms_nm": float(rms), "max_wrappings": None, "paper_min_length": None,
                                      "our_min_length": None, "histogram": None, "cells": {}})
     if results_dir is not None:
+        from .early_stop import read_decision
+
         for rms, row in rows.items():
+            row.setdefault("stopped_early", {})
             for n in lengths:
                 run = read_run(results_dir, f"pv_rms{rms:g}_length{n}")
                 if run is None:
                     continue
                 sr = run.final()
-                if run.complete:
+                decision = read_decision(run.path)
+                if decision is not None:  # stopped once its verdict was clear (early_stop.py)
+                    row["cells"][n] = (decision["strehl_avg"], decision["verdict"])
+                    row["stopped_early"][n] = decision["timesteps"]
+                elif run.complete:
                     row["cells"][n] = (sr, "OK" if sr > TABLE_OK_SR else "X")
                 else:
                     row["cells"][n] = (sr, "running")
@@ -739,7 +748,8 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
     """The episode-length table as a grid: rows RMS (nm), columns episode length 1-10; green OK
     (final mean SR > 0.95), red X, grey not run (amber: still training), the final SR written in
     each cell, the paper's rule (minimum length = max peak-to-valley wrappings + 1) outlined in
-    black. Cells come from the run directories when ``results_dir`` is given (:func:`pv_table`).
+    black. In a row whose shortest OK length is known, the untested cells are hashed green
+    (longer: likely OK) or red (shorter: likely X), as the paper's N/T cells. Cells come from the run directories when ``results_dir`` is given (:func:`pv_table`).
     ``None`` when there is no row."""
     rows = pv_table(pv_json, results_dir, rms_values)
     if not any(r["cells"] or r["paper_min_length"] is not None for r in rows):
@@ -750,15 +760,31 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
     n_rows, lengths = len(rows), TABLE_LENGTHS
     fig, ax = plt.subplots(figsize=(7.6, 0.55 * n_rows + 1.8), dpi=120)
     colours = {"OK": "#66bb6a", "X": "#e53935", "running": "#ffb74d", None: "#d9d9d9"}
+    from .sweeps import table_boundary
+
     for i, row in enumerate(rows):
+        known = {n: v for n, (_, v) in row["cells"].items() if v in ("OK", "X")}
+        boundary, status = table_boundary(known, lengths)
         for j, n in enumerate(lengths):
             sr, verdict = row["cells"].get(n, (None, None))
             v = verdict if verdict in ("OK", "X", "running") else (
                 None if sr is None else ("OK" if sr > TABLE_OK_SR else "X"))
-            ax.add_patch(Rectangle((j, i), 1, 1, facecolor=colours[v], edgecolor="white", lw=1.5,
-                                   alpha=0.55 if v == "X" else 1.0))
+            likely = None  # an untested cell of a decided row, as the paper's hashed N/T cells
+            if v is None and status == "found":
+                likely = "OK" if n > boundary else "X"
+            elif v is None and status == "none":
+                likely = "X"
+            if likely is not None:
+                ax.add_patch(Rectangle((j, i), 1, 1, facecolor="white", edgecolor=colours[likely],
+                                       hatch="///", lw=0, alpha=0.8))
+            else:
+                ax.add_patch(Rectangle((j, i), 1, 1, facecolor=colours[v], edgecolor="white", lw=1.5,
+                                       alpha=0.55 if v == "X" else 1.0))
             text = "N/T" if v is None and sr is None else (
                 f"{'OK' if v == 'OK' else 'X' if v == 'X' else '…'}\n{sr:.2f}" if sr is not None else v)
+            early = row.get("stopped_early", {}).get(n)
+            if early is not None and sr is not None:
+                text += f"\n@{early / 1e6:.0f} M"
             ax.text(j + 0.5, i + 0.5, text, ha="center", va="center", fontsize=7)
         rule = row["paper_min_length"]
         if rule is not None and rule in lengths:
@@ -782,6 +808,11 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
                Patch(facecolor=colours["X"], alpha=0.55, label="X: final SR <= 0.95"),
                Patch(facecolor=colours["running"], label="still training"),
                Patch(facecolor=colours[None], label="not run (N/T)"),
+               Patch(facecolor="white", edgecolor=colours["OK"], hatch="///",
+                     label="N/T, likely OK (longer than an OK)"),
+               Patch(facecolor="white", edgecolor=colours["X"], hatch="///",
+                     label="N/T, likely X (shorter than an X)"),
+               Patch(facecolor="white", label="@N M: stopped at N M steps, verdict clear"),
                Patch(facecolor="white", edgecolor="black", lw=2, label="paper's rule: max wrappings + 1")]
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12 - 0.4 / max(n_rows, 1)),
               ncol=3, fontsize=7, frameon=False)

@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 from .config import ConfigError, RunConfig
+from .executors import per_program_stops
 
 #: The error when the ``ray`` extra is not installed.
 RAY_MISSING = "the ray executor needs Ray: pip install 'wavefront-rl[ray]'"
@@ -109,7 +110,7 @@ def _one_line(error: BaseException) -> str:
 
 def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str | None = None,
                      num_cpus_per_task: float | None = None, num_gpus_per_task: float | None = None,
-                     max_retries: int = 2, stop_at_steps: int | None = None) -> list[list[dict]]:
+                     max_retries: int = 2, stop_at_steps=None) -> list[list[dict]]:
     """Train every program as one Ray task and return their summaries, in order.
 
     Parameters
@@ -130,9 +131,10 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
     max_retries : int, default 2
         How many times Ray retries a task that failed, for an exception in it as well as for a
         lost worker or node; a retry resumes from the checkpoints the failed attempt left.
-    stop_at_steps : int, optional
+    stop_at_steps : int or sequence of int, optional
         Stop every run at this many environment steps per seed instead of at its end
-        (:func:`wavefront_rl.experiments.executors.train_program`); running again resumes.
+        (:func:`wavefront_rl.experiments.executors.train_program`), one value for all programs
+        or one per program; running again resumes.
 
     Returns
     -------
@@ -168,7 +170,8 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
               f"{num_cpus:g} CPU(s), {num_gpus:g} GPU(s), up to {max_retries} retries",
               file=sys.stderr, flush=True)
         t0 = time.perf_counter()
-        refs = [task.remote(program, stop_at_steps) for program in programs]
+        stops = per_program_stops(stop_at_steps, len(programs))
+        refs = [task.remote(program, stop) for program, stop in zip(programs, stops)]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list = [None] * len(programs)
         failures: list[tuple[int, str]] = []

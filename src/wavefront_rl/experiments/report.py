@@ -228,16 +228,15 @@ def _small_aberrations(res: Results):
     return _v(v, run), verdict(v > TABLE_OK_SR, f"{v - TABLE_OK_SR:+.4f} from {TABLE_OK_SR}", _notes(run))
 
 
-def _min_ok_length(row: dict) -> tuple[Optional[int], bool]:
-    """``(smallest OK length, decided)``: decided when every shorter length was run."""
-    cells = row["cells"]
-    for n in fg.TABLE_LENGTHS:
-        sr, v = cells.get(n, (None, None))
-        if v not in ("OK", "X"):
-            return None, False
-        if v == "OK":
-            return n, True
-    return None, True  # no length up to 10 works
+def _min_ok_length(row: dict) -> tuple[Optional[int], bool, str]:
+    """``(smallest OK length, decided, status)`` of a table row
+    (:func:`~wavefront_rl.experiments.sweeps.table_boundary`: a longer episode taken to do no
+    worse, as the paper's untested cells are)."""
+    from .sweeps import table_boundary
+
+    verdicts = {n: v for n, (_, v) in row["cells"].items() if v in ("OK", "X")}
+    ours, status = table_boundary(verdicts, fg.TABLE_LENGTHS)
+    return ours, status != "open", status
 
 
 def _pv_rule(res: Results):
@@ -246,19 +245,29 @@ def _pv_rule(res: Results):
     data = res.analysis("pv_table", "pv_wrappings")
     rows = [r for r in fg.pv_table(data, res.root, PV_TABLE_RMS_NM) if r["rms_nm"] <= 167.0]
     parts, pending, wrong = [], [], []
+    tested = untested = 0
     for r in rows:
-        ours, decided = _min_ok_length(r)
+        ours, decided, status = _min_ok_length(r)
         rule = r["paper_min_length"]
         parts.append(f"{r['rms_nm']:g} nm: {ours if ours is not None else ('>10' if decided else '?')} "
-                     f"(rule {rule if rule is not None else '?'})")
+                     f"(rule {rule if rule is not None else '?'}"
+                     + (", not monotone in length" if status == "not monotone" else "") + ")")
+        n_tested = sum(v in ("OK", "X") for _, v in r["cells"].values())
+        tested, untested = tested + n_tested, untested + len(fg.TABLE_LENGTHS) - n_tested
         if not decided or rule is None:
             pending.append(f"{r['rms_nm']:g} nm")
         elif ours != rule:
             wrong.append(f"{r['rms_nm']:g} nm: {ours or '>10'} vs {rule}")
-    text = "; ".join(parts) + " (1 seed per cell)"
+    early = sum(len(r.get("stopped_early", {})) for r in rows)
+    notes = ["1 seed per cell"] + ([f"{early} cell{'s' if early != 1 else ''} stopped once the "
+                                     "verdict was clear (early_stop.py)"] if early else [])
+    if untested and not pending:
+        notes.append(f"{tested} cells tested, {untested} not: a longer episode taken to do no "
+                     "worse, as the paper's N/T cells")
+    text = "; ".join(parts) + f" ({'; '.join(notes)})"
     if pending:
         raise NotRunYet(f"table cells missing at {', '.join(pending)}", text)
-    return text, verdict(not wrong, "; ".join(wrong), ["1 seed per cell"])
+    return text, verdict(not wrong, "; ".join(wrong), notes)
 
 
 def _first_reach(run: RunData, threshold: float) -> Optional[int]:

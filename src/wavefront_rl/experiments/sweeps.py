@@ -34,10 +34,11 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 from ..env.params import EnvParams
 from .config import ConfigError, RunConfig, read_config_file, resolve
+from .early_stop import EarlyStopRule
 
 #: Steps of a full training (paper).
 FULL_STEPS = 10_000_000
@@ -61,6 +62,10 @@ LAMBDA_NM = 500.0
 #: of 40 nm would sit on the wrapping boundaries, decided by 1-2 screens in a million).
 PV_TABLE_RMS_NM = (35.0, 75.0, 115.0, 155.0, 195.0)
 PV_TABLE_LENGTHS = tuple(range(1, 11))
+#: The paper's rule for each row of :data:`PV_TABLE_RMS_NM`: the wrappings of the largest
+#: peak-to-valley over 10^6 screens, plus one (``results/sweeps/pv_table/pv_wrappings.json``:
+#: 0.89, 1.90, 2.91, 3.92 and 4.93 waves; ``tests/test_early_stop.py`` pins it to that file).
+PV_TABLE_RULE_LENGTHS = (1, 2, 3, 4, 5)
 #: Test RMS values of section 5.4: lambda/8 to lambda/3.
 RMS_TEST_NM = (LAMBDA_NM / 8, LAMBDA_NM / 6, LAMBDA_NM / 5, LAMBDA_NM / 4, LAMBDA_NM / 3)
 #: Test SNRs of section 5.5.
@@ -96,6 +101,12 @@ class Sweep:
     description: str
     runs: tuple[SweepRun, ...]
     analyses: tuple[str, ...] = ()
+    #: Stop a run once its verdict is clear (:mod:`wavefront_rl.experiments.early_stop`);
+    #: ``None``: every run trains to its end.
+    early_stop: Optional[EarlyStopRule] = None
+    #: ``select(output) -> run names``: the runs to train now, from what ``output`` holds (a
+    #: search that trains the runs deciding the sweep's claim first); ``None``: every run.
+    select: Optional[Callable] = None
 
 
 def _length_runs(prefix: str, lengths, extra=(), seeds=(0, 1), same_as=None):
@@ -113,14 +124,71 @@ REFERENCE = SweepRun("reference", (), (0, 1, 2, 3, 4), label="reference (lr deca
 N_MODES_36 = SweepRun("n_modes_36", ("n_modes=36", "n_actuators=36"), label="36 modes, 4 steps")
 
 
+def pv_cell_name(rms_nm: float, length: int) -> str:
+    """Run name of a ``pv_table`` cell: ``pv_rms{rms:g}_length{length}``."""
+    return f"pv_rms{rms_nm:g}_length{length}"
+
+
 def _pv_cells():
     runs = []
     for rms in PV_TABLE_RMS_NM:
         for n in PV_TABLE_LENGTHS:
-            runs.append(SweepRun(f"pv_rms{rms:g}_length{n}",
+            runs.append(SweepRun(pv_cell_name(rms, n),
                                  (f"rms_nm={rms}", f"episode_length={n}"), (0,),
                                  label=f"{rms:g} nm, {n} steps"))
     return tuple(runs)
+
+
+def table_boundary(verdicts: dict, lengths=PV_TABLE_LENGTHS) -> tuple[Optional[int], str]:
+    """The shortest OK episode length of one row of the table, from the verdicts known.
+
+    ``verdicts``: ``{length: "OK" | "X"}`` of the decided cells. A longer episode is taken to
+    do no worse than a shorter one (the paper's untested "likely" cells make the same
+    assumption), so the row's answer is known once some length is OK and the next shorter one
+    is X (or is the first length). Returns ``(length, status)``: ``"found"`` with that length;
+    ``"none"`` (``None``) when the longest length is X; ``"not monotone"`` (the shortest OK)
+    when a longer length failed where a shorter one worked; ``"open"`` (``None``) otherwise.
+    """
+    ok = sorted(n for n, v in verdicts.items() if v == "OK")
+    x = sorted(n for n, v in verdicts.items() if v == "X")
+    if ok and x and max(x) > min(ok):
+        return min(ok), "not monotone"
+    if ok and (min(ok) == lengths[0] or (min(ok) - 1) in x):
+        return min(ok), "found"
+    if x and max(x) == lengths[-1]:
+        return None, "none"
+    return None, "open"
+
+
+def boundary_lengths(verdicts: dict, rule_length: int, lengths=PV_TABLE_LENGTHS) -> set:
+    """Episode lengths of one table row to train now to find its boundary
+    (:func:`table_boundary`): the paper's rule's length and the one below it first; then,
+    one length at a time, below the shortest OK or above the longest X; none once the row's
+    answer is known. Cells still training stay in the set."""
+    ok = [n for n, v in verdicts.items() if v == "OK"]
+    x = [n for n, v in verdicts.items() if v == "X"]
+    if table_boundary(verdicts, lengths)[1] != "open":
+        return set()
+    if not ok and not x:
+        wanted = {rule_length - 1, rule_length}
+    elif ok:
+        wanted = {min(ok) - 1}
+    else:
+        wanted = {max(x) + 1}
+    return {n for n in wanted if n in lengths}
+
+
+def pv_cells_to_train(output) -> set:
+    """Names of the ``pv_table`` cells its boundary search needs now, from the verdicts in
+    ``output`` (:func:`~wavefront_rl.experiments.early_stop.run_verdict`)."""
+    from .early_stop import run_verdict
+
+    names = set()
+    for rms, rule in zip(PV_TABLE_RMS_NM, PV_TABLE_RULE_LENGTHS):
+        verdicts = {n: v for n in PV_TABLE_LENGTHS
+                    if (v := run_verdict(Path(output) / pv_cell_name(rms, n))) is not None}
+        names |= {pv_cell_name(rms, n) for n in boundary_lengths(verdicts, rule)}
+    return names
 
 
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
@@ -135,8 +203,12 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("pv_table", "5.2 (table)", "RMS values raising the maximum peak-to-valley of the "
           "phase by about 2 pi each, times episode lengths 1 to 10, one seed per cell; a cell is "
           "OK when its final mean SR exceeds 0.95. Compared with the paper's rule (minimum "
-          "length = wrappings of the maximum peak-to-valley + 1).",
-          _pv_cells(), analyses=("pv_wrappings",)),
+          "length = wrappings of the maximum peak-to-valley + 1). Each row trains the rule's "
+          "length and the one below first, then one length at a time until its shortest OK "
+          "length is found (--all-runs: every cell); a cell stops once its verdict is clear "
+          "(early_stop.py; --no-early-stop: every cell to its end).",
+          _pv_cells(), analyses=("pv_wrappings",), early_stop=EarlyStopRule(),
+          select=pv_cells_to_train),
     Sweep("n_modes", "5.3", "10, 21 and 36 modes at 4 steps per episode; 36 modes at 4 to 10 "
           "steps.",
           (SweepRun("n_modes_10", ("n_modes=10", "n_actuators=10"), label="10 modes"),
@@ -194,14 +266,25 @@ class PlannedRun:
     run: SweepRun
     cfg: RunConfig
     run_dir: Path
-    status: str  # "complete", "resume" (with its update), "new"
+    status: str  # "complete", "decided" (stopped early), "resume" (with its update), "new"
     update: int = 0
 
+    @property
+    def timesteps(self) -> int:
+        """Steps per seed done."""
+        return self.update * self.cfg.algo.batch_size
 
-def run_status(cfg: RunConfig, run_dir: Path) -> tuple[str, int]:
-    """``("complete" | "resume" | "new", update)`` of a run directory for ``cfg``;
+
+#: Statuses of runs that train no further.
+FINISHED = ("complete", "decided")
+
+
+def run_status(cfg: RunConfig, run_dir: Path, early_stop: bool = False) -> tuple[str, int]:
+    """``("complete" | "decided" | "resume" | "new", update)`` of a run directory for ``cfg``
+    (``"decided"``: stopped early with a recorded verdict, only with ``early_stop``);
     :class:`ConfigError` if it holds another run."""
     from . import run as run_mod
+    from .early_stop import read_decision
 
     if not (run_dir / "config.toml").is_file():
         if run_dir.exists() and any(run_dir.iterdir()):
@@ -211,32 +294,46 @@ def run_status(cfg: RunConfig, run_dir: Path) -> tuple[str, int]:
     if existing != cfg:
         raise ConfigError(f"{run_dir} already holds a different run than the sweep's (other "
                           "seeds, steps or parameters); choose another --output")
-    summary = run_dir / "summary.json"
-    if summary.is_file():
+    summary_path = run_dir / "summary.json"
+    summary = {}
+    if summary_path.is_file():
         try:
-            if json.loads(summary.read_text()).get("complete"):
-                return "complete", cfg.algo.num_updates
+            summary = json.loads(summary_path.read_text())
         except json.JSONDecodeError:
-            pass
+            summary = {}
+        if summary.get("complete"):
+            return "complete", cfg.algo.num_updates
+    if early_stop and read_decision(run_dir) is not None and isinstance(summary.get("updates"), int):
+        return "decided", summary["updates"]  # committed results keep no checkpoint
     if (run_dir / "checkpoint.json").is_file():
         return "resume", int(run_mod.read_checkpoint_meta(run_dir, cfg)["update"])
     return "new", 0
 
 
-def plan(sweep: Sweep, output: Path, seeds=None, total_steps=None, quick: bool = False):
+def plan(sweep: Sweep, output: Path, seeds=None, total_steps=None, quick: bool = False,
+         early_stop: bool = True, all_runs: bool = False):
     """The sweep's runs with their status, and the programs to train: lists of runs that share
-    a compiled program (same :func:`~wavefront_rl.experiments.run.program_key` and update)."""
+    a compiled program (same :func:`~wavefront_rl.experiments.run.program_key` and update).
+
+    ``early_stop``: runs with a recorded early verdict count as finished (``"decided"``) when
+    the sweep has an early-stop rule. Unless ``all_runs`` (or ``quick``), a sweep with a
+    ``select`` trains only the runs it selects now; the others are ``"waiting"``.
+    """
     from .run import program_key
 
+    early_stop = early_stop and sweep.early_stop is not None
+    selected = None if (all_runs or quick or sweep.select is None) else set(sweep.select(output))
     planned = []
     for r in sweep.runs:
         cfg = r.resolve(seeds, total_steps, quick)
         run_dir = Path(output) / r.name
-        status, update = run_status(cfg, run_dir)
+        status, update = run_status(cfg, run_dir, early_stop)
+        if status not in FINISHED and selected is not None and r.name not in selected:
+            status = "waiting"
         planned.append(PlannedRun(r, cfg, run_dir, status, update))
     groups: dict = {}
     for p in planned:
-        if p.status != "complete":
+        if p.status not in FINISHED + ("waiting",):
             groups.setdefault((program_key(p.cfg), p.update), []).append(p)
     return planned, list(groups.values())
 
@@ -255,31 +352,63 @@ def describe(sweep: Sweep) -> str:
 def run_sweep(name, output: Path | str = "results", seeds=None, total_steps=None,
               quick: bool = False, executor: str = "local", address: Optional[str] = None,
               progress: bool = True, analyses: bool = True,
-              stop_at_steps: Optional[int] = None) -> list[PlannedRun]:
-    """Train every run of the sweep not yet complete, then its analyses; returns the plan.
+              stop_at_steps: Optional[int] = None, early_stop: bool = True,
+              all_runs: bool = False) -> list[PlannedRun]:
+    """Train every run of the sweep not yet finished, then its analyses; returns the plan.
 
     ``name``: a sweep name or a :class:`Sweep`. ``executor="local"`` trains the programs one
     after the other in this process; ``"ray"`` sends each program to a Ray cluster
     (:mod:`wavefront_rl.experiments.executors`). ``stop_at_steps``: stop every run there
     (resumable, its learning-rate schedule still that of its full length), to train a sweep
-    in chunks.
+    in chunks. ``early_stop``: when the sweep has an early-stop rule, train in chunks of its
+    ``chunk_steps`` and stop each run once its verdict is clear
+    (:mod:`wavefront_rl.experiments.early_stop`); ``False`` trains every run to its end,
+    decided ones included. ``all_runs``: train every run, not only those the sweep's
+    ``select`` asks for (which it asks again after each chunk).
     """
+    from .early_stop import check_run
+
     sweep = name if isinstance(name, Sweep) else get_sweep(name)
     output = Path(output)
-    planned, programs = plan(sweep, output, seeds, total_steps, quick)
-    done = sum(p.status == "complete" for p in planned)
-    print(f"sweep {sweep.name}: {len(planned)} runs, {done} complete, {len(planned) - done} to train in "
-          f"{len(programs)} program(s) -> {output}", file=sys.stderr)
+    rule = sweep.early_stop if early_stop else None
+    planned, programs = plan(sweep, output, seeds, total_steps, quick, early_stop, all_runs)
+    count = {s: sum(p.status == s for p in planned) for s in FINISHED + ("waiting",)}
+    print(f"sweep {sweep.name}: {len(planned)} runs, {count['complete']} complete, "
+          + (f"{count['decided']} decided early, " if rule is not None else "")
+          + (f"{count['waiting']} not needed yet, " if count["waiting"] else "")
+          + f"{len(planned) - sum(count.values())} to train in {len(programs)} program(s) -> {output}",
+          file=sys.stderr)
     t0 = time.perf_counter()
-    if programs:
+    while programs:
         from .executors import run_programs
 
+        targets = []
+        for prog in programs:  # each program to its next check, then decide what is clear
+            target = stop_at_steps
+            if rule is not None:
+                check = rule.next_check(min(p.timesteps for p in prog))
+                target = check if target is None else min(target, check)
+            targets.append(target)
+        before = sorted((p.run.name, p.update) for prog in programs for p in prog)
         run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
                      executor=executor, address=address, progress=progress,
-                     stop_at_steps=stop_at_steps)
+                     stop_at_steps=targets)
+        if rule is not None:
+            for prog in programs:
+                for p in prog:
+                    decision = check_run(p.run_dir, rule)
+                    if decision is not None:
+                        print(f"sweep {sweep.name}: {p.run.name} stopped early, "
+                              f"{decision['verdict']} at {decision['timesteps'] / 1e6:g} M steps "
+                              f"(SR {decision['strehl_avg']:.4f})", file=sys.stderr)
+        if stop_at_steps is not None and all(t is not None and t >= stop_at_steps for t in targets):
+            break  # the requested chunk is done
+        planned, programs = plan(sweep, output, seeds, total_steps, quick, early_stop, all_runs)
+        if sorted((p.run.name, p.update) for prog in programs for p in prog) == before:
+            break  # no progress: the runs stopped on an error
     if analyses and sweep.analyses:
         from .analyses import run_analyses
 
         run_analyses(sweep, output, quick=quick)
     print(f"sweep {sweep.name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    return plan(sweep, output, seeds, total_steps, quick)[0]
+    return plan(sweep, output, seeds, total_steps, quick, early_stop, all_runs)[0]

@@ -1,0 +1,218 @@
+"""Stopping a sweep run once its verdict is clear (the cells of the episode-length table).
+
+A cell of the ``pv_table`` sweep is judged on one number: is its final mean benchmark Strehl
+ratio above 0.95 (paper, table of section 5.2)? Many cells answer long before 10 M steps (at
+35 nm the uncorrected SR is already 0.82; at 195 nm with one step per episode nothing is
+learned), and the issue allows them to stop there. A sweep with an :class:`EarlyStopRule`
+trains in chunks of ``chunk_steps``; after each chunk every run still training is checked, and
+a run whose verdict is clear is recorded as decided in ``RUN_DIR/early_stop.json`` and trained
+no further. Its checkpoint stays, so ``wavefront-rl sweep NAME --no-early-stop`` resumes it to
+its full length (its learning-rate schedule was always that of the full length).
+
+The rule reads the benchmark SR (``bench_strehl_mean`` of ``metrics.csv``, mean over seeds)
+averaged over the last ``window`` updates, ``SR_avg``, at ``s`` steps per seed:
+
+* **OK** when ``s >= min_steps`` and ``SR_avg >= ok_strehl`` (0.97).
+* **X** when ``s >= min_steps`` and ``SR_avg < threshold - max(safety * G(s), min_margin)``,
+  ``G(s)`` the largest gain from ``s`` to the end (final SR minus ``SR_avg``) in our complete
+  runs.
+
+Both come from the complete 10 M-step runs with the decaying learning rate in ``results/``,
+read seed by seed (the table's cells have one seed): ``reference`` (5 seeds), ``n_modes_10``,
+``wide_action_scale``, ``rms_lambda6``, ``rms_lambda3`` and ``uncontrolled_modes`` (2 each),
+15 curves. From 2 M steps, every time ``SR_avg`` was >= 0.97 the final SR ended at most
+0.0001 below it (and every such run ended above 0.95); the largest gains ``G(s)`` are in
+:data:`LATER_GAIN` (all from ``rms_lambda3`` seed 0 but the last, ``uncontrolled_modes``).
+With ``safety = 2`` a cell is declared X at 3 M steps below an SR of 0.68 and at 5 M below
+0.83; from 8 M the margin ``min_margin = 0.03`` sets the line (0.92), because a run's SR still
+swings by 0.02-0.03 between updates when its learning rate stays high (the constant-rate
+``no_lr_decay`` run, at 0.933 at 9 M, ends at 0.953 on seed 0). ``tests/test_early_stop.py``
+checks the table against those runs and that the rule decides none of them wrongly, nor the
+constant-rate run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+#: File recording a run's early verdict (JSON, see :func:`write_decision`).
+DECISION_FILE = "early_stop.json"
+
+#: ``(steps per seed, G)``: the largest gain from a point in ``[steps, steps + 1 M)`` to the
+#: end of training (final SR minus the 3-update average), over the 15 seed curves named in the
+#: module docstring. Measured with ``tests/test_early_stop.py::measured_later_gain``.
+LATER_GAIN = ((2_000_000, 0.255), (3_000_000, 0.135), (4_000_000, 0.101), (5_000_000, 0.058),
+              (6_000_000, 0.034), (7_000_000, 0.032), (8_000_000, 0.018), (9_000_000, 0.004))
+
+
+@dataclasses.dataclass(frozen=True)
+class EarlyStopRule:
+    """When a run's verdict "final mean SR above ``threshold``" is clear before its end.
+
+    Parameters
+    ----------
+    threshold : float
+        The verdict's SR threshold (the table's 0.95).
+    ok_strehl : float
+        Averaged SR from which a run is declared OK (default 0.97).
+    min_steps : int
+        Steps per seed before any decision (default 2 M: before it, SR swings by up to 0.1).
+    later_gain : tuple of (int, float)
+        ``(steps, G)`` pairs, increasing steps: the largest gain still to come from ``steps``
+        on (:data:`LATER_GAIN`); a step before the first pair decides no X.
+    safety : float
+        Factor on ``G`` in the X rule (default 2).
+    min_margin : float
+        Smallest distance below ``threshold`` for an X (default 0.03).
+    window : int
+        Updates averaged (default 3).
+    chunk_steps : int
+        Steps per seed between two checks (default 1 M).
+    """
+
+    threshold: float = 0.95
+    ok_strehl: float = 0.97
+    min_steps: int = 2_000_000
+    later_gain: tuple = LATER_GAIN
+    safety: float = 2.0
+    min_margin: float = 0.03
+    window: int = 3
+    chunk_steps: int = 1_000_000
+
+    def __post_init__(self):
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        if not self.threshold <= self.ok_strehl <= 1.0:
+            raise ValueError(f"ok_strehl must be in [threshold, 1] = [{self.threshold}, 1], "
+                             f"got {self.ok_strehl}")
+        if self.min_steps < 0 or self.chunk_steps < 1 or self.window < 1:
+            raise ValueError("min_steps must be >= 0, chunk_steps >= 1 and window >= 1; got "
+                             f"{self.min_steps}, {self.chunk_steps}, {self.window}")
+        if self.safety < 0 or self.min_margin < 0:
+            raise ValueError(f"safety and min_margin must be >= 0, got {self.safety}, "
+                             f"{self.min_margin}")
+        steps = [s for s, _ in self.later_gain]
+        if steps != sorted(steps) or any(g < 0 for _, g in self.later_gain):
+            raise ValueError("later_gain must be (steps, gain >= 0) pairs in increasing steps")
+
+    def gain(self, steps: float) -> Optional[float]:
+        """``G(steps)``: the gain of the last pair at or before ``steps`` (``None`` before the
+        first)."""
+        g = None
+        for s, v in self.later_gain:
+            if steps >= s:
+                g = v
+        return g
+
+    def x_below(self, steps: float) -> Optional[float]:
+        """The averaged SR under which a run at ``steps`` is declared X (``None``: no X yet)."""
+        g = self.gain(steps)
+        if g is None or steps < self.min_steps:
+            return None
+        return self.threshold - max(self.safety * g, self.min_margin)
+
+    def next_check(self, steps: int) -> int:
+        """The first chunk boundary (multiple of ``chunk_steps``) after ``steps``."""
+        return (int(steps) // self.chunk_steps + 1) * self.chunk_steps
+
+    def decide(self, timesteps, strehl) -> Optional[dict]:
+        """The verdict of a learning curve, or ``None`` while it is not clear.
+
+        ``timesteps``: steps per seed at each update (increasing); ``strehl``: the mean
+        benchmark SR at those updates. Returns ``{"verdict": "OK" | "X", "timesteps",
+        "strehl_avg", "x_below", "ok_strehl"}``, judged at the last update.
+        """
+        ts = np.asarray(timesteps, float)
+        sr = np.asarray(strehl, float)
+        if ts.size == 0 or ts[-1] < self.min_steps:
+            return None
+        avg = float(np.mean(sr[-self.window:]))
+        if not math.isfinite(avg):
+            return None
+        x_below = self.x_below(ts[-1])
+        verdict = ("OK" if avg >= self.ok_strehl
+                   else "X" if x_below is not None and avg < x_below else None)
+        if verdict is None:
+            return None
+        return {"verdict": verdict, "timesteps": int(ts[-1]), "strehl_avg": avg,
+                "x_below": x_below, "ok_strehl": self.ok_strehl, "threshold": self.threshold,
+                "window": self.window}
+
+
+def curve(run_dir) -> tuple[np.ndarray, np.ndarray]:
+    """``(timesteps, mean SR over seeds)`` per update of ``RUN_DIR/metrics.csv`` (updates
+    every seed has written)."""
+    from .run import read_metrics
+
+    by_update: dict = {}
+    for r in read_metrics(Path(run_dir)):
+        by_update.setdefault(int(r["update"]), []).append(
+            (int(r["timesteps"]), float(r["bench_strehl_mean"])))
+    if not by_update:
+        return np.zeros(0), np.zeros(0)
+    n_seeds = max(len(v) for v in by_update.values())
+    ups = [u for u in sorted(by_update) if len(by_update[u]) == n_seeds]
+    return (np.array([by_update[u][0][0] for u in ups], float),
+            np.array([np.mean([v for _, v in by_update[u]]) for u in ups], float))
+
+
+def read_decision(run_dir) -> Optional[dict]:
+    """The early verdict recorded in ``RUN_DIR/early_stop.json``, or ``None``."""
+    path = Path(run_dir) / DECISION_FILE
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return d if isinstance(d, dict) and d.get("verdict") in ("OK", "X") else None
+
+
+def write_decision(run_dir, decision: dict) -> None:
+    """Write ``decision`` (from :meth:`EarlyStopRule.decide`) to ``RUN_DIR/early_stop.json``
+    atomically."""
+    path = Path(run_dir) / DECISION_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(decision, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def check_run(run_dir, rule: EarlyStopRule) -> Optional[dict]:
+    """Decide a run from its curve and record the verdict; returns it, or ``None`` if unclear
+    (an already recorded verdict is returned as is)."""
+    done = read_decision(run_dir)
+    if done is not None:
+        return done
+    ts, sr = curve(run_dir)
+    decision = rule.decide(ts, sr)
+    if decision is not None:
+        write_decision(run_dir, decision)
+    return decision
+
+
+def run_verdict(run_dir, threshold: float = 0.95) -> Optional[str]:
+    """``"OK"`` / ``"X"`` of a run: its recorded early verdict, else, once complete, whether
+    its final mean benchmark SR (``summary.json``) exceeds ``threshold``; ``None`` while it is
+    neither (not trained, training, or unreadable)."""
+    decision = read_decision(run_dir)
+    if decision is not None:
+        return decision["verdict"]
+    path = Path(run_dir) / "summary.json"
+    if not path.is_file():
+        return None
+    try:
+        summary = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    across = summary.get("final_benchmark_strehl_across_seeds") or {}
+    mean = across.get("mean")
+    if summary.get("complete") is not True or not isinstance(mean, (int, float)):
+        return None
+    return "OK" if mean > threshold else "X"
