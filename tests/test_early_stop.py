@@ -105,12 +105,12 @@ def _early_sweep():
     extra = ("n_modes=3", "n_actuators=3") + sweeps.QUICK_PPO  # 32 steps per update
     rule = EarlyStopRule(threshold=0.5, ok_strehl=0.9, min_steps=0, later_gain=(), chunk_steps=32)
     return sweeps.Sweep("tiny_early", "test", "a run that is clear at once and one that is not", (
-        sweeps.SweepRun("easy", extra + ("rms_nm=5.0",), (0,), 128, "quick"),
-        sweeps.SweepRun("hard", extra + ("rms_nm=125.0",), (0,), 128, "quick"),
+        sweeps.SweepRun("easy", extra + ("rms_nm=5.0",), (0,), 64, "quick"),
+        sweeps.SweepRun("hard", extra + ("rms_nm=125.0",), (0,), 64, "quick"),
     ), early_stop=rule)
 
 
-@pytest.mark.slow  # five small compiled programs: about a minute of CPU
+@pytest.mark.slow  # three small trainings in chunks: about half a minute of CPU
 def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch):
     sweep = _early_sweep()
     trained = []
@@ -119,15 +119,15 @@ def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch):
         ([d.name for _, d in runs], kw.get("stop_at_timesteps"))) or real(runs, **kw))
     planned = sweeps.run_sweep(sweep, tmp_path, progress=False)
     # both train to the first check (32 steps = 1 update); "easy" is then clear, "hard" goes on alone
-    assert trained == [(["easy", "hard"], 32), (["hard"], 64), (["hard"], 96), (["hard"], 128)]
+    assert trained == [(["easy", "hard"], 32), (["hard"], 64)]
     status = {p.run.name: (p.status, p.update) for p in planned}
-    assert status == {"easy": ("decided", 1), "hard": ("complete", 4)}
+    assert status == {"easy": ("decided", 1), "hard": ("complete", 2)}
     decision = read_decision(tmp_path / "easy")
     ts, sr = curve(tmp_path / "easy")
     assert decision["verdict"] == "OK" and decision["timesteps"] == 32
     assert decision["strehl_avg"] == pytest.approx(sr[-1]) and sr[-1] >= 0.9
     assert read_decision(tmp_path / "hard") is None
-    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "hard")] == [1, 2, 3, 4]
+    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "hard")] == [1, 2]
     # a second pass trains nothing; without the rule the decided run resumes to its end
     trained.clear()
     sweeps.run_sweep(sweep, tmp_path, progress=False)
@@ -135,7 +135,7 @@ def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch):
     planned = sweeps.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
     assert trained == [(["easy"], None)]
     assert {p.status for p in planned} == {"complete"}
-    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2, 3, 4]
+    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2]
 
 
 def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
