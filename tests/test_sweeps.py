@@ -35,7 +35,7 @@ def test_every_sweep_resolves_and_plans(name, tmp_path):
 
 def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
     # SNR values share a program; noise-free and the drawn SNR are other code
-    _, programs = sweeps.plan(sweeps.get_sweep("snr"), tmp_path)
+    _, programs = sweeps.plan(sweeps.get_sweep("snr"), tmp_path, all_runs=True)
     assert sorted(len(p) for p in programs) == [1, 1, 5]
     # the 50 cells of the episode-length table (RMS x length) are one program
     _, programs = sweeps.plan(sweeps.get_sweep("pv_table"), tmp_path, all_runs=True)
@@ -150,9 +150,14 @@ def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
     out = capsys.readouterr().out
     for name in sweeps.SWEEPS:
         assert name in out
-    assert main(["sweep", "snr", "--dry-run", "--output", str(tmp_path)]) == 0
+    assert main(["sweep", "snr", "--dry-run", "--all-runs", "--output", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "snr_drawn" in out and "3 program(s)" in out
+    # without --all-runs, SNR 10 (its claims) trains first and the rest waits
+    assert main(["sweep", "snr", "--dry-run", "--output", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 program(s)" in out and out.count("waiting") == 5
+    assert [ln.split()[1] for ln in out.splitlines() if ln.startswith("snr_10 ")] == ["new"]
     assert main(["sweep", "nope"]) == 2
     assert "unknown sweep 'nope'" in capsys.readouterr().err
     assert main(["sweep", "snr", "--stop-at-steps", "0"]) == 2
@@ -198,3 +203,21 @@ def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
     (run_dir / "policy.msgpack").write_bytes(b"not msgpack")
     with pytest.raises(ConfigError, match="policy.msgpack is corrupt"):
         load_policies(run_dir)
+
+
+def test_staged_sweep_trains_its_first_stage_first(tmp_path):
+    """n_modes trains the 36-mode runs at 4 and 10 steps (the claims) first, lengths 5-9 once
+    those are complete."""
+    sweep = sweeps.get_sweep("n_modes")
+    _, programs = sweeps.plan(sweep, tmp_path)
+    first = {"n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10"}
+    assert {p.run.name for prog in programs for p in prog} == first
+    for name in first:  # once the first stage is complete, the rest is selected
+        d = tmp_path / name
+        run.prepare_run_dir(d, next(r for r in sweep.runs if r.name == name).resolve())
+        (d / "summary.json").write_text(json.dumps({"complete": True}))
+    planned, programs = sweeps.plan(sweep, tmp_path)
+    assert {p.run.name for prog in programs for p in prog} == {
+        f"n_modes_36_length_{n}" for n in range(5, 10)}
+    assert not any(p.status == "waiting" for p in planned)
+    assert sweeps.in_stages(("a",), ("b",))(tmp_path) == {"a"}

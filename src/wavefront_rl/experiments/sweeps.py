@@ -104,8 +104,9 @@ class Sweep:
     #: Stop a run once its verdict is clear (:mod:`wavefront_rl.experiments.early_stop`);
     #: ``None``: every run trains to its end.
     early_stop: Optional[EarlyStopRule] = None
-    #: ``select(output) -> run names``: the runs to train now, from what ``output`` holds (a
-    #: search that trains the runs deciding the sweep's claim first); ``None``: every run.
+    #: ``select(output) -> set of run names | None``: the runs to train now, from what
+    #: ``output`` holds (the runs deciding the sweep's claims first; ``None``: every run);
+    #: ``select=None``: every run at once.
     select: Optional[Callable] = None
 
 
@@ -191,6 +192,25 @@ def pv_cells_to_train(output) -> set:
     return names
 
 
+def _complete(run_dir: Path) -> bool:
+    try:
+        return json.loads((run_dir / "summary.json").read_text()).get("complete") is True
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return False
+
+
+def in_stages(*stages) -> Callable:
+    """A ``select`` that trains a sweep in stages: the runs of the first stage (a tuple of run
+    names) not all complete in ``output``, then the next; every run once they all are. The
+    runs a sweep's claims rest on go first, the rest of its figure after."""
+    def select(output) -> Optional[set]:
+        for stage in stages:
+            if not all(_complete(Path(output) / name) for name in stage):
+                return set(stage)
+        return None
+    return select
+
+
 SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("reference", "5.1", "Control case (21 modes, lambda/4, SNR 100, 4 steps), 5 seeds, "
           "and the same with a constant learning rate (paper: unstable after about 2 M steps).",
@@ -210,12 +230,14 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           _pv_cells(), analyses=("pv_wrappings",), early_stop=EarlyStopRule(),
           select=pv_cells_to_train),
     Sweep("n_modes", "5.3", "10, 21 and 36 modes at 4 steps per episode; 36 modes at 4 to 10 "
-          "steps.",
+          "steps. The 36-mode runs at 4 and 10 steps (the claims) train first, then lengths "
+          "5-9 (--all-runs: together).",
           (SweepRun("n_modes_10", ("n_modes=10", "n_actuators=10"), label="10 modes"),
            REFERENCE, N_MODES_36)
           + tuple(SweepRun(f"n_modes_36_length_{n}",
                            ("n_modes=36", "n_actuators=36", f"episode_length={n}"),
-                           label=f"36 modes, {n} steps") for n in range(5, 11))),
+                           label=f"36 modes, {n} steps") for n in range(5, 11)),
+          select=in_stages(("n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10"))),
     Sweep("rms_generalisation", "5.4", "Agents trained at lambda/4 (DM scale covering lambda/3), "
           "lambda/6 and lambda/3 (DM scale covering lambda/2), each tested on 1000 screens at "
           "each of five RMS values from lambda/8 to lambda/3.",
@@ -232,7 +254,8 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
     Sweep("snr", "5.5", "Training at SNR 10, 30, 100, 300, 1000 and noise-free (Strehl read "
           "before the noise); an agent with the SNR drawn per episode, log-uniform over "
           "10-1000; the agents trained at SNR 100, 10 and drawn tested over a range of SNRs, "
-          "and the typical maximum pixel SNR before correction.",
+          "and the typical maximum pixel SNR before correction. SNR 10 (two claims) trains "
+          "first, then the rest (--all-runs: together).",
           (SweepRun("snr_10", ("snr=10.0",), label="SNR 10"),
            SweepRun("snr_30", ("snr=30.0",), label="SNR 30"),
            REFERENCE,
@@ -240,7 +263,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
            SweepRun("snr_1000", ("snr=1000.0",), label="SNR 1000"),
            SweepRun("snr_none", ("snr=none",), label="noise-free"),
            SweepRun("snr_drawn", ("snr=10.0", "snr_max=1000.0"), label="SNR drawn in 10-1000")),
-          analyses=("pixel_snr", "snr_generalisation")),
+          analyses=("pixel_snr", "snr_generalisation"), select=in_stages(("reference", "snr_10"))),
     Sweep("uncontrolled_modes", "5.6", "27 aberrated modes, 21 controlled, the first 21 at 125 "
           "nm (about 135 nm in all), against the limit of the benchmark screens with their first "
           "21 modes removed (paper: median 0.72).",
@@ -322,7 +345,7 @@ def plan(sweep: Sweep, output: Path, seeds=None, total_steps=None, quick: bool =
     from .run import program_key
 
     early_stop = early_stop and sweep.early_stop is not None
-    selected = None if (all_runs or quick or sweep.select is None) else set(sweep.select(output))
+    selected = None if (all_runs or quick or sweep.select is None) else sweep.select(output)
     planned = []
     for r in sweep.runs:
         cfg = r.resolve(seeds, total_steps, quick)
