@@ -201,3 +201,19 @@ def test_pv_table_selects_the_boundary_cells_first(tmp_path):
     assert sum(p.status == "waiting" for p in planned) == 41
     planned, programs = sweeps.plan(sweep, tmp_path / "empty", all_runs=True)
     assert sum(len(p) for p in programs) == 50
+
+
+def test_interrupted_sweep_stops_instead_of_training_on(tmp_path, monkeypatch):
+    """A SIGTERM or Ctrl-C inside a chunk ends the sweep; it does not go on to the next chunk."""
+    from wavefront_rl.experiments import executors
+
+    calls = []
+
+    def interrupted(programs, **kw):
+        calls.append(kw["stop_at_steps"])
+        return [[{"interrupted": True} for _ in prog] for prog in programs]
+
+    monkeypatch.setattr(executors, "run_programs", interrupted)
+    planned = sweeps.run_sweep(_early_sweep(), tmp_path, progress=False)
+    assert calls == [[32]]
+    assert {p.status for p in planned} == {"new"}

@@ -413,9 +413,12 @@ def run_sweep(name, output: Path | str = "results", seeds=None, total_steps=None
                 target = check if target is None else min(target, check)
             targets.append(target)
         before = sorted((p.run.name, p.update) for prog in programs for p in prog)
-        run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
-                     executor=executor, address=address, progress=progress,
-                     stop_at_steps=targets)
+        summaries = run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
+                                 executor=executor, address=address, progress=progress,
+                                 stop_at_steps=targets)
+        if any(s.get("interrupted") for prog in summaries for s in prog):
+            print(f"sweep {sweep.name}: interrupted; run it again to resume", file=sys.stderr)
+            return plan(sweep, output, seeds, total_steps, quick, early_stop, all_runs)[0]
         if rule is not None:
             for prog in programs:
                 for p in prog:
