@@ -8,7 +8,9 @@ SNR 17.8 but ``"missing runs"`` (snr_drawn); ``rms_generalisation.json`` with on
 agents, ``"missing runs"``; ``pv_wrappings.json`` with two rows; no ``pixel_snr.json``).
 """
 
+import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +54,8 @@ def test_report_of_the_fixture(tmp_path):
     assert by_id["near_limit"][1] == "not run yet (uncontrolled_modes still training, 4 M of 10 M steps)"
     assert by_id["near_limit"][0].startswith("0.6700 now")
     assert by_id["pixel_snr"][1] == "not run yet (snr/pixel_snr.json not written yet)"
-    assert by_id["crossover"][1] == "not run yet (snr/snr_generalisation.json: missing runs: snr_drawn)"
+    # the crossover rests on reference and snr_10 only: a missing snr_drawn does not hold it up
+    assert by_id["crossover"] == ("crossover at SNR 17.8", "reproduced")
     assert by_id["rms_lower"][1].startswith("not run yet (rms_generalisation/rms_generalisation.json: "
                                             "missing runs: rms_lambda6, rms_lambda3")
     assert by_id["pv_rule"][1].startswith("not run yet (table cells missing")
@@ -111,3 +114,15 @@ def test_cli_report_errors_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "does not exist" in err and err.startswith("wavefront-rl: error:")
     assert not (tmp_path / "r.md").exists()
+
+
+def test_a_claim_waits_for_the_runs_it_rests_on(tmp_path):
+    """The crossover claim is not run yet while its own runs are missing from the analysis."""
+    root = tmp_path / "results"
+    shutil.copytree(FIXTURE, root)
+    path = root / "sweeps" / "snr" / "snr_generalisation.json"
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps({**data, "missing_runs": ["snr_10", "snr_drawn"]}))
+    rows = _rows(build_report(root, tmp_path / "reproduction.md").read_text())
+    claim = next(c for c in CLAIMS if c.id == "crossover")
+    assert rows[claim.text][1] == "not run yet (snr/snr_generalisation.json: missing runs: snr_10)"

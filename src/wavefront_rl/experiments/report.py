@@ -79,13 +79,19 @@ class Results:
                             f"{msteps(run.total_steps)} steps", f"{run.final():.4f} now ({run.describe()})")
         return run.final(), run
 
-    def analysis(self, sweep: str, name: str) -> dict:
-        key = (sweep, name)
+    def analysis(self, sweep: str, name: str, needs: Optional[tuple] = None) -> dict:
+        """A sweep analysis; :class:`NotRunYet` while it waits for its runs. ``needs``: the
+        runs a claim rests on; the analysis is then accepted once those are in it, even if
+        other runs of it are still missing."""
+        key = (sweep, name, needs is not None)
         if key not in self._analyses:
-            self._analyses[key] = fg.read_analysis(self.root, sweep, name)
+            self._analyses[key] = fg.read_analysis(self.root, sweep, name, partial=needs is not None)
         data, why = self._analyses[key]
         if data is None:
             raise NotRunYet(why)
+        missing = [r for r in (needs or ()) if r in (data.get("missing_runs") or [])]
+        if missing:
+            raise NotRunYet(f"{sweep}/{name}.json: missing runs: {', '.join(missing)}")
         return data
 
 
@@ -389,7 +395,7 @@ def _pixel_snr(res: Results):
 
 
 def _crossover(res: Results):
-    data = res.analysis("snr", "snr_generalisation")
+    data = res.analysis("snr", "snr_generalisation", needs=("reference", "snr_10"))
     c = fg.crossover_snr(data)
     runs = [r for r in (res.run("reference"), res.run("snr_10")) if r is not None]
     if c is None:
