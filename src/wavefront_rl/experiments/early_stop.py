@@ -36,11 +36,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
+from .figures import load_json
 
 #: File recording a run's early verdict (JSON, see :func:`write_decision`).
 DECISION_FILE = "early_stop.json"
@@ -165,23 +166,17 @@ def curve(run_dir) -> tuple[np.ndarray, np.ndarray]:
 
 def read_decision(run_dir) -> Optional[dict]:
     """The early verdict recorded in ``RUN_DIR/early_stop.json``, or ``None``."""
-    path = Path(run_dir) / DECISION_FILE
-    if not path.is_file():
-        return None
-    try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    return d if isinstance(d, dict) and d.get("verdict") in ("OK", "X") else None
+    d = load_json(Path(run_dir) / DECISION_FILE)
+    return d if d is not None and d.get("verdict") in ("OK", "X") else None
 
 
 def write_decision(run_dir, decision: dict) -> None:
     """Write ``decision`` (from :meth:`EarlyStopRule.decide`) to ``RUN_DIR/early_stop.json``
     atomically."""
-    path = Path(run_dir) / DECISION_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(decision, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    from .run import _atomic_write
+
+    _atomic_write(Path(run_dir) / DECISION_FILE,
+                  (json.dumps(decision, indent=2, allow_nan=False) + "\n").encode())
 
 
 def check_run(run_dir, rule: EarlyStopRule) -> Optional[dict]:
@@ -204,12 +199,8 @@ def run_verdict(run_dir, threshold: float = 0.95) -> Optional[str]:
     decision = read_decision(run_dir)
     if decision is not None:
         return decision["verdict"]
-    path = Path(run_dir) / "summary.json"
-    if not path.is_file():
-        return None
-    try:
-        summary = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    summary = load_json(Path(run_dir) / "summary.json")
+    if summary is None:
         return None
     across = summary.get("final_benchmark_strehl_across_seeds") or {}
     mean = across.get("mean")

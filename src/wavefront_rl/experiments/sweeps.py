@@ -193,10 +193,9 @@ def pv_cells_to_train(output) -> set:
 
 
 def _complete(run_dir: Path) -> bool:
-    try:
-        return json.loads((run_dir / "summary.json").read_text()).get("complete") is True
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return False
+    from .figures import load_json
+
+    return (load_json(run_dir / "summary.json") or {}).get("complete") is True
 
 
 def in_stages(*stages) -> Callable:
