@@ -24,9 +24,11 @@ JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE
 test: $(STAMP)
 	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -m "not slow" -n 2
 
-# Everything, the long trainings marked slow included, in two workers (what CI runs).
+# Everything, the long trainings marked slow included, in two workers (what CI runs). The slow
+# tests go first (tests/conftest.py) and each worker takes one test at a time (--maxschedchunk 1),
+# so that neither worker is left with a long test at the end.
 test-all: $(STAMP)
-	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -n 2
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -n 2 --maxschedchunk 1
 
 train: $(STAMP)
 	$(VENV)/bin/wavefront-rl train $(ARGS)

@@ -21,3 +21,12 @@ def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_run") / "run"
     assert main(["train", *TINY, "--seeds", TINY_SEEDS, "--output", str(out), "--tensorboard"]) == 0
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the tests marked slow first (in their usual order), the rest after.
+
+    With ``pytest -n 2 --maxschedchunk 1`` (the Makefile) the workers take one test at a time in
+    this order, so the long tests start early and the many short ones fill in around them: both
+    workers finish together instead of one running a long test alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

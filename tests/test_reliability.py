@@ -110,14 +110,24 @@ def _metrics_without_wall(path):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_metrics(path)]
 
 
+#: The training that the interruption tests stop: 100 updates, a checkpoint every 5.
+INTERRUPTED_ARGS = [*TINY, "--total-steps", "40000", "--checkpoint-every", "5"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The uninterrupted run of :data:`INTERRUPTED_ARGS`, trained once for the three signals."""
+    ref = tmp_path_factory.mktemp("uninterrupted") / "ref"
+    assert main(["train", *INTERRUPTED_ARGS, "--output", str(ref)]) == 0
+    return ref
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
-def test_interrupted_training_resumes_to_the_uninterrupted_result(tmp_path, sig):
+def test_interrupted_training_resumes_to_the_uninterrupted_result(tmp_path, sig, uninterrupted):
     """Ctrl-C, SIGTERM or SIGKILL in the middle of a training, then --resume: metrics.csv
     (except wall time) and the final checkpoint equal those of an uninterrupted run."""
-    args = [*TINY, "--total-steps", "40000", "--checkpoint-every", "5"]
-    ref = tmp_path / "ref"
-    assert main(["train", *args, "--output", str(ref)]) == 0
+    args, ref = INTERRUPTED_ARGS, uninterrupted
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "wavefront_rl.cli", "train", *args, "--output", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)

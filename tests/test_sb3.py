@@ -1,7 +1,8 @@
 """Stable-Baselines3 works unchanged on the Gymnasium environment and through the batched adapter.
 
 The adapter is tested for what it returns, step by step, against the functional core (a few
-seconds); the one test that trains SB3 long enough to learn (80,000 steps) is marked ``slow``.
+seconds); the one test that trains SB3 long enough to learn (4096 steps of the 3-mode problem)
+is marked ``slow``.
 """
 
 import jax
@@ -23,20 +24,11 @@ from wavefront_rl.env.gym_env import ENV_ID
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.env.sb3 import SB3VecEnv
 
-PAPER_TOTAL_STEPS = 10_000_000
-TEST_STEPS = 80_000
-
-
-def paper_learning_rate(progress_remaining):
-    """The paper's schedule, 1e-3 decaying linearly over 10 M steps, seen by a shorter run: SB3's
-    progress_remaining runs over the ``learn()`` call, so map it back to the 10 M-step training."""
-    done = (1.0 - progress_remaining) * TEST_STEPS
-    return 1e-3 * (1.0 - done / PAPER_TOTAL_STEPS)
-
-
+#: The paper's PPO hyperparameters in SB3's names. Its learning rate decays linearly from 1e-3
+#: over 10 M steps; over the few thousand steps of these tests that is 1e-3 to within 0.1 %.
 PAPER_PPO = dict(
     n_steps=500, batch_size=500, n_epochs=10, gamma=0.0, gae_lambda=0.95, clip_range=0.2,
-    ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, learning_rate=paper_learning_rate,
+    ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, learning_rate=1e-3,
     policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh),
     device="cpu", verbose=0,
 )
@@ -156,7 +148,7 @@ def test_sb3_ppo_runs_on_the_adapter():
     """SB3's PPO accepts the adapter (behind SB3's own NaN check and monitor wrappers): a few
     hundred steps, just to show that the API fits; learning is the slow test's business."""
     venv = VecMonitor(VecCheckNan(SB3VecEnv(4, **SMALL), raise_exception=True))
-    model = PPO("MlpPolicy", venv, seed=0, **{**PAPER_PPO, "learning_rate": 1e-3, "n_steps": 32,
+    model = PPO("MlpPolicy", venv, seed=0, **{**PAPER_PPO, "n_steps": 32,
                                              "batch_size": 64, "n_epochs": 2})
     model.learn(256)
     assert model.num_timesteps == 256
@@ -169,16 +161,19 @@ def test_sb3_ppo_runs_on_the_adapter():
 
 @pytest.mark.slow
 def test_sb3_ppo_through_adapter_improves_benchmark():
-    """Paper hyperparameters, the first 80,000 steps of its 10 M-step schedule (16 envs x 500 steps
-    = 8000 per update, 10 updates). Measured: 0.214 -> 0.278 (seed 0), 0.214 -> 0.273 (seed 1); with
-    the learning rate decayed to 0 over the 80,000 steps instead, only +0.015."""
+    """SB3's PPO learns through the adapter: the paper's hyperparameters (gamma 0, 10 epochs, clip
+    0.2, 64-64 tanh networks, learning rate 1e-3) on the 3-mode problem, 16 envs x 64 steps per
+    update (the paper's 500 would make each update 8x longer), 4 updates (4096 steps).
+    Measured: 0.228 -> 0.737 (seed 0), 0.228 -> 0.700 (seed 1), in about 25 s with the compile;
+    10 updates reach 0.93-0.94."""
     torch.manual_seed(0)
-    venv = SB3VecEnv(16, seed=0)
-    model = PPO("MlpPolicy", venv, seed=0, **PAPER_PPO)
-    params = EnvParams()
+    small = dict(n_modes=3, n_actuators=3)
+    venv = SB3VecEnv(16, seed=0, **small)
+    model = PPO("MlpPolicy", venv, seed=0, **{**PAPER_PPO, "n_steps": 64, "batch_size": 256})
+    params = EnvParams(**small)
     act = lambda obs: model.predict(obs, deterministic=True)[0]
     before = evaluate_host_policy(act, params)["strehl"].mean()
-    model.learn(TEST_STEPS)
+    model.learn(4 * 16 * 64)
     after = evaluate_host_policy(act, params)["strehl"].mean()
     print(f"SB3 benchmark SR before {before:.4f} after {after:.4f}")
-    assert after >= before + 0.02
+    assert after >= before + 0.3

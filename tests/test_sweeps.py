@@ -164,23 +164,31 @@ def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
     assert "--stop-at-steps must be" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # about ten compiled programs and the analyses: a few minutes
-def test_quick_profile_of_every_sweep_runs_end_to_end(tmp_path):
-    """Every named sweep's --quick profile, into one results folder as a user would run them
-    (the runs they share, such as reference, train once), then the report built from it."""
-    for name in sweeps.SWEEPS:
-        assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0, name
-        for r in sweeps.get_sweep(name).runs:
-            summary = json.loads((tmp_path / r.name / "summary.json").read_text())
-            assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
-        for analysis in sweeps.get_sweep(name).analyses:
-            data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
-            assert data["status"] in ("ok", "missing runs"), (name, analysis, data["status"])
-    # a second pass finds everything complete and trains nothing
-    planned = sweeps.run_sweep("snr", tmp_path, quick=True, progress=False, analyses=False)
+#: Where each sweep's section of the report is (the sweeps of section 5.1 and 5.2 share some).
+REPORT_SECTION = {"reference": "5.1", "episode_length": "5.2", "pv_table": "5.2", "n_modes": "5.3",
+                  "rms_generalisation": "5.4", "snr": "5.5", "uncontrolled_modes": "5.6"}
+
+
+@pytest.mark.slow  # one to three compiled programs and the sweep's analyses: up to a minute or two
+@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
+def test_quick_profile_of_every_sweep_runs_end_to_end(name, tmp_path):
+    """A sweep's --quick profile as a user would run it: every run complete, every analysis
+    written; a second pass trains nothing; the report built from the folder has the sweep's
+    section, with a claim judged on these runs. (One test per sweep, so that the two test
+    workers share them.)"""
+    assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0
+    for r in sweeps.get_sweep(name).runs:
+        summary = json.loads((tmp_path / r.name / "summary.json").read_text())
+        assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
+    for analysis in sweeps.get_sweep(name).analyses:
+        data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
+        assert data["status"] in ("ok", "missing runs"), (analysis, data["status"])
+    planned = sweeps.run_sweep(name, tmp_path, quick=True, progress=False, analyses=False)
     assert {p.status for p in planned} == {"complete"}
     assert main(["report", str(tmp_path), "--output", str(tmp_path / "reproduction.md")]) == 0
-    assert "## 5.5" in (tmp_path / "reproduction.md").read_text()
+    md = (tmp_path / "reproduction.md").read_text()
+    section = md.split(f"## {REPORT_SECTION[name]} ")[1].split("\n## ")[0]
+    assert "reproduced" in section, section  # a claim judged from the quick runs, not all "not run yet"
 
 
 def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
