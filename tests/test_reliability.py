@@ -18,6 +18,7 @@ import pytest
 from wavefront_rl import load_policy
 from wavefront_rl.cli import main
 from wavefront_rl.experiments.run import read_metrics
+from conftest import trained_once
 
 TINY = ["--config", "quick", "--no-progress", "--set", "ppo.num_envs=8", "--set", "ppo.num_steps=50",
         "--set", "ppo.minibatch_size=100"]
@@ -114,12 +115,10 @@ def _metrics_without_wall(path):
 INTERRUPTED_ARGS = [*TINY, "--total-steps", "40000", "--checkpoint-every", "5"]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
     """The uninterrupted run of :data:`INTERRUPTED_ARGS`, trained once for the three signals."""
-    ref = tmp_path_factory.mktemp("uninterrupted") / "ref"
-    assert main(["train", *INTERRUPTED_ARGS, "--output", str(ref)]) == 0
-    return ref
+    return trained_once(tmp_path_factory, "uninterrupted", INTERRUPTED_ARGS)
 
 
 @pytest.mark.slow

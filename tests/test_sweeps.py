@@ -167,28 +167,39 @@ def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
 #: Where each sweep's section of the report is (the sweeps of section 5.1 and 5.2 share some).
 REPORT_SECTION = {"reference": "5.1", "episode_length": "5.2", "pv_table": "5.2", "n_modes": "5.3",
                   "rms_generalisation": "5.4", "snr": "5.5", "uncontrolled_modes": "5.6"}
+#: The sweeps in two groups of about equal cost, one test each (so that the two test workers
+#: share them); the sweeps of a group run into one folder, those sharing the reference run
+#: together, as a user would run them.
+QUICK_GROUPS = (("reference", "n_modes", "snr"),
+                ("episode_length", "pv_table", "rms_generalisation", "uncontrolled_modes"))
 
 
-@pytest.mark.slow  # one to three compiled programs and the sweep's analyses: up to a minute or two
-@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
-def test_quick_profile_of_every_sweep_runs_end_to_end(name, tmp_path):
-    """A sweep's --quick profile as a user would run it: every run complete, every analysis
-    written; a second pass trains nothing; the report built from the folder has the sweep's
-    section, with a claim judged on these runs. (One test per sweep, so that the two test
-    workers share them.)"""
-    assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0
-    for r in sweeps.get_sweep(name).runs:
-        summary = json.loads((tmp_path / r.name / "summary.json").read_text())
-        assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
-    for analysis in sweeps.get_sweep(name).analyses:
-        data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
-        assert data["status"] in ("ok", "missing runs"), (analysis, data["status"])
-    planned = sweeps.run_sweep(name, tmp_path, quick=True, progress=False, analyses=False)
-    assert {p.status for p in planned} == {"complete"}
+def test_quick_groups_cover_every_sweep_once():
+    assert sorted(sum(QUICK_GROUPS, ())) == sorted(sweeps.SWEEPS) == sorted(REPORT_SECTION)
+
+
+@pytest.mark.slow  # a few compiled programs per sweep and the analyses: a few minutes per group
+@pytest.mark.parametrize("group", QUICK_GROUPS, ids=["with_reference", "others"])
+def test_quick_profile_of_every_sweep_runs_end_to_end(group, tmp_path):
+    """Each sweep's --quick profile, into one folder as a user would run them (the runs they
+    share, such as reference, train once): every run complete, every analysis written; a second
+    pass trains nothing; the report built from the folder judges a claim in each sweep's section."""
+    for name in group:
+        assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0, name
+        for r in sweeps.get_sweep(name).runs:
+            summary = json.loads((tmp_path / r.name / "summary.json").read_text())
+            assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
+        for analysis in sweeps.get_sweep(name).analyses:
+            data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
+            assert data["status"] in ("ok", "missing runs"), (name, analysis, data["status"])
+    for name in group:
+        planned = sweeps.run_sweep(name, tmp_path, quick=True, progress=False, analyses=False)
+        assert {p.status for p in planned} == {"complete"}, name
     assert main(["report", str(tmp_path), "--output", str(tmp_path / "reproduction.md")]) == 0
     md = (tmp_path / "reproduction.md").read_text()
-    section = md.split(f"## {REPORT_SECTION[name]} ")[1].split("\n## ")[0]
-    assert "reproduced" in section, section  # a claim judged from the quick runs, not all "not run yet"
+    for name in group:  # a claim judged from the quick runs, not all "not run yet"
+        section = md.split(f"## {REPORT_SECTION[name]} ")[1].split("\n## ")[0]
+        assert "reproduced" in section, (name, section)
 
 
 def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
