@@ -12,7 +12,8 @@ of an update as separately jit-compiled programs on the same state:
 
 Each phase is run ``--repeats`` times after its compilation; the phase split is the median time
 of each. The sum of the three is compared with the median time of a whole :func:`ppo.update`
-(one fused program, so it may differ slightly), and the whole training is extrapolated to 10 M
+(the update and the evaluation programs, whose compiled code differs slightly from these
+three), and the whole training is extrapolated to 10 M
 steps from the measured per-update time.
 
 Usage::
@@ -124,7 +125,7 @@ def main(argv=None):
           f"{t_learn / (c.n_epochs * c.num_minibatches) * 1e3:.2f} ms each)")
     print(f"  evaluation {t_eval * 1e3:8.1f} ms  {t_eval / total:5.1%}  "
           f"({n_eval} env steps: {n_eval / t_eval:,.0f} steps/s)")
-    print(f"  sum        {total * 1e3:8.1f} ms; fused update {t_update * 1e3:.1f} ms "
+    print(f"  sum        {total * 1e3:8.1f} ms; whole update {t_update * 1e3:.1f} ms "
           f"-> {batch / t_update:,.0f} env steps/s")
     per_update = t_train / n_upd
     full = 10_000_000 // batch * per_update

@@ -103,16 +103,20 @@ def test_damaged_last_metrics_line_is_dropped_on_resume(tmp_path, run_dir):
     with open(out / "metrics.csv", "a") as f:
         f.write("3,0,2400,1.5,0.2")  # a line cut short by a crash
     assert len(read_metrics(out)) == len(rows)
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
     assert main(["train", "--resume", str(out), "--no-progress"]) == 0
     assert len(read_metrics(out)) == len(rows)
+    # the training's own Ctrl-C / SIGTERM handlers are gone once it returns
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
 
 
 def _metrics_without_wall(path):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_metrics(path)]
 
 
-#: The training that the interruption tests stop: 100 updates, a checkpoint every 5.
-INTERRUPTED_ARGS = [*TINY, "--total-steps", "40000", "--checkpoint-every", "5"]
+#: The training that the interruption tests stop: 50 updates, a checkpoint every 5 (they stop
+#: it once 12 updates are written, so the signal lands in the middle).
+INTERRUPTED_ARGS = [*TINY, "--total-steps", "20000", "--checkpoint-every", "5"]
 
 
 @pytest.fixture(scope="session")
@@ -134,11 +138,11 @@ def test_interrupted_training_resumes_to_the_uninterrupted_result(tmp_path, sig,
     while time.time() < deadline and (len(read_metrics(out)) < 12 or not (out / "checkpoint.json").is_file()):
         time.sleep(0.2)
     proc.send_signal(sig)
-    proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=120)
     expected_rc = {signal.SIGINT: 130, signal.SIGTERM: 130, signal.SIGKILL: -signal.SIGKILL}[sig]
-    assert proc.returncode == expected_rc
+    assert proc.returncode == expected_rc, err.decode(errors="replace")[-3000:]
     stopped_at = json.loads((out / "checkpoint.json").read_text())["update"]
-    assert 0 < stopped_at < 50
+    assert 0 < stopped_at < 50  # stopped before the end
     assert main(["train", "--resume", str(out), "--no-progress"]) == 0
     assert _metrics_without_wall(out) == _metrics_without_wall(ref)
     assert (out / "checkpoint.msgpack").read_bytes() == (ref / "checkpoint.msgpack").read_bytes()

@@ -209,9 +209,38 @@ def update_members(update_one: Callable, state):
 
 
 def evaluate_members(state):
-    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
+    """``state.evaluate`` of every member of a batched state (leading axis: members).
+
+    Compiled on its own, as a function of the parameters and the environment numbers only:
+    the program depends on the environment, the policy's shapes and the evaluation, not on
+    the agent's config, so trainings that differ only in hyperparameters (and the ``evaluate``
+    command) share it, in memory and in JAX's persistent compilation cache.
+    """
     if state.evaluate is None:
         raise ValueError("this train state has no evaluate function (pass evaluate= to init)")
-    return jax.vmap(lambda p, nums: state.evaluate(p, state.env_params.with_numbers(nums),
-                                                   state.horizon))(
-        state.params, state.numbers["env"])
+    return _evaluate_members(state.evaluate, state.env_params, state.horizon, state.params,
+                             state.numbers["env"])
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _evaluate_members(evaluate, env_params: EnvParams, horizon, params, env_numbers):
+    return jax.vmap(lambda p, nums: evaluate(p, env_params.with_numbers(nums), horizon))(
+        params, env_numbers)
+
+
+def update_then_evaluate(update_all: Callable, state):
+    """``update_all(state)`` (jit-compiled, without the evaluation), then
+    :func:`evaluate_members` of the new state, its entries joined to the update's metrics.
+
+    Why two programs: XLA's compile time grows faster than the program, and the update is
+    the part that changes with the agent's config; apart, the two compile in about 20 %
+    less time than together, and the evaluation is compiled once for every config on the same
+    environment (``benchmarks/compile_time.py``). Both are dispatched asynchronously, so the
+    host loop still runs one update ahead. ``update_all`` sees the state without its
+    ``evaluate`` (so that its program does not depend on it either).
+    """
+    new_state, metrics = update_all(state.replace(evaluate=None))
+    new_state = new_state.replace(evaluate=state.evaluate)
+    if state.evaluate is not None:
+        metrics = {**metrics, **evaluate_members(new_state)}
+    return new_state, metrics

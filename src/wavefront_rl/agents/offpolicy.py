@@ -68,9 +68,9 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from . import replay
-from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members,
-                   init_member_envs, members, run_updates, split_seed_key, stack_numbers,
-                   swept_numbers, update_members)
+from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
+                   members, run_updates, split_seed_key, stack_numbers, swept_numbers,
+                   update_members, update_then_evaluate)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -847,16 +847,14 @@ def _update_one(state: TrainState, t):
                    critic_learning_rate=critic_lr, actor_learning_rate=actor_lr,
                    temperature=jnp.exp(params["log_alpha"]),
                    gradient_steps=jnp.float32(cfg.steps_per_update * cfg.gradient_steps))
-    if state.evaluate is not None:
-        metrics.update(state.evaluate(params, env, state.horizon))
     new_state = state.replace(params=params, opt_state=opt_state, buffer=buffer,
                               env_state=env_state, obs=obs, key=key, update=state.update + 1)
     return new_state, metrics
 
 
-@jax.jit
 def update(state: TrainState):
-    """One update of every member (see the module docstring).
+    """One update of every member (see the module docstring), then ``state.evaluate``: two
+    compiled programs (:func:`~wavefront_rl.agents.loop.update_then_evaluate`).
 
     Returns ``(state, metrics)``; ``metrics`` (leading axis members): ``timesteps``,
     ``train_reward_mean``, ``train_strehl_mean`` (of the exploring policy), ``critic_loss``
@@ -867,12 +865,17 @@ def update(state: TrainState):
     two learning rates, ``gradient_steps`` (critic steps in the update) and the entries of
     ``state.evaluate``.
     """
-    return update_members(_update_one, state)
+    return update_then_evaluate(_update_all, state)
 
 
 @jax.jit
+def _update_all(state: TrainState):
+    return update_members(_update_one, state)
+
+
 def evaluate(state: TrainState):
-    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
+    """``state.evaluate`` of every member of a batched state (leading axis: members): the same
+    compiled program as the training's evaluation."""
     return evaluate_members(state)
 
 

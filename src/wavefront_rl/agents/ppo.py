@@ -3,9 +3,10 @@
 The whole algorithm is here, top to bottom: configuration, networks, the Gaussian policy, the
 pure loss / GAE pieces, the rollout with auto-reset and the PPO epochs. One call of
 :func:`update` is one SB3 iteration (``collect_rollouts`` then ``train``) followed by the
-evaluation the caller passed to :func:`init` (the paper's benchmark, in a training run),
-jit-compiled as a single XLA program (``lax.scan`` over rollout steps, epochs and minibatches)
-and ``vmap``-ed over seeds. What is not the algorithm lives elsewhere: the benchmark in
+evaluation the caller passed to :func:`init` (the paper's benchmark, in a training run): the
+update is jit-compiled as one XLA program (``lax.scan`` over rollout steps, epochs and
+minibatches) and ``vmap``-ed over seeds, the evaluation as a second one that every config on
+the same environment shares. What is not the algorithm lives elsewhere: the benchmark in
 :mod:`wavefront_rl.env.benchmark`, the host loop in :mod:`wavefront_rl.agents.loop`, run
 directories in :mod:`wavefront_rl.experiments.run` and the testbed controller in
 :mod:`wavefront_rl.experiments.policy`.
@@ -73,9 +74,9 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members,
-                   init_member_envs, members, run_updates, split_seed_key, stack_numbers,
-                   swept_numbers, update_members)
+from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
+                   members, run_updates, split_seed_key, stack_numbers, swept_numbers,
+                   update_members, update_then_evaluate)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -610,9 +611,9 @@ def member_env(state: TrainState, numbers=None) -> EnvParams:
     return state.env_params.with_numbers(state.numbers["env"] if numbers is None else numbers)
 
 
-@jax.jit
 def evaluate(state: TrainState):
-    """``state.evaluate`` of every member of a batched state (leading axis: members)."""
+    """``state.evaluate`` of every member of a batched state (leading axis: members): the same
+    compiled program as the training's evaluation."""
     return evaluate_members(state)
 
 
@@ -760,16 +761,16 @@ def _update_one(state: TrainState, t):
         "std_higher": (jnp.exp(params["log_std"][2:]).mean() if env_params.n_actuators > 2
                        else jnp.float32(jnp.nan)),
     }
-    if state.evaluate is not None:
-        metrics.update(state.evaluate(params, env_params, state.horizon))
     new_state = state.replace(params=params, opt_state=opt_state, env_state=env_state, obs=obs,
                               key=key, update=state.update + 1)
     return new_state, metrics
 
 
-@jax.jit
 def update(state: TrainState):
-    """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, ``state.evaluate``.
+    """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, then ``state.evaluate``.
+
+    Two compiled programs, dispatched asynchronously: the update, then the evaluation
+    (:func:`~wavefront_rl.agents.loop.update_then_evaluate`).
 
     Parameters
     ----------
@@ -786,6 +787,11 @@ def update(state: TrainState):
         ``explained_variance``, ``std`` (the mean policy std, action units; ``std_tiptilt`` and
         ``std_higher`` per group) and the entries of ``state.evaluate``, if any.
     """
+    return update_then_evaluate(_update_all, state)
+
+
+@jax.jit
+def _update_all(state: TrainState):
     return update_members(_update_one, state)
 
 

@@ -488,8 +488,18 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     t_start = time.perf_counter()
     last = {"state": state, "update": done, "saved_at": time.perf_counter()}
 
+    stop = {"signal": None}
+
     def on_signal(signum, frame):
-        raise _Interrupted()
+        # Only note the request: an exception raised from a signal handler lands wherever the
+        # main thread happens to be, and one that lands in a finaliser (``__del__``, a weakref
+        # callback) is printed and dropped, so that the training would go on. ``on_update``
+        # ends the loop after the update in hand; a second signal stops at once.
+        if stop["signal"] is not None:
+            raise _Interrupted()
+        stop["signal"] = signum
+        print(f"{signal.Signals(signum).name}: stopping after the current update (again to stop "
+              "now)", file=sys.stderr, flush=True)
 
     def run_slice(state, i):
         return jax.tree.map(lambda x: x[bounds[i]:bounds[i + 1]], state)
@@ -498,7 +508,10 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
         for i, (cfg, d) in enumerate(runs):
             save_checkpoint(d, run_slice(state, i), cfg, checkpoint_every)
 
-    old = signal.signal(signal.SIGTERM, on_signal)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGTERM, on_signal)
+    if handlers[signal.SIGINT] is signal.default_int_handler:  # not if the parent ignores it
+        signal.signal(signal.SIGINT, on_signal)
     csv_files = [open(d / "metrics.csv", "a", newline="") for _, d in runs]
     writers = [csv.DictWriter(f, columns) for f in csv_files]
     interrupted = False
@@ -533,6 +546,8 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
                            unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
             bar.update(min(ppo_cfg.batch_size, ppo_cfg.total_timesteps - bar.n))
             bar.set_postfix(SR=f"{np.mean(metrics['bench_strehl_mean']):.4f}")
+        if stop["signal"] is not None:
+            return False  # Ctrl-C or SIGTERM: stop here (the update dispatched ahead is dropped)
 
     failure = None
     try:
@@ -544,6 +559,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
             todo = min(todo, max(-(-stop_at_timesteps // ppo_cfg.batch_size) - done, 0))
         # train keeps the next update in flight while this host-side callback runs
         agent.train(state, num_updates=todo, callback=on_update)
+        interrupted = stop["signal"] is not None
     except (KeyboardInterrupt, _Interrupted):
         interrupted = True
     except TrainingDiverged as e:
@@ -551,7 +567,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     finally:
         # a second Ctrl-C (or SIGTERM) while the results are being saved must not leave them
         # half-written: ignore both until the checkpoint and the summary are on disk
-        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
             for f in csv_files:
@@ -572,8 +588,8 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
                 if read_metrics(d):
                     plot_learning_curve(d)
         finally:
-            signal.signal(signal.SIGINT, old_int)
-            signal.signal(signal.SIGTERM, old)
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
     if failure is not None:
         raise failure
     if interrupted:
