@@ -13,8 +13,9 @@ side by side, what that costs or saves against the single fused program it repla
   (``n_epochs``), what each layout compiles again: ``fused`` compiles everything again,
   ``split`` only the update (the evaluation is the same program).
 
-Each program is lowered and compiled with JAX's caches off (``jax.jit(...).lower(...).compile()``
-on a fresh function object), ``--repeats`` times, and the median is printed. The problem is
+Each program is traced, lowered and compiled with JAX's caches cleared and the persistent cache
+off (``jax.jit(...).lower(...).compile()``), ``--repeats`` times in turn (fused, then split,
+then again), and the median is printed. The problem is
 the paper's reference environment (21 modes) with small PPO buffers, as in ``--quick``.
 
 Usage::
@@ -40,7 +41,9 @@ QUICK = dict(num_envs=8, num_steps=4, minibatch_size=16, n_epochs=1, total_times
 
 
 def compile_seconds(fn, *args) -> float:
-    """Seconds to lower and compile ``fn`` for ``args`` (a fresh jit, so nothing is cached)."""
+    """Seconds to trace, lower and compile ``fn`` for ``args``, JAX's in-memory caches cleared
+    first (they would otherwise hand back the previous compilation of the same function)."""
+    jax.clear_caches()
     t0 = time.perf_counter()
     jax.jit(fn).lower(*args).compile()
     return time.perf_counter() - t0
@@ -81,13 +84,14 @@ def main(argv=None):
           f"{platform.processor() or platform.machine()}; reference env (21 modes), "
           f"PPO buffers {QUICK}; median of {args.repeats} compilations")
 
-    def median(fn, *a):
-        return statistics.median(compile_seconds(fn, *a) for _ in range(args.repeats))
-
-    fused = [median(fused_update, s) for s in states]
     parts = [split_parts(s) for s in states]
-    upd = [median(f, *a) for (f, a), _ in parts]
-    evaluation = median(*[parts[0][1][0], *parts[0][1][1]])
+    programs = [(fused_update, (s,)) for s in states] + [p[0] for p in parts] + [parts[0][1]]
+    times = [[] for _ in programs]
+    for _ in range(args.repeats):  # interleaved, so that a drift of the machine hits all alike
+        for t, (fn, a) in zip(times, programs):
+            t.append(compile_seconds(fn, *a))
+    fused, upd, evaluation = ([statistics.median(t) for t in times[:2]],
+                              [statistics.median(t) for t in times[2:4]], statistics.median(times[4]))
     print(f"{'':34s} {'fused':>8s} {'split':>8s}  (update + evaluation)")
     print(f"{'first config (n_epochs=1)':34s} {fused[0]:7.1f}s {upd[0] + evaluation:7.1f}s  "
           f"({upd[0]:.1f} + {evaluation:.1f})")

@@ -232,10 +232,11 @@ def update_then_evaluate(update_all: Callable, state):
     """``update_all(state)`` (jit-compiled, without the evaluation), then
     :func:`evaluate_members` of the new state, its entries joined to the update's metrics.
 
-    Why two programs: XLA's compile time grows faster than the program, and the update is
-    the part that changes with the agent's config; apart, the two compile in about 20 %
-    less time than together, and the evaluation is compiled once for every config on the same
-    environment (``benchmarks/compile_time.py``). Both are dispatched asynchronously, so the
+    Why two programs: the update is the part that changes with the agent's config. Apart,
+    the two compile in about the time of the fused program (19.5 s against 20.3 s for the
+    reference environment on 2 cores), and the evaluation is compiled once for every config
+    on the same environment: two configs 32.7 s against 40.5 s (``benchmarks/compile_time.py``).
+    The training runs as fast (``benchmarks/train_speed.py``). Both are dispatched asynchronously, so the
     host loop still runs one update ahead. ``update_all`` sees the state without its
     ``evaluate`` (so that its program does not depend on it either).
     """
