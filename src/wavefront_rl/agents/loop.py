@@ -236,9 +236,9 @@ def update_then_evaluate(update_all: Callable, state):
     the two compile in about the time of the fused program (19.5 s against 20.3 s for the
     reference environment on 2 cores), and the evaluation is compiled once for every config
     on the same environment: two configs 32.7 s against 40.5 s (``benchmarks/compile_time.py``).
-    The training runs as fast (``benchmarks/train_speed.py``). Both are dispatched asynchronously, so the
-    host loop still runs one update ahead. ``update_all`` sees the state without its
-    ``evaluate`` (so that its program does not depend on it either).
+    The training runs as fast (``benchmarks/train_speed.py``). Both are dispatched
+    asynchronously, so the host loop still runs one update ahead. ``update_all`` sees the state
+    without its ``evaluate`` (so that its program does not depend on it either).
     """
     new_state, metrics = update_all(state.replace(evaluate=None))
     new_state = new_state.replace(evaluate=state.evaluate)
