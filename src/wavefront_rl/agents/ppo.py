@@ -520,8 +520,14 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
     swept = swept_numbers(numbers)
     horizon = max(e.episode_length for e in envs)
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    nets = [_init_networks(k, envs[0], c) for k, c in zip(keys, cfgs)]
-    params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *nets)
+    # Members with the same seed and config start from the same networks: initialise each pair
+    # once (a sweep such as pv_table has 50 members of one seed; each init is eager, ~0.3 s).
+    nets = {}
+    for s, k, c in zip(seeds, keys, cfgs):
+        if (int(s), c) not in nets:
+            nets[(int(s), c)] = _init_networks(k, envs[0], c)
+    params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs),
+                                     *[nets[(int(s), c)] for s, c in zip(seeds, cfgs)])
     # The static part holds placeholders for the numbers, so that runs differing only in
     # numbers (SNR, RMS, learning rate...) reuse one compiled update.
     static_cfg = cfgs[0].replace(**{k: getattr(PPOConfig, k) for k in NUMERIC_FIELDS})
