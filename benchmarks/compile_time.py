@@ -26,6 +26,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -60,13 +61,11 @@ def fused_update(state):
 
 def split_parts(state):
     """The two programs of :func:`ppo.update`: the update without evaluation, and the
-    evaluation of the parameters (the same function as
-    :func:`wavefront_rl.agents.loop.evaluate_members`, compiled afresh)."""
+    evaluation of the parameters (the function that
+    :func:`wavefront_rl.agents.loop.evaluate_members` compiles, compiled afresh)."""
     update_only = lambda s: loop.update_members(ppo._update_one, s)
-
-    def evaluation(params, env_numbers):
-        return jax.vmap(lambda p, n: state.evaluate(p, state.env_params.with_numbers(n),
-                                                    state.horizon))(params, env_numbers)
+    evaluation = functools.partial(loop._evaluate_members.__wrapped__, state.evaluate,
+                                   state.env_params, state.horizon)
     return (update_only, (state.replace(evaluate=None),)), \
         (evaluation, (state.params, state.numbers["env"]))
 

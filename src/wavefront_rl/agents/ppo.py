@@ -522,12 +522,12 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
     # Members with the same seed and config start from the same networks: initialise each pair
     # once (a sweep such as pv_table has 50 members of one seed; each init is eager, ~0.3 s).
+    pairs = [(int(s), c) for s, c in zip(seeds, cfgs)]
     nets = {}
-    for s, k, c in zip(seeds, keys, cfgs):
-        if (int(s), c) not in nets:
-            nets[(int(s), c)] = _init_networks(k, envs[0], c)
-    params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs),
-                                     *[nets[(int(s), c)] for s, c in zip(seeds, cfgs)])
+    for pair, k in zip(pairs, keys):
+        if pair not in nets:
+            nets[pair] = _init_networks(k, envs[0], pair[1])
+    params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *[nets[p] for p in pairs])
     # The static part holds placeholders for the numbers, so that runs differing only in
     # numbers (SNR, RMS, learning rate...) reuse one compiled update.
     static_cfg = cfgs[0].replace(**{k: getattr(PPOConfig, k) for k in NUMERIC_FIELDS})
