@@ -119,6 +119,24 @@ def _metrics_without_wall(path):
 INTERRUPTED_ARGS = [*TINY, "--total-steps", "20000", "--checkpoint-every", "5"]
 
 
+#: The interrupted training runs in a child process that takes at least 0.25 s per update. An
+#: update of this tiny problem takes about 0.1 s, so without it the child could finish all 50
+#: updates between two looks of a busy test process at its metrics, and the signal would find
+#: it gone (exit 0 instead of 130). The wait changes nothing else: the results must still equal
+#: those of the uninterrupted run.
+SLOW_CHILD = """
+import sys, time
+from wavefront_rl.cli import main
+from wavefront_rl.experiments import run
+rows = run.metrics_rows
+def slow_rows(*args, **kwargs):
+    time.sleep(0.25)
+    return rows(*args, **kwargs)
+run.metrics_rows = slow_rows
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 @pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
     """The uninterrupted run of :data:`INTERRUPTED_ARGS`, trained once for the three signals."""
@@ -132,15 +150,15 @@ def test_interrupted_training_resumes_to_the_uninterrupted_result(tmp_path, sig,
     (except wall time) and the final checkpoint equal those of an uninterrupted run."""
     args, ref = INTERRUPTED_ARGS, uninterrupted
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "wavefront_rl.cli", "train", *args, "--output", str(out)],
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_CHILD, "train", *args, "--output", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 300
     while time.time() < deadline and (len(read_metrics(out)) < 12 or not (out / "checkpoint.json").is_file()):
         time.sleep(0.2)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
+    stdout, err = proc.communicate(timeout=120)
     expected_rc = {signal.SIGINT: 130, signal.SIGTERM: 130, signal.SIGKILL: -signal.SIGKILL}[sig]
-    assert proc.returncode == expected_rc, err.decode(errors="replace")[-3000:]
+    assert proc.returncode == expected_rc, (stdout + err).decode(errors="replace")[-3000:]
     stopped_at = json.loads((out / "checkpoint.json").read_text())["update"]
     assert 0 < stopped_at < 50  # stopped before the end
     assert main(["train", "--resume", str(out), "--no-progress"]) == 0

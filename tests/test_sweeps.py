@@ -44,14 +44,18 @@ def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_numeric_sweep_in_one_program_equals_separate_runs():
-    """SNR 100 and 30, seeds 0 and 1, in one vmapped program against four single runs: the same
-    keys, so the same metrics and parameters to float rounding."""
+    """SNR 100 and 30, seeds 0 and 1, linear and constant learning rates, in one vmapped
+    program against four single runs: the same keys, so the same metrics and parameters to
+    float rounding, and each member's own learning rate bit for bit."""
     envs = [ENV, ENV.replace(snr=30.0), ENV, ENV.replace(snr=30.0)]
+    cfgs = [CFG, CFG.replace(lr_schedule="constant"), CFG.replace(lr_schedule="constant"), CFG]
     seeds = [0, 0, 1, 1]
-    together, h = ppo.train(ppo.init(seeds, envs, CFG, evaluate=EVAL), num_updates=2)
-    assert together.swept == ("env.snr",)
-    for i, (seed, env) in enumerate(zip(seeds, envs)):
-        alone, h1 = ppo.train(ppo.init([seed], env, CFG, evaluate=EVAL), num_updates=2)
+    together, h = ppo.train(ppo.init(seeds, envs, cfgs, evaluate=EVAL), num_updates=2)
+    assert together.swept == ("env.snr", "ppo.lr_schedule")
+    for i, (seed, env, cfg) in enumerate(zip(seeds, envs, cfgs)):
+        alone, h1 = ppo.train(ppo.init([seed], env, cfg, evaluate=EVAL), num_updates=2)
+        assert [m["learning_rate"][i] for m in h] == [float(ppo.learning_rate_at(u, cfg))
+                                                      for u in range(2)]
         for k in ("bench_strehl_mean", "train_reward_mean", "policy_loss", "value_loss"):
             np.testing.assert_allclose([m[k][i] for m in h], [m[k][0] for m in h1],
                                        rtol=1e-4, atol=1e-6, err_msg=k)
@@ -68,6 +72,13 @@ def test_runs_differing_in_numbers_share_one_compilation():
     assert jax.tree.structure(a) == jax.tree.structure(b)
     assert float(b.numbers["env"]["snr"][0]) == 10.0
     assert float(b.numbers["ppo"]["learning_rate"][0]) == pytest.approx(3e-4)
+    # Another length and schedule: the host loop's config differs (so the in-memory jit cache
+    # traces again), but the traced schedule leaves the compiled program the same, and the
+    # persistent compilation cache serves it.
+    c = ppo.init([0], ENV, CFG.replace(total_timesteps=960, lr_schedule="constant"), evaluate=EVAL)
+    assert c.cfg.num_updates == 30 and int(c.numbers["ppo"]["total_timesteps"][0]) == 960
+    lower = lambda s: jax.jit(ppo._update_all.__wrapped__).lower(s.replace(evaluate=None)).as_text()
+    assert lower(a) == lower(c)
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it

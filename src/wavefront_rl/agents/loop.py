@@ -23,10 +23,15 @@ class AgentConfigMethods:
     """What an agent's frozen config dataclass shares: copies, update count, traced numbers.
 
     The subclass sets ``numeric_fields`` (its fields that are traced numbers, so members of one
-    program may differ in them) and a ``batch_size`` property (environment steps per update).
+    program may differ in them), ``shared_numeric_fields`` (traced too, so that configs that
+    differ only in them compile to the same program, but shared by the members of one program
+    because the host loop depends on them: the training length) and a ``batch_size`` property
+    (environment steps per update). A field that is not a float (a schedule's name, a step
+    count) is traced as the number :meth:`number` gives.
     """
 
     numeric_fields: tuple = ()
+    shared_numeric_fields: tuple = ()
 
     def replace(self, **changes):
         """A validated copy with some fields changed."""
@@ -37,13 +42,25 @@ class AgentConfigMethods:
         """Updates of a full training, ``ceil(total_timesteps / batch_size)``."""
         return -(-self.total_timesteps // self.batch_size)
 
+    def number(self, name: str) -> np.ndarray:
+        """Field ``name`` as the numpy scalar the trainer traces: ``lr_schedule`` as 1
+        ("linear") or 0 ("constant") float32, ``total_timesteps`` int32, others float32."""
+        if name == "lr_schedule":
+            return np.asarray(1.0 if self.lr_schedule == "linear" else 0.0, np.float32)
+        if name == "total_timesteps":
+            return np.asarray(self.total_timesteps, np.int32)
+        return np.asarray(getattr(self, name), np.float32)
+
     def numbers(self) -> dict:
-        """The ``numeric_fields`` as float32 numpy scalars (traced by the trainer)."""
-        return {k: np.asarray(getattr(self, k), np.float32) for k in self.numeric_fields}
+        """The ``numeric_fields`` and ``shared_numeric_fields`` as numpy scalars (:meth:`number`),
+        traced by the trainer."""
+        return {k: self.number(k) for k in self.numeric_fields + self.shared_numeric_fields}
 
     @property
     def structure_key(self) -> tuple:
-        """Every field but the numeric ones: configs with the same key share a program."""
+        """Every field but the ``numeric_fields``: configs with the same key may be members of
+        one program (their compiled update is also the same when they differ only in
+        ``shared_numeric_fields``)."""
         return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
                      if f.name not in self.numeric_fields)
 

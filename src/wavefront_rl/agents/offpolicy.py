@@ -80,8 +80,12 @@ OBS_TRANSFORMS = ("identity", "sqrt", "log")
 ENCODERS = ("mlp", "cnn")
 CRITIC_REDUCTIONS = ("mean", "min")
 LR_SCHEDULES = ("constant", "linear")
-#: OffPolicyConfig fields that are only numbers: traced, so members of one program may differ.
-NUMERIC_FIELDS = ("critic_learning_rate", "actor_learning_rate", "exploration_std")
+#: OffPolicyConfig fields that are only numbers: traced, so members of one program may differ
+#: (``lr_schedule`` is traced as 1 for "linear", 0 for "constant").
+NUMERIC_FIELDS = ("critic_learning_rate", "actor_learning_rate", "exploration_std", "lr_schedule")
+#: Traced as well, but shared by the members of a program (the host loop runs
+#: ``num_updates``): trainings of different lengths compile the same update.
+SHARED_NUMERIC_FIELDS = ("total_timesteps",)
 #: Floor of the log transform, in units of the channel's normalisation peak.
 LOG_FLOOR = 1e-3
 #: Floor of the Strehl ratio read back from the reward by the ``log_strehl`` transform.
@@ -217,7 +221,8 @@ class OffPolicyConfig(AgentConfigMethods):
     encoder: str = "mlp"
     total_timesteps: int = 1_000_000
 
-    numeric_fields = NUMERIC_FIELDS  # class attribute (unannotated: not a field)
+    numeric_fields = NUMERIC_FIELDS  # class attributes (unannotated: not fields)
+    shared_numeric_fields = SHARED_NUMERIC_FIELDS
 
     def __post_init__(self):
         for name in ("critic_hidden_sizes", "actor_hidden_sizes"):
@@ -657,7 +662,8 @@ def scheduled_exploration_std(steps_done, total_steps, cfg: OffPolicyConfig, exp
     std = jnp.asarray(exploration_std, jnp.float32)
     if cfg.exploration_std_final is None:
         return std
-    progress = jnp.minimum(jnp.asarray(steps_done, jnp.float32) / total_steps, 1.0)
+    progress = jnp.minimum(jnp.asarray(steps_done, jnp.float32)
+                           / jnp.asarray(total_steps).astype(jnp.float32), 1.0)
     return std + (cfg.exploration_std_final - std) * progress
 
 
@@ -685,11 +691,12 @@ def _explore(params, x, prev, key, cfg: OffPolicyConfig, exploration_std):
 
 def learning_rates(steps_done, total_steps, cfg: OffPolicyConfig, hyper: dict) -> tuple:
     """``(critic_lr, actor_lr)`` once ``steps_done`` of ``total_steps`` environment steps are
-    collected (``"linear"``: both rates times ``1 - steps_done / total_steps``, floored at 0)."""
-    if cfg.lr_schedule == "constant":
-        frac = jnp.float32(1.0)
-    else:
-        frac = jnp.maximum(1.0 - jnp.asarray(steps_done, jnp.float32) / total_steps, 0.0)
+    collected (``"linear"``: both rates times ``1 - steps_done / total_steps``, floored at 0).
+    ``hyper``: the traced numbers (:meth:`OffPolicyConfig.numbers`); its ``lr_schedule`` (1 or
+    0) picks the schedule, and ``total_steps`` may be traced."""
+    linear = jnp.maximum(1.0 - jnp.asarray(steps_done, jnp.float32)
+                         / jnp.asarray(total_steps).astype(jnp.float32), 0.0)
+    frac = jnp.where(jnp.asarray(hyper["lr_schedule"]) > 0.5, linear, jnp.float32(1.0))
     return hyper["critic_learning_rate"] * frac, hyper["actor_learning_rate"] * frac
 
 
@@ -801,10 +808,11 @@ def _update_one(state: TrainState, t):
     n, n_act = cfg.num_envs, env.n_actuators
     # the noise of an update: its progress when it starts
     exploration_std = scheduled_exploration_std(state.update * cfg.batch_size,
-                                                cfg.total_timesteps, cfg, hyper["exploration_std"])
+                                                hyper["total_timesteps"], cfg,
+                                                hyper["exploration_std"])
     # the rates of an update: its progress once it is done
     critic_lr, actor_lr = learning_rates((state.update + 1) * cfg.batch_size,
-                                         cfg.total_timesteps, cfg, hyper)
+                                         hyper["total_timesteps"], cfg, hyper)
     opt_state = _with_learning_rates(state.opt_state, critic_lr, actor_lr)
     step_envs = jax.vmap(lambda k, s, a: core.step(k, s, a, env))
     key, k_iter = jax.random.split(state.key)

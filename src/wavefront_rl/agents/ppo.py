@@ -81,8 +81,14 @@ from ..env import core
 from ..env.params import EnvParams
 
 LR_SCHEDULES = ("linear", "constant")
-#: PPOConfig fields that are only numbers: traced, so members of one program may differ in them.
-NUMERIC_FIELDS = ("learning_rate", "clip_range")
+#: PPOConfig fields that are only numbers: traced, so members of one program may differ in them
+#: (``lr_schedule`` is traced as 1 for "linear", 0 for "constant": the reference and its
+#: constant-rate variant train in one program).
+NUMERIC_FIELDS = ("learning_rate", "clip_range", "lr_schedule")
+#: Traced as well, but shared by the members of a program (the host loop runs
+#: :attr:`PPOConfig.num_updates`): trainings of different lengths compile the same update, which
+#: JAX's persistent compilation cache then serves.
+SHARED_NUMERIC_FIELDS = ("total_timesteps",)
 
 # --------------------------------------------------------------------------------------------
 # Configuration
@@ -163,7 +169,8 @@ class PPOConfig(AgentConfigMethods):
     normalize_advantage: bool = True
     target_kl: Optional[float] = None
 
-    numeric_fields = NUMERIC_FIELDS  # class attribute (unannotated: not a field)
+    numeric_fields = NUMERIC_FIELDS  # class attributes (unannotated: not fields)
+    shared_numeric_fields = SHARED_NUMERIC_FIELDS
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):
@@ -381,19 +388,23 @@ def ppo_loss_terms(log_prob, old_log_prob, advantages, values, returns, entropy,
     return loss, aux
 
 
-def learning_rate_at(update_index, cfg: PPOConfig, lr0=None):
+def learning_rate_at(update_index, cfg: PPOConfig, numbers: Optional[dict] = None):
     """Learning rate of update ``update_index`` (0-based), SB3 progress-remaining semantics.
 
     ``lr0 * (1 - (update_index + 1) * batch_size / total_timesteps)`` for ``"linear"``
-    (clamped at 0), ``lr0`` for ``"constant"``; ``lr0`` defaults to ``cfg.learning_rate`` and
-    may be traced (a sweep member's). Works on ints and (traced) arrays.
+    (clamped at 0), ``lr0`` for ``"constant"``. ``numbers``: a member's traced
+    ``learning_rate``, ``lr_schedule`` and ``total_timesteps`` (:meth:`PPOConfig.numbers`),
+    default those of ``cfg``. Works on ints and (traced) arrays; the same float32 operations
+    either way, so a traced schedule gives bit for bit the rate of a compiled-in one.
     """
-    lr0 = jnp.float32(cfg.learning_rate if lr0 is None else lr0)
-    if cfg.lr_schedule == "constant":
-        return jnp.broadcast_to(lr0, jnp.shape(update_index)).astype(jnp.float32)
+    n = cfg.numbers() if numbers is None else numbers
+    lr0 = jnp.asarray(n["learning_rate"], jnp.float32)
+    total = jnp.asarray(n["total_timesteps"], jnp.int32)
     done = (jnp.asarray(update_index, jnp.int32) + 1) * cfg.batch_size
-    remaining = jnp.maximum(cfg.total_timesteps - done, 0).astype(jnp.float32)
-    return lr0 * remaining / jnp.float32(cfg.total_timesteps)
+    remaining = jnp.maximum(total - done, 0).astype(jnp.float32)
+    linear = lr0 * remaining / total.astype(jnp.float32)
+    return jnp.where(jnp.asarray(n["lr_schedule"]) > 0.5, linear,
+                     jnp.broadcast_to(lr0, jnp.shape(linear))).astype(jnp.float32)
 
 
 def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
@@ -732,7 +743,7 @@ def _update_one(state: TrainState, t):
     traj, env_state, obs, _, _ = rollout(state.params, state.env_state, state.obs, k_roll, t,
                                          env_params, cfg)
     # Learning rate for this update, from the timesteps including the rollout just collected.
-    lr = learning_rate_at(state.update, cfg, hyper["learning_rate"])
+    lr = learning_rate_at(state.update, cfg, hyper)
     params, opt_state, aux, returns = learn(state.params, state.opt_state, traj,
                                             value(state.params, obs), k_epochs, lr, cfg,
                                             hyper["clip_range"])

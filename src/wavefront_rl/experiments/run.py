@@ -175,9 +175,14 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig):
     template = init_state(cfg)
     try:
         raw = flax.serialization.msgpack_restore(ckpt.read_bytes())
-        # checkpoints written before the numeric parameters were traced have no "numbers":
-        # they are those of the configuration
-        raw.setdefault("numbers", flax.serialization.to_state_dict(template.numbers))
+        # Checkpoints written before the numeric parameters were traced have no "numbers", and
+        # older ones lack those traced since (lr_schedule, total_timesteps): they are those of
+        # the configuration.
+        expected = flax.serialization.to_state_dict(template.numbers)
+        numbers = raw.setdefault("numbers", {})
+        for group, values in expected.items():
+            for name, value in values.items():
+                numbers.setdefault(group, {}).setdefault(name, value)
         state = flax.serialization.from_state_dict(template, raw)
     except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
         raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
