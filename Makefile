@@ -8,16 +8,23 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --upgrade pip
 	# torch 2.13.0 is a CPU build kept on local disk on the project's machines; elsewhere pip
 	# downloads it (CPU wheels: add --index-url for PyTorch's CPU index if you want to avoid CUDA).
-	$(VENV)/bin/pip install torch==2.13.0
-	$(VENV)/bin/pip install -e '.[sb3,test]'
+	$(VENV)/bin/pip install --no-compile torch==2.13.0
+	$(VENV)/bin/pip install --no-compile -e '.[sb3,test]'
+	# pip byte-compiles the ~15,000 installed modules one after the other (about 140 s of the
+	# install); compileall does it on every core. Failures (test files of other packages written
+	# for another Python) only mean those files compile when imported, so they are ignored.
+	-$(VENV)/bin/python -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1
 	touch $(STAMP)
 
 .PHONY: setup test test-all train
 setup: $(STAMP)
 
 # XLA's compiled programs are kept in .jax_cache/ (JAX's persistent compilation cache), so a
-# second run of the tests skips most of the compilation that dominates them.
-JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
+# second run of the tests skips most of the compilation that dominates them. Small programs
+# are kept too (no minimum compile time): the two pytest workers and the command-line
+# subprocesses of the tests would otherwise each compile the same few thousand eager
+# operations again.
+JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
 
 # The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow, in
 # two pytest-xdist workers (most of the time is XLA compilation, one core per program).

@@ -664,9 +664,10 @@ def plot_learning_curve(run_dir: Path, path: Path | None = None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_metrics(run_dir)
-    steps = sorted({int(r["timesteps"]) for r in rows})
-    by_step = {s: [float(r["bench_strehl_mean"]) for r in rows if int(r["timesteps"]) == s] for s in steps}
+    by_step: dict[int, list[float]] = {}  # one pass: a 10 M-step run has 1250 updates x seeds rows
+    for r in read_metrics(run_dir):
+        by_step.setdefault(int(r["timesteps"]), []).append(float(r["bench_strehl_mean"]))
+    steps = sorted(by_step)
     x = np.array(steps)
     mean = np.array([np.mean(by_step[s]) for s in steps])
     p25 = np.array([np.percentile(by_step[s], 25) for s in steps])
