@@ -44,18 +44,15 @@ def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_numeric_sweep_in_one_program_equals_separate_runs():
-    """SNR 100 and 30, seeds 0 and 1, linear and constant learning rates, in one vmapped
-    program against four single runs: the same keys, so the same metrics and parameters to
-    float rounding, and each member's own learning rate bit for bit."""
-    envs = [ENV, ENV.replace(snr=30.0), ENV, ENV.replace(snr=30.0)]
-    cfgs = [CFG, CFG.replace(lr_schedule="constant"), CFG.replace(lr_schedule="constant"), CFG]
-    seeds = [0, 0, 1, 1]
-    together, h = ppo.train(ppo.init(seeds, envs, cfgs, evaluate=EVAL), num_updates=2)
-    assert together.swept == ("env.snr", "ppo.lr_schedule")
-    for i, (seed, env, cfg) in enumerate(zip(seeds, envs, cfgs)):
-        alone, h1 = ppo.train(ppo.init([seed], env, cfg, evaluate=EVAL), num_updates=2)
-        assert [m["learning_rate"][i] for m in h] == [float(ppo.learning_rate_at(u, cfg))
-                                                      for u in range(2)]
+    """Seed 0 at SNR 100 and seed 1 at SNR 30 in one vmapped program against two single runs:
+    the same keys, so the same metrics and parameters to float rounding. (Two members with
+    the SNR swept: the program of the interrupted-sweep test, compiled once for both.)"""
+    envs = [ENV, ENV.replace(snr=30.0)]
+    seeds = [0, 1]
+    together, h = ppo.train(ppo.init(seeds, envs, CFG, evaluate=EVAL), num_updates=2)
+    assert together.swept == ("env.snr",)
+    for i, (seed, env) in enumerate(zip(seeds, envs)):
+        alone, h1 = ppo.train(ppo.init([seed], env, CFG, evaluate=EVAL), num_updates=2)
         for k in ("bench_strehl_mean", "train_reward_mean", "policy_loss", "value_loss"):
             np.testing.assert_allclose([m[k][i] for m in h], [m[k][0] for m in h1],
                                        rtol=1e-4, atol=1e-6, err_msg=k)
@@ -79,6 +76,11 @@ def test_runs_differing_in_numbers_share_one_compilation():
     assert c.cfg.num_updates == 30 and int(c.numbers["ppo"]["total_timesteps"][0]) == 960
     lower = lambda s: jax.jit(ppo._update_all.__wrapped__).lower(s.replace(evaluate=None)).as_text()
     assert lower(a) == lower(c)
+    # the traced schedule gives the compiled-in rates bit for bit, linear and constant
+    traced = jax.jit(lambda u, n: ppo.learning_rate_at(u, CFG, n))
+    for cfg in (CFG, c.cfg.replace(lr_schedule="constant"), CFG.replace(total_timesteps=100)):
+        for u in (0, 1, 2, 5):
+            assert float(traced(u, cfg.numbers())) == float(ppo.learning_rate_at(u, cfg))
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
@@ -203,6 +205,11 @@ def test_quick_profile_of_every_sweep_runs_end_to_end(group, tmp_path):
         for analysis in sweeps.get_sweep(name).analyses:
             data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
             assert data["status"] in ("ok", "missing runs"), (name, analysis, data["status"])
+    if "reference" in group:  # trained in one program, each with its own schedule
+        rates = {r: [float(m["learning_rate"]) for m in run.read_metrics(tmp_path / r)]
+                 for r in ("reference", "no_lr_decay")}
+        assert rates["no_lr_decay"] == pytest.approx([1e-3] * 2, rel=1e-6), rates
+        assert rates["reference"][0] < 0.9e-3, rates
     for name in group:
         planned = sweeps.run_sweep(name, tmp_path, quick=True, progress=False, analyses=False)
         assert {p.status for p in planned} == {"complete"}, name
