@@ -122,10 +122,17 @@ INTERRUPTED_ARGS = [*TINY, "--total-steps", "20000", "--checkpoint-every", "5"]
 #: The interrupted training runs in a child process that takes at least 0.25 s per update. An
 #: update of this tiny problem takes about 0.1 s, so without it the child could finish all 50
 #: updates between two looks of a busy test process at its metrics, and the signal would find
-#: it gone (exit 0 instead of 130). The wait changes nothing else: the results must still equal
-#: those of the uninterrupted run.
+#: it gone. The wait changes nothing else: the results must still equal those of the
+#: uninterrupted run. The child also starts with Ctrl-C's default handling, as from a terminal:
+#: under pytest-xdist the SIGINT child sometimes trained to its end untouched (exit 0, no
+#: message), as if it had inherited SIGINT ignored from its test worker (which the CLI then
+#: honours, as a background job should); it prints what it inherited, for the failure message.
 SLOW_CHILD = """
-import sys, time
+import signal, sys, time
+print("inherited SIGINT handler:", signal.getsignal(signal.SIGINT), "blocked:",
+      sorted(signal.pthread_sigmask(signal.SIG_BLOCK, [])), file=sys.stderr, flush=True)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
 from wavefront_rl.cli import main
 from wavefront_rl.experiments import run
 rows = run.metrics_rows
