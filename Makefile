@@ -10,9 +10,10 @@ $(STAMP): pyproject.toml
 	# downloads it (CPU wheels: add --index-url for PyTorch's CPU index if you want to avoid CUDA).
 	$(VENV)/bin/pip install --no-compile torch==2.13.0
 	$(VENV)/bin/pip install --no-compile -e '.[sb3,test]'
-	# pip byte-compiles the ~15,000 installed modules one after the other (about 140 s of the
-	# install); compileall does it on every core. Failures (test files of other packages written
-	# for another Python) only mean those files compile when imported, so they are ignored.
+	# pip byte-compiles the ~15,000 installed modules one after the other; compileall does it
+	# on every core (the whole install 132 -> 122 s here, back to back). Failures (test files of
+	# other packages written for another Python) only mean those files compile when imported,
+	# so they are ignored.
 	-$(VENV)/bin/python -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1
 	touch $(STAMP)
 
