@@ -83,6 +83,20 @@ def test_runs_differing_in_numbers_share_one_compilation():
             assert float(traced(u, cfg.numbers())) == float(ppo.learning_rate_at(u, cfg))
 
 
+def test_traced_numbers_keep_their_meaning():
+    """The schedule's name becomes 1 / 0 and the step count an exact int32 (float32 would
+    round 10,000,001 to 10,000,000 and change the update count's last learning rate)."""
+    from wavefront_rl.agents import offpolicy
+
+    for cfg in (CFG, offpolicy.OffPolicyConfig()):
+        n = cfg.replace(lr_schedule="constant", total_timesteps=10_000_001).numbers()
+        assert n["lr_schedule"].dtype == np.float32 and float(n["lr_schedule"]) == 0.0
+        assert float(cfg.replace(lr_schedule="linear").numbers()["lr_schedule"]) == 1.0
+        assert n["total_timesteps"].dtype == np.int32 and int(n["total_timesteps"]) == 10_000_001
+        assert set(n) == set(cfg.numeric_fields + cfg.shared_numeric_fields)
+        assert all(n[k].dtype == np.float32 for k in n if k not in cfg.number_converters)
+
+
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_swept_episode_length_and_drawn_snr_train():
     """Episode lengths 1 and 3 in one program (a per-member auto-reset), and an SNR drawn per

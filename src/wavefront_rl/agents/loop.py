@@ -19,19 +19,32 @@ from .._checks import is_int, require
 from ..env.params import EnvParams
 
 
+def linear_schedule_flag(lr_schedule: str) -> np.ndarray:
+    """A learning-rate schedule's name as the number the trainer traces: 1 for "linear"
+    (decay to 0 over the training), 0 for "constant" (float32)."""
+    return np.asarray(1.0 if lr_schedule == "linear" else 0.0, np.float32)
+
+
+def step_count(total_timesteps: int) -> np.ndarray:
+    """A step count as the number the trainer traces (int32: exact, unlike float32 above 2^24)."""
+    return np.asarray(total_timesteps, np.int32)
+
+
 class AgentConfigMethods:
     """What an agent's frozen config dataclass shares: copies, update count, traced numbers.
 
     The subclass sets ``numeric_fields`` (its fields that are traced numbers, so members of one
     program may differ in them), ``shared_numeric_fields`` (traced too, so that configs that
     differ only in them compile to the same program, but shared by the members of one program
-    because the host loop depends on them: the training length) and a ``batch_size`` property
-    (environment steps per update). A field that is not a float (a schedule's name, a step
-    count) is traced as the number :meth:`number` gives.
+    because the host loop depends on them: the training length), ``number_converters`` (for a
+    traced field that is not a float, the function that turns its value into the number traced,
+    e.g. :func:`linear_schedule_flag`) and a ``batch_size`` property (environment steps per
+    update).
     """
 
     numeric_fields: tuple = ()
     shared_numeric_fields: tuple = ()
+    number_converters: dict = {}
 
     def replace(self, **changes):
         """A validated copy with some fields changed."""
@@ -43,13 +56,11 @@ class AgentConfigMethods:
         return -(-self.total_timesteps // self.batch_size)
 
     def number(self, name: str) -> np.ndarray:
-        """Field ``name`` as the numpy scalar the trainer traces: ``lr_schedule`` as 1
-        ("linear") or 0 ("constant") float32, ``total_timesteps`` int32, others float32."""
-        if name == "lr_schedule":
-            return np.asarray(1.0 if self.lr_schedule == "linear" else 0.0, np.float32)
-        if name == "total_timesteps":
-            return np.asarray(self.total_timesteps, np.int32)
-        return np.asarray(getattr(self, name), np.float32)
+        """Field ``name`` as the numpy scalar the trainer traces: through its entry of
+        ``number_converters`` if it has one, else float32."""
+        convert = self.number_converters.get(name)
+        value = getattr(self, name)
+        return convert(value) if convert is not None else np.asarray(value, np.float32)
 
     def numbers(self) -> dict:
         """The ``numeric_fields`` and ``shared_numeric_fields`` as numpy scalars (:meth:`number`),

@@ -69,8 +69,8 @@ from flax import struct
 from .._checks import is_int, is_real, require, to_python_scalars
 from . import replay
 from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
-                   members, run_updates, split_seed_key, stack_numbers, swept_numbers,
-                   update_members, update_then_evaluate)
+                   linear_schedule_flag, members, run_updates, split_seed_key, stack_numbers,
+                   step_count, swept_numbers, update_members, update_then_evaluate)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -86,6 +86,8 @@ NUMERIC_FIELDS = ("critic_learning_rate", "actor_learning_rate", "exploration_st
 #: Traced as well, but shared by the members of a program (the host loop runs
 #: ``num_updates``): trainings of different lengths compile the same update.
 SHARED_NUMERIC_FIELDS = ("total_timesteps",)
+#: How the traced fields that are not floats become numbers.
+NUMBER_CONVERTERS = {"lr_schedule": linear_schedule_flag, "total_timesteps": step_count}
 #: Floor of the log transform, in units of the channel's normalisation peak.
 LOG_FLOOR = 1e-3
 #: Floor of the Strehl ratio read back from the reward by the ``log_strehl`` transform.
@@ -223,6 +225,7 @@ class OffPolicyConfig(AgentConfigMethods):
 
     numeric_fields = NUMERIC_FIELDS  # class attributes (unannotated: not fields)
     shared_numeric_fields = SHARED_NUMERIC_FIELDS
+    number_converters = NUMBER_CONVERTERS
 
     def __post_init__(self):
         for name in ("critic_hidden_sizes", "actor_hidden_sizes"):

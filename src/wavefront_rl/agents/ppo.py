@@ -75,8 +75,8 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
-                   members, run_updates, split_seed_key, stack_numbers, swept_numbers,
-                   update_members, update_then_evaluate)
+                   linear_schedule_flag, members, run_updates, split_seed_key, stack_numbers,
+                   step_count, swept_numbers, update_members, update_then_evaluate)
 from ..env import core
 from ..env.params import EnvParams
 
@@ -89,6 +89,8 @@ NUMERIC_FIELDS = ("learning_rate", "clip_range", "lr_schedule")
 #: :attr:`PPOConfig.num_updates`): trainings of different lengths compile the same update, which
 #: JAX's persistent compilation cache then serves.
 SHARED_NUMERIC_FIELDS = ("total_timesteps",)
+#: How the traced fields that are not floats become numbers.
+NUMBER_CONVERTERS = {"lr_schedule": linear_schedule_flag, "total_timesteps": step_count}
 
 # --------------------------------------------------------------------------------------------
 # Configuration
@@ -171,6 +173,7 @@ class PPOConfig(AgentConfigMethods):
 
     numeric_fields = NUMERIC_FIELDS  # class attributes (unannotated: not fields)
     shared_numeric_fields = SHARED_NUMERIC_FIELDS
+    number_converters = NUMBER_CONVERTERS
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):
