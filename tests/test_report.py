@@ -126,3 +126,35 @@ def test_a_claim_waits_for_the_runs_it_rests_on(tmp_path):
     rows = _rows(build_report(root, tmp_path / "reproduction.md").read_text())
     claim = next(c for c in CLAIMS if c.id == "crossover")
     assert rows[claim.text][1] == "not run yet (snr/snr_generalisation.json: missing runs: snr_10)"
+
+
+def _fake_run(root: Path, name: str, values) -> None:
+    """A complete 2-seed, 10 M-step run whose benchmark SR is ``values`` (one per update, both
+    seeds), in the fixture's layout."""
+    run = root / name
+    run.mkdir()
+    shutil.copy(FIXTURE / "reference" / "config.toml", run / "config.toml")
+    step = 10_000_000 // len(values)
+    lines = ["update,seed,timesteps,wall_s,bench_strehl_mean"]
+    lines += [f"{u + 1},{s},{(u + 1) * step},1.0,{v}" for u, v in enumerate(values) for s in (0, 1)]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    summary = json.loads((FIXTURE / "reference" / "summary.json").read_text())
+    summary["final_benchmark_strehl_per_seed"] = {s: {"bench_strehl_mean": values[-1]} for s in "01"}
+    summary["final_benchmark_strehl_across_seeds"] = {k: values[-1] for k in ("mean", "median", "p25", "p75")}
+    (run / "summary.json").write_text(json.dumps(summary))
+
+
+def test_shorter_episodes_show_their_instability(tmp_path):
+    """Lengths 1-3 below the reference's 0.9885 reproduce the claim; the text gives each one's
+    largest fall after 2 M: length 1 falls from 0.6 to 0.4 at 5 M (a 10-update mean, so 0.200)."""
+    root = tmp_path / "results"
+    shutil.copytree(FIXTURE, root)
+    _fake_run(root, "episode_length_1", [0.6] * 20 + [0.4] * 20)
+    _fake_run(root, "episode_length_2", [0.8] * 40)
+    _fake_run(root, "episode_length_3", [0.9] * 40)
+    rows = _rows(build_report(root, tmp_path / "reproduction.md").read_text())
+    ours, verdict = rows[next(c for c in CLAIMS if c.id == "length_below_4").text]
+    assert verdict.startswith("reproduced")
+    assert ours.startswith("1 step: 0.4000, 2 steps: 0.8000, 3 steps: 0.9000; 4 steps: 0.9885")
+    assert ours.endswith("largest fall below its maximum after 2 M: 1 step 0.200, 2 steps 0.000, "
+                         "3 steps 0.000, 4 steps 0.000")

@@ -213,8 +213,15 @@ def _lengths_below_4(res: Results):
     f = _finals(res, ["episode_length_1", "episode_length_2", "episode_length_3", "reference"])
     ref = f["reference"][0]
     worse = {n: ref - f[f"episode_length_{n}"][0] for n in (1, 2, 3)}
-    text = ", ".join(f"{n} steps: {f[f'episode_length_{n}'][0]:.4f}" for n in (1, 2, 3)) + \
+    steps = lambda n: f"{n} step{'s' if n > 1 else ''}"
+    text = ", ".join(f"{steps(n)}: {f[f'episode_length_{n}'][0]:.4f}" for n in (1, 2, 3)) + \
         f"; 4 steps: {ref:.4f} ({f['reference'][1].describe()} / {f['episode_length_1'][1].describe()})"
+    # The claim's "instability", shown beside the verdict (which rests on the finals): the
+    # largest fall of a seed's smoothed curve below its running maximum after 2 M steps.
+    falls = {n: smoothed_drop(f[f"episode_length_{n}"][1]) for n in (1, 2, 3)}
+    text += ("; largest fall below its maximum after 2 M: "
+             + ", ".join(f"{steps(n)} {d:.3f}" for n, d in falls.items())
+             + f", 4 steps {smoothed_drop(f['reference'][1]):.3f}")
     bad = [n for n, d in worse.items() if d < 0.01]
     return text, verdict(not bad, ", ".join(f"{n} steps only {worse[n]:+.4f} below 4" for n in bad),
                          _notes(*(r for _, r in f.values())))
@@ -438,7 +445,8 @@ CLAIMS: list[Claim] = [
           "or the final mean is >= 0.02 below the reference's", _no_lr_decay),
     Claim("length_below_4", "5.2", "Episode lengths below 4 steps lead to more instability and a lower "
           "overall performance.", "lengths 1-3 worse than 4",
-          "final mean of each of lengths 1, 2, 3 at least 0.01 below length 4's (the reference)",
+          "final mean of each of lengths 1, 2, 3 at least 0.01 below length 4's (the reference); "
+          "the instability is shown, not judged",
           _lengths_below_4),
     Claim("length_above_4", "5.2", "Increasing the episode length beyond 4 steps only leads to marginal "
           "improvements.", "5 steps about as good as 4",
