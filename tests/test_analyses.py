@@ -131,3 +131,18 @@ def test_snr_generalisation_end_to_end(tmp_path):
         direct["strehl"]["mean"], abs=1e-5)
     analyses.write_analysis(out, tmp_path / "out.json")
     assert _read_strict(tmp_path / "out.json")["runs"]["reference"]["seeds"] == [0]
+    # the same agent run past its trained length: its first 4 steps are the 4-step episode's
+    # (same screens and noise; a longer horizon changes nothing before it), then 2 more
+    longer = analyses.longer_episodes(tmp_path, n_steps=6, n_screens=8)
+    assert longer["status"] == "missing runs" and "episode_length_1" in longer["missing_runs"]
+    rec = longer["runs"]["reference"]
+    assert rec["trained_length"] == 4 and [s["step"] for s in rec["strehl_per_step"]] == list(range(1, 7))
+    four = evaluate_policy(policy, n_screens=8, seed=0)["strehl_per_step_mean"]
+    np.testing.assert_allclose([s["strehl_per_seed_mean"]["0"] for s in rec["strehl_per_step"][:4]],
+                               four, atol=1e-5)
+    sr4 = rec["strehl_per_step"][3]
+    assert sr4["strehl"]["mean"] == pytest.approx(four[-1], abs=1e-5) and sr4["screen_std"] > 0
+    with pytest.raises(ConfigError, match="n_steps must be an integer >= 1"):
+        analyses.longer_episodes(tmp_path, n_steps=0)
+    analyses.write_analysis(longer, tmp_path / "longer.json")
+    assert _read_strict(tmp_path / "longer.json")["runs"]["reference"]["trained_length"] == 4

@@ -158,3 +158,35 @@ def test_shorter_episodes_show_their_instability(tmp_path):
     assert ours.startswith("1 step: 0.4000, 2 steps: 0.8000, 3 steps: 0.9000; 4 steps: 0.9885")
     assert ours.endswith("largest fall below its maximum after 2 M: 1 step 0.200, 2 steps 0.000, "
                          "3 steps 0.000, 4 steps 0.000")
+
+
+def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
+    """With the ``longer_episodes`` analysis on disk, the 10 M claim adds the fresh-screen mean
+    and the benchmark's standard error (screen std 0.03 / sqrt(100)) without changing its
+    verdict, and section 5.2 draws the per-step figure with the SR at steps 3-5 in its caption."""
+    root = tmp_path / "results"
+    shutil.copytree(FIXTURE, root)
+
+    def steps(values, std):
+        return [{"step": i + 1, "strehl": {"mean": v, "median": v, "p25": v, "p75": v},
+                 "strehl_per_seed_mean": {"0": v}, "screen_std": std} for i, v in enumerate(values)]
+
+    runs = {"reference": {"label": "reference (lr decay)", "trained_length": 4, "trained_rms_nm": 125.0,
+                          "strehl_initial_mean": 0.14,
+                          "strehl_per_step": steps([0.44, 0.77, 0.9554, 0.9901, 0.9948], 0.03)},
+            "episode_length_1": {"label": "1 step/episode", "trained_length": 1, "trained_rms_nm": 125.0,
+                                 "strehl_initial_mean": 0.14,
+                                 "strehl_per_step": steps([0.55, 0.16, 0.33, 0.1, 0.18], 0.05)}}
+    folder = root / "sweeps" / "episode_length"
+    folder.mkdir(parents=True)
+    (folder / "longer_episodes.json").write_text(json.dumps(
+        {"analysis": "longer_episodes", "status": "missing runs", "n_steps": 5, "n_screens": 1000,
+         "seed": 0, "runs": runs}))
+    md = build_report(root, tmp_path / "docs" / "reproduction.md").read_text()
+    ours, verdict = _rows(md)[next(c for c in CLAIMS if c.id == "ref_10M").text]
+    assert ours == ("0.9885 (2 seeds, 10 M); on the 1000 fresh screens of `longer_episodes`: 0.9901; "
+                    "standard error of a 100-screen mean: 0.0030")
+    assert verdict.startswith("not reproduced (-0.0015 from 0.99")
+    assert "figures/reproduction/5_2_longer_episodes.png" in md
+    assert (tmp_path / "docs" / "figures" / "reproduction" / "5_2_longer_episodes.png").stat().st_size > 10_000
+    assert "4 steps/episode (reference): 0.9554, 0.9901, 0.9948; 1 step/episode: 0.3300, 0.1000, 0.1800" in md

@@ -4,6 +4,8 @@
 (``Sweep.analyses``) and writes each to ``OUTPUT/sweeps/<sweep>/<analysis>.json``. Every
 analysis is also a public function returning the same JSON-ready dictionary:
 
+* :func:`longer_episodes` (``episode_length``, beyond the paper's 5.2): each episode-length
+  agent run for more steps than it was trained for, the SR after every step.
 * :func:`pv_wrappings` (``pv_table``, paper 5.2 table): peak-to-valley of the pupil phase of
   many screens per RMS, counted per 2 pi "wrapping"; the paper's rule for the minimum episode
   length; and the table's trained cells (OK / X) with the rule they give.
@@ -68,8 +70,8 @@ from .config import ConfigError
 from .early_stop import read_decision
 
 #: The analyses a sweep may name, in the order :func:`run_analyses` runs them.
-ANALYSES = ("pv_wrappings", "rms_generalisation", "pixel_snr", "snr_generalisation",
-            "uncontrolled_limit")
+ANALYSES = ("longer_episodes", "pv_wrappings", "rms_generalisation", "pixel_snr",
+            "snr_generalisation", "uncontrolled_limit")
 #: A ``pv_table`` cell is "OK" when its final mean benchmark SR exceeds this (paper, table of 5.2).
 OK_STREHL = 0.95
 #: Pupil samples across the diameter for the peak-to-valley (finer than the environment's 36,
@@ -77,9 +79,9 @@ OK_STREHL = 0.95
 PV_N_PUPIL = 64
 #: Sizes of the full analyses (the paper's) and of the ``--quick`` profile.
 FULL_SIZES = {"pv_screens": 1_000_000, "rms_screens": 1000, "pixel_snr_screens": 1000,
-              "snr_episodes": 200}
+              "snr_episodes": 200, "longer_screens": 1000}
 QUICK_SIZES = {"pv_screens": 10_000, "rms_screens": 20, "pixel_snr_screens": 20,
-               "snr_episodes": 20}
+               "snr_episodes": 20, "longer_screens": 20}
 #: Runs each agent analysis evaluates: ``(sweep, run names)``.
 RMS_RUNS = ("rms_generalisation", ("wide_action_scale", "rms_lambda6", "rms_lambda3"))
 SNR_RUNS = ("snr", ("reference", "snr_10", "snr_drawn"))
@@ -179,6 +181,7 @@ def _episode_fn(p: EnvParams, act_fn=ppo.deterministic_action):
             act = lambda obs: act_fn(agent_params, obs)
             info0, infos = run_episode(act, env, screens, noise_key)
             return {"strehl": infos["strehl"][-1], "strehl_initial": info0["strehl"],
+                    "strehl_per_step": infos["strehl"],
                     "residual_rms_nm": infos["residual_rms_nm"][-1]}
 
         _EPISODES[key] = jax.jit(episode)
@@ -205,7 +208,8 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
     -------
     dict of float64 arrays ``(n_screens,)``
         ``strehl``: noise-free end-of-episode SR; ``strehl_initial``: before any correction;
-        ``residual_rms_nm``: end-of-episode residual wavefront RMS, nm.
+        ``residual_rms_nm``: end-of-episode residual wavefront RMS, nm; and
+        ``strehl_per_step`` ``(episode_length, n_screens)``: the noise-free SR after each step.
     """
     p = env_params.replace(action_scale_nm=policy.action_scale_nm,
                            strehl_definition=policy.env_params.strehl_definition)
@@ -258,6 +262,94 @@ def _evaluate_runs(output, sweep_name: str, run_names, conditions, n_screens: in
             })
         runs[name] = record
     return runs
+
+
+# ------------------------------------------------------------------------------------------------
+# 0. The episode-length agents run for longer episodes (beyond 5.2)
+# ------------------------------------------------------------------------------------------------
+
+
+def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000, seed: int = 0,
+                    require_complete: bool = True) -> dict:
+    """Each agent of the ``episode_length`` sweep run for ``n_steps`` steps, beyond the length it
+    was trained for: the noise-free SR after every step.
+
+    With ``gamma = 0`` every step is the same task (the best next command from the images in
+    hand), so the episode length changes what the agent is trained on (how often it sees fresh
+    screens against partly corrected ones) and how many corrections the end-of-episode score
+    counts. Running every agent for the same number of steps separates the two: what the paper
+    reads as a lower performance of short episodes (section 5.2) is, step for step, either a
+    policy as good as the reference's with fewer steps to use, or one that fails on the states it
+    never saw in training (one step per episode: nothing but uncorrected screens).
+
+    Parameters
+    ----------
+    output : path
+        Sweep output directory holding the runs of the ``episode_length`` sweep (``reference``
+        included).
+    n_steps : int, optional
+        Steps per test episode, default the longest trained length plus one (6).
+    n_screens : int
+        Fresh test screens at each run's own RMS (``small_aberrations``: 50 nm), the same
+        screens and noise for every agent and seed (:func:`end_of_episode`).
+    seed : int
+        Seed of the test screens and noise.
+    require_complete : bool
+        Evaluate only complete runs (``False``: whatever checkpoint exists, the quick profile).
+
+    Returns
+    -------
+    dict
+        ``runs``: ``{run: {"label", "seeds", "complete", "updates", "timesteps",
+        "trained_length", "trained_rms_nm", "strehl_initial_mean", "strehl_per_step"}}`` with
+        ``strehl_per_step`` one record per step ``1 .. n_steps``: ``step``, ``strehl``
+        (statistics over seeds x screens pooled), ``strehl_per_seed_mean`` ``{seed: mean}``,
+        ``screen_std`` (standard deviation over screens of the SR averaged over seeds: the
+        mean of ``k`` screens, such as the 100 of the benchmark, has a standard error of
+        ``screen_std / sqrt(k)``).
+        Also ``n_steps``, ``n_screens``, ``seed``.
+    """
+    from .policy import load_policies
+
+    runs = sweeps.SWEEPS["episode_length"].runs
+    if n_steps is None:
+        n_steps = max(int(r.resolve().env.episode_length) for r in runs) + 1
+    if not (isinstance(n_steps, int) and n_steps >= 1):
+        raise ConfigError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+    out = _header("longer_episodes",
+                  "The episode-length agents, each run for n_steps steps on fresh screens at its "
+                  "own RMS (trained DM scale kept): noise-free SR after every step.",
+                  n_steps=int(n_steps), n_screens=int(n_screens), seed=int(seed),
+                  units={"strehl": "Strehl ratio (noise-free)", "trained_rms_nm": "nm RMS"})
+    out["runs"] = {}
+    for run in runs:
+        avail = run_availability(output, run, require_complete)
+        if not avail["available"]:
+            _mark_missing(out, avail)
+            continue
+        try:
+            policies = load_policies(Path(output) / run.name)
+        except ConfigError as e:
+            _mark_missing(out, {**avail, "reason": f"checkpoint unreadable: {e}"})
+            continue
+        trained = policies[0].env_params
+        per_seed = [end_of_episode(pol, pol.env_params.replace(episode_length=n_steps),
+                                   int(n_screens), int(seed)) for pol in policies]
+        sr = np.stack([r["strehl_per_step"] for r in per_seed])  # (seeds, steps, screens)
+        out["runs"][run.name] = {
+            "label": run.label, "seeds": [p.seed for p in policies],
+            "complete": avail["complete"], "updates": avail["updates"],
+            "timesteps": avail["timesteps"], "trained_length": int(trained.episode_length),
+            "trained_rms_nm": float(trained.rms_nm),
+            "strehl_initial_mean": float(per_seed[0]["strehl_initial"].mean()),
+            "strehl_per_step": [
+                {"step": i + 1, "strehl": _stats(sr[:, i]),
+                 "strehl_per_seed_mean": {str(p.seed): float(x.mean())
+                                          for p, x in zip(policies, sr[:, i])},
+                 "screen_std": float(np.std(sr[:, i].mean(axis=0), ddof=1)) if n_screens > 1 else None}
+                for i in range(n_steps)],
+        }
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -774,6 +866,8 @@ def compute_analysis(name: str, output, quick: bool = False) -> dict:
     """The dictionary of one named analysis (full or ``quick`` sizes) for ``output``."""
     sizes = QUICK_SIZES if quick else FULL_SIZES
     complete = not quick
+    if name == "longer_episodes":
+        return longer_episodes(output, n_screens=sizes["longer_screens"], require_complete=complete)
     if name == "pv_wrappings":
         return pv_wrappings(sweeps.PV_TABLE_RMS_NM, n_screens=sizes["pv_screens"],
                             output=output, require_complete=complete)

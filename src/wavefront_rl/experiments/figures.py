@@ -718,6 +718,54 @@ def sr_vs_snr(snr_json, path) -> Optional[Path]:
     return _save(fig, path)
 
 
+def longer_episode_series(data: dict) -> dict:
+    """Per run of ``longer_episodes.json``: ``{"label", "trained_length", "trained_rms_nm",
+    "points": [(step, mean SR)]}`` with step 0 the SR before any correction."""
+    out = {}
+    for name, rec in (data.get("runs") or {}).items():
+        if not isinstance(rec, dict) or not isinstance(rec.get("strehl_per_step"), list):
+            continue
+        pts = [(0, rec.get("strehl_initial_mean"))] + [
+            (s.get("step"), (s.get("strehl") or {}).get("mean")) for s in rec["strehl_per_step"]
+            if isinstance(s, dict)]
+        pts = [(int(x), float(y)) for x, y in pts if isinstance(x, int) and isinstance(y, (int, float))]
+        if pts:
+            out[name] = {"label": rec.get("label") or name, "trained_length": rec.get("trained_length"),
+                         "trained_rms_nm": rec.get("trained_rms_nm"), "points": pts}
+    return out
+
+
+def per_step_curves(longer_json, path, relabel: Optional[dict] = None) -> Optional[Path]:
+    """Mean SR after each step of the episode-length agents run for more steps than they were
+    trained for (``longer_episodes.json``): solid up to the trained length (ringed), dashed
+    beyond it; ``relabel`` ``{run: label}`` overrides the analysis's labels. ``None`` when
+    absent."""
+    data = _as_data(longer_json)
+    series = longer_episode_series(data) if data is not None else {}
+    if not series:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for name, s in series.items():
+        x = np.array([p[0] for p in s["points"]])
+        y = np.array([p[1] for p in s["points"]])
+        n = s["trained_length"] if isinstance(s["trained_length"], int) else int(x.max())
+        label = (relabel or {}).get(name, s["label"])
+        line, = ax.plot(x[x <= n], y[x <= n], marker="o", ms=3, lw=1.4, label=label)
+        ax.plot(x[x >= n], y[x >= n], marker="o", ms=3, lw=1.2, ls="--", color=line.get_color())
+        ax.plot([n], y[x == n], marker="o", ms=9, mfc="none", color=line.get_color())
+    ax.axhline(1.0, color="red", ls="--", lw=1)
+    ax.set_xlabel("step of the test episode (0: before correction)")
+    ax.set_ylabel("mean Strehl ratio after the step (noise-free)")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.set_title("Episode-length agents run past their training length (ringed; dashed beyond)",
+                 fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
+
+
 def uncontrolled_curve(results_dir, limit_json, path, run_name: str = "uncontrolled_modes",
                        label: str = "27 modes, 21 controlled") -> Optional[Path]:
     """The learning curve of the uncontrolled-modes run with the limit SR (median, red dashed)

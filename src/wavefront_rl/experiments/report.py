@@ -155,10 +155,32 @@ def _ref_2m(res: Results):
                                                                     steps=False)))
 
 
+def _fresh_screens(res: Results, run_name: str) -> Optional[dict]:
+    """The ``longer_episodes`` record of ``run_name`` at its trained length (fresh screens, with
+    their number as ``n_screens``), or ``None`` when that analysis is not on disk."""
+    data = fg.read_analysis(res.root, "episode_length", "longer_episodes", partial=True)[0]
+    rec = ((data or {}).get("runs") or {}).get(run_name)
+    if not isinstance(rec, dict):
+        return None
+    step = next((s for s in rec.get("strehl_per_step") or []
+                 if isinstance(s, dict) and s.get("step") == rec.get("trained_length")), None)
+    return None if step is None else {**step, "n_screens": data.get("n_screens")}
+
+
 def _ref_10m(res: Results):
     v, run = res.final("reference")
-    return _v(v, run), verdict(v > 0.99, f"{v - 0.99:+.4f} from 0.99",
-                               _notes(run, paper_seeds=PAPER_REFERENCE_SEEDS))
+    text = _v(v, run)
+    # The benchmark is one draw of 100 screens: say how far its mean may sit from that of
+    # the screen distribution (the verdict stays on the benchmark, the paper's measure).
+    fresh = _fresh_screens(res, "reference")
+    if fresh is not None and isinstance(fresh.get("screen_std"), float):
+        from ..env.benchmark import BENCHMARK_SIZE
+
+        text += (f"; on the {fresh['n_screens']} fresh screens of `longer_episodes`: "
+                 f"{fresh['strehl']['mean']:.4f}; standard error of a {BENCHMARK_SIZE}-screen mean: "
+                 f"{fresh['screen_std'] / BENCHMARK_SIZE ** 0.5:.4f}")
+    return text, verdict(v > 0.99, f"{v - 0.99:+.4f} from 0.99",
+                         _notes(run, paper_seeds=PAPER_REFERENCE_SEEDS))
 
 
 def smoothed_drop(run: RunData, after: float = 2e6, window: int = 10) -> float:
@@ -522,6 +544,7 @@ def _figures_5_2(res, d):
     curves = _labels("episode_length", {"reference": "4 steps/episode (reference)"},
                      skip=("small_aberrations",))
     pv_data = fg.read_analysis(res.root, "pv_table", "pv_wrappings", partial=True)[0]
+    longer = fg.read_analysis(res.root, "episode_length", "longer_episodes", partial=True)[0]
     return [
         (lambda: fg.learning_curves(res.root, curves, d / "5_2_episode_length.png", "Episode length"),
          "Learning curves for episode lengths 1 to 5 (paper Fig. epsizes)."),
@@ -530,7 +553,28 @@ def _figures_5_2(res, d):
          "Small aberrations with one step per episode."),
         (lambda: fg.pv_table_grid(pv_data, d / "5_2_pv_table.png", res.root, PV_TABLE_RMS_NM),
          "Episode length needed against the RMS (paper Table pv_epsize); outlined: the paper's rule."),
+        (lambda: fg.per_step_curves(longer, d / "5_2_longer_episodes.png", LONGER_LABELS),
+         _longer_caption(longer)),
     ]
+
+
+#: Labels of the ``longer_episodes`` runs where the sweep's own label would mislead.
+LONGER_LABELS = {"reference": "4 steps/episode (reference)"}
+
+
+def _longer_caption(data: Optional[dict]) -> str:
+    """The ``longer_episodes`` figure's caption, with the SR of each agent at steps 3 to 5."""
+    text = ("Beyond the paper: each episode-length agent run for "
+            f"{(data or {}).get('n_steps', 'more')} steps on "
+            f"{(data or {}).get('n_screens', 'fresh')} fresh screens (analysis `longer_episodes`). "
+            "With gamma = 0 every step is the same task, so this separates how good a policy is from "
+            "how many steps the end-of-episode score lets it use.")
+    series = fg.longer_episode_series(data) if data else {}
+    rows = []
+    for name, s in series.items():
+        at = dict(s["points"])
+        rows.append(f"{LONGER_LABELS.get(name, s['label'])}: " + ", ".join(f"{at[k]:.4f}" for k in (3, 4, 5) if k in at))
+    return text + (" Mean SR after steps 3, 4, 5: " + "; ".join(rows) + "." if rows else "")
 
 
 def _figures_5_3(res, d):

@@ -16,7 +16,8 @@ evaluations its figures need beyond the learning curves) are written to
 The sweeps (paper section in brackets):
 
 * ``reference`` (5.1): the control case, 5 seeds; ``no_lr_decay``: a constant learning rate.
-* ``episode_length`` (5.2): lengths 1 to 5; ``small_aberrations``: lambda/10 with length 1.
+* ``episode_length`` (5.2): lengths 1 to 5; ``small_aberrations``: lambda/10 with length 1; each
+  agent then run for 6 steps (analysis ``longer_episodes``, beyond the paper).
 * ``pv_table`` (table of 5.2): RMS 35-195 nm (each step one more 2 pi "wrapping" of the
   maximum peak-to-valley) times episode lengths 1 to 10, one seed per cell.
 * ``n_modes`` (5.3): 10, 21, 36 modes at length 4; 36 modes at lengths 4 to 10.
@@ -218,7 +219,8 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "lambda/10 (50 nm) aberrations with one step per episode.",
           tuple(_length_runs("episode_length_", range(1, 6), same_as={4: REFERENCE}))
           + (SweepRun("small_aberrations", ("rms_nm=50.0", "episode_length=1"),
-                      label="50 nm, 1 step/episode"),)),
+                      label="50 nm, 1 step/episode"),),
+          analyses=("longer_episodes",)),
     Sweep("pv_table", "5.2 (table)", "RMS values raising the maximum peak-to-valley of the "
           "phase by about 2 pi each, times episode lengths 1 to 10, one seed per cell; a cell is "
           "OK when its final mean SR exceeds 0.95. Compared with the paper's rule (minimum "
