@@ -182,6 +182,10 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
     (folder / "longer_episodes.json").write_text(json.dumps(
         {"analysis": "longer_episodes", "status": "missing runs", "n_steps": 5, "n_screens": 1000,
          "seed": 0, "runs": runs}))
+    unc = {"uncontrolled_modes": {**runs["reference"], "label": "27 modes, 21 controlled",
+                                  "limit_strehl": {"mean": 0.677}}}
+    (root / "sweeps" / "uncontrolled_modes" / "longer_episodes.json").write_text(json.dumps(
+        {"analysis": "longer_episodes", "status": "ok", "n_steps": 5, "n_screens": 1000, "runs": unc}))
     md = build_report(root, tmp_path / "docs" / "reproduction.md").read_text()
     ours, verdict = _rows(md)[next(c for c in CLAIMS if c.id == "ref_10M").text]
     assert ours == ("0.9885 (2 seeds, 10 M); on the 1000 fresh screens of `longer_episodes`: 0.9901; "
@@ -190,3 +194,5 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
     assert "figures/reproduction/5_2_longer_episodes.png" in md
     assert (tmp_path / "docs" / "figures" / "reproduction" / "5_2_longer_episodes.png").stat().st_size > 10_000
     assert "4 steps/episode (reference): 0.9554, 0.9901, 0.9948; 1 step/episode: 0.3300, 0.1000, 0.1800" in md
+    # section 5.6 draws its agents run for longer against the limit of the same screens
+    assert "figures/reproduction/5_6_longer_episodes.png" in md

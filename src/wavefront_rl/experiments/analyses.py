@@ -4,8 +4,8 @@
 (``Sweep.analyses``) and writes each to ``OUTPUT/sweeps/<sweep>/<analysis>.json``. Every
 analysis is also a public function returning the same JSON-ready dictionary:
 
-* :func:`longer_episodes` (``episode_length``, beyond the paper's 5.2): each episode-length
-  agent run for more steps than it was trained for, the SR after every step.
+* :func:`longer_episodes` (``episode_length`` and ``uncontrolled_modes``, beyond the paper's 5.2
+  and 5.6): each agent run for more steps than it was trained for, the SR after every step.
 * :func:`pv_wrappings` (``pv_table``, paper 5.2 table): peak-to-valley of the pupil phase of
   many screens per RMS, counted per 2 pi "wrapping"; the paper's rule for the minimum episode
   length; and the table's trained cells (OK / X) with the rule they give.
@@ -269,10 +269,14 @@ def _evaluate_runs(output, sweep_name: str, run_names, conditions, n_screens: in
 # ------------------------------------------------------------------------------------------------
 
 
+#: Steps of the ``longer_episodes`` test episode per sweep (``None``: the longest trained + 1).
+LONGER_EPISODE_STEPS = {"episode_length": None, "uncontrolled_modes": 8}
+
+
 def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000, seed: int = 0,
-                    require_complete: bool = True) -> dict:
-    """Each agent of the ``episode_length`` sweep run for ``n_steps`` steps, beyond the length it
-    was trained for: the noise-free SR after every step.
+                    require_complete: bool = True, sweep_name: str = "episode_length") -> dict:
+    """Each agent of a sweep (default ``episode_length``) run for ``n_steps`` steps, beyond the
+    length it was trained for: the noise-free SR after every step.
 
     With ``gamma = 0`` every step is the same task (the best next command from the images in
     hand), so the episode length changes what the agent is trained on (how often it sees fresh
@@ -280,15 +284,18 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
     counts. Running every agent for the same number of steps separates the two: what the paper
     reads as a lower performance of short episodes (section 5.2) is, step for step, either a
     policy as good as the reference's with fewer steps to use, or one that fails on the states it
-    never saw in training (one step per episode: nothing but uncorrected screens).
+    never saw in training (one step per episode: nothing but uncorrected screens). For an
+    agent with uncontrollable modes (``uncontrolled_modes``, paper 5.6) it says whether its
+    distance to the limit is the policy or the four steps it is given.
 
     Parameters
     ----------
     output : path
-        Sweep output directory holding the runs of the ``episode_length`` sweep (``reference``
-        included).
+        Sweep output directory holding the runs of the sweep (for ``episode_length``,
+        ``reference`` included).
     n_steps : int, optional
-        Steps per test episode, default the longest trained length plus one (6).
+        Steps per test episode, default the longest trained length plus one (6 for
+        ``episode_length``).
     n_screens : int
         Fresh test screens at each run's own RMS (``small_aberrations``: 50 nm), the same
         screens and noise for every agent and seed (:func:`end_of_episode`).
@@ -302,7 +309,10 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
     dict
         ``runs``: ``{run: {"label", "seeds", "complete", "updates", "timesteps",
         "trained_length", "trained_rms_nm", "strehl_initial_mean", "strehl_per_step"}}`` with
-        ``strehl_per_step`` one record per step ``1 .. n_steps``: ``step``, ``strehl``
+        ``strehl_per_step`` (and, for an agent with more aberrated than controlled modes,
+        ``limit_strehl``: statistics over the same screens of the SR with the controllable
+        modes removed, as :func:`uncontrolled_limit`) one record per step ``1 .. n_steps``:
+        ``step``, ``strehl``
         (statistics over seeds x screens pooled), ``strehl_per_seed_mean`` ``{seed: mean}``,
         ``screen_std`` (standard deviation over screens of the SR averaged over seeds: the
         mean of ``k`` screens, such as the 100 of the benchmark, has a standard error of
@@ -311,7 +321,9 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
     """
     from .policy import load_policies
 
-    runs = sweeps.SWEEPS["episode_length"].runs
+    if sweep_name not in sweeps.SWEEPS:
+        raise ConfigError(f"unknown sweep {sweep_name!r}; sweeps: {', '.join(sweeps.SWEEPS)}")
+    runs = sweeps.SWEEPS[sweep_name].runs
     if n_steps is None:
         n_steps = max(int(r.resolve().env.episode_length) for r in runs) + 1
     if not (isinstance(n_steps, int) and n_steps >= 1):
@@ -333,6 +345,12 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
             _mark_missing(out, {**avail, "reason": f"checkpoint unreadable: {e}"})
             continue
         trained = policies[0].env_params
+        limit = None
+        if trained.n_modes > trained.n_actuators:  # the screens of end_of_episode, DM modes removed
+            screens = np.array(core.sample_screen(jax.random.split(jax.random.PRNGKey(int(seed)))[0],
+                                                  trained, (int(n_screens),)))
+            screens[:, : trained.n_actuators] = 0.0
+            limit = _stats(_residual_strehl_jit(trained, jnp.asarray(screens))[0])
         per_seed = [end_of_episode(pol, pol.env_params.replace(episode_length=n_steps),
                                    int(n_screens), int(seed)) for pol in policies]
         sr = np.stack([r["strehl_per_step"] for r in per_seed])  # (seeds, steps, screens)
@@ -349,6 +367,8 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
                  "screen_std": float(np.std(sr[:, i].mean(axis=0), ddof=1)) if n_screens > 1 else None}
                 for i in range(n_steps)],
         }
+        if limit is not None:
+            out["runs"][run.name]["limit_strehl"] = limit
     return out
 
 
@@ -862,12 +882,19 @@ def write_analysis(result: dict, path) -> Path:
     return path
 
 
-def compute_analysis(name: str, output, quick: bool = False) -> dict:
-    """The dictionary of one named analysis (full or ``quick`` sizes) for ``output``."""
+def compute_analysis(name: str, output, quick: bool = False, sweep_name: Optional[str] = None) -> dict:
+    """The dictionary of one named analysis (full or ``quick`` sizes) for ``output``;
+    ``sweep_name``: the sweep it belongs to, for the analyses that several sweeps run on their own
+    runs (``longer_episodes``; default ``episode_length``)."""
     sizes = QUICK_SIZES if quick else FULL_SIZES
     complete = not quick
     if name == "longer_episodes":
-        return longer_episodes(output, n_screens=sizes["longer_screens"], require_complete=complete)
+        sweep_name = sweep_name or "episode_length"
+        if sweep_name not in LONGER_EPISODE_STEPS:
+            raise ConfigError(f"longer_episodes is not defined for sweep {sweep_name!r}; sweeps: "
+                              f"{', '.join(LONGER_EPISODE_STEPS)}")
+        return longer_episodes(output, LONGER_EPISODE_STEPS[sweep_name], sizes["longer_screens"],
+                               require_complete=complete, sweep_name=sweep_name)
     if name == "pv_wrappings":
         return pv_wrappings(sweeps.PV_TABLE_RMS_NM, n_screens=sizes["pv_screens"],
                             output=output, require_complete=complete)
@@ -911,7 +938,7 @@ def run_analyses(sweep, output, quick: bool = False) -> dict[str, Path]:
     paths, first_error = {}, None
     for name in sweep.analyses:
         try:
-            result = compute_analysis(name, output, quick)
+            result = compute_analysis(name, output, quick, sweep.name)
         except Exception as e:  # noqa: BLE001 - written, then raised after the others
             first_error = first_error or e
             result = {"analysis": name, "status": "error", "error": f"{type(e).__name__}: {e}"}

@@ -735,11 +735,13 @@ def longer_episode_series(data: dict) -> dict:
     return out
 
 
-def per_step_curves(longer_json, path, relabel: Optional[dict] = None) -> Optional[Path]:
-    """Mean SR after each step of the episode-length agents run for more steps than they were
-    trained for (``longer_episodes.json``): solid up to the trained length (ringed), dashed
-    beyond it; ``relabel`` ``{run: label}`` overrides the analysis's labels. ``None`` when
-    absent."""
+def per_step_curves(longer_json, path, relabel: Optional[dict] = None,
+                    title: str = "Agents run past their training length (ringed; dashed beyond)"
+                    ) -> Optional[Path]:
+    """Mean SR after each step of agents run for more steps than they were trained for
+    (``longer_episodes.json``): solid up to the trained length (ringed), dashed beyond it, and
+    each run's ``limit_strehl`` mean (a perfect DM on its modes) dotted; ``relabel``
+    ``{run: label}`` overrides the analysis's labels. ``None`` when absent."""
     data = _as_data(longer_json)
     series = longer_episode_series(data) if data is not None else {}
     if not series:
@@ -754,14 +756,17 @@ def per_step_curves(longer_json, path, relabel: Optional[dict] = None) -> Option
         line, = ax.plot(x[x <= n], y[x <= n], marker="o", ms=3, lw=1.4, label=label)
         ax.plot(x[x >= n], y[x >= n], marker="o", ms=3, lw=1.2, ls="--", color=line.get_color())
         ax.plot([n], y[x == n], marker="o", ms=9, mfc="none", color=line.get_color())
+        limit = (data["runs"][name].get("limit_strehl") or {}).get("mean")
+        if isinstance(limit, (int, float)):
+            ax.axhline(limit, color=line.get_color(), ls=":", lw=1.2,
+                       label=f"limit of the same screens (controllable modes removed): {limit:.3f}")
     ax.axhline(1.0, color="red", ls="--", lw=1)
     ax.set_xlabel("step of the test episode (0: before correction)")
     ax.set_ylabel("mean Strehl ratio after the step (noise-free)")
     ax.set_ylim(0, 1.02)
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
-    ax.set_title("Episode-length agents run past their training length (ringed; dashed beyond)",
-                 fontsize=9)
+    ax.set_title(title, fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 

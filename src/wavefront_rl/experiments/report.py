@@ -155,12 +155,25 @@ def _ref_2m(res: Results):
                                                                     steps=False)))
 
 
+def _longer_record(res: Results, sweep: str, run_name: str) -> tuple[Optional[dict], dict]:
+    """``(record of run_name, whole analysis)`` of a sweep's ``longer_episodes`` analysis;
+    ``(None, ...)`` when it is not on disk or lacks the run."""
+    data = fg.read_analysis(res.root, sweep, "longer_episodes", partial=True)[0] or {}
+    rec = (data.get("runs") or {}).get(run_name)
+    return (rec if isinstance(rec, dict) else None), data
+
+
+def _step_means(rec: dict) -> dict:
+    """``{step: mean SR}`` of a ``longer_episodes`` record."""
+    return {s["step"]: s["strehl"]["mean"] for s in rec.get("strehl_per_step") or []
+            if isinstance(s, dict) and isinstance(s.get("strehl"), dict) and "mean" in s["strehl"]}
+
+
 def _fresh_screens(res: Results, run_name: str) -> Optional[dict]:
     """The ``longer_episodes`` record of ``run_name`` at its trained length (fresh screens, with
     their number as ``n_screens``), or ``None`` when that analysis is not on disk."""
-    data = fg.read_analysis(res.root, "episode_length", "longer_episodes", partial=True)[0]
-    rec = ((data or {}).get("runs") or {}).get(run_name)
-    if not isinstance(rec, dict):
+    rec, data = _longer_record(res, "episode_length", run_name)
+    if rec is None:
         return None
     step = next((s for s in rec.get("strehl_per_step") or []
                  if isinstance(s, dict) and s.get("step") == rec.get("trained_length")), None)
@@ -449,8 +462,18 @@ def _near_limit(res: Results):
     which = "mean" if "mean" in s else "median"
     v, run = res.final("uncontrolled_modes")
     d = v - limit
-    return (f"{_v(v, run)} vs limit {which} {limit:.4f}",
-            verdict(d >= -0.03, f"{d:+.4f} from the limit", _notes(run)))
+    text = f"{_v(v, run)} vs limit {which} {limit:.4f}"
+    # Whether the distance is the policy or its four steps: the same agents run for longer on
+    # fresh screens, against those screens' own limit (the verdict stays on the benchmark).
+    rec, data = _longer_record(res, "uncontrolled_modes", "uncontrolled_modes")
+    steps = _step_means(rec) if rec is not None else {}
+    n = rec.get("trained_length") if rec is not None else None
+    if steps and n in steps and isinstance(rec.get("limit_strehl"), dict) and "mean" in rec["limit_strehl"]:
+        last = max(steps)
+        text += (f"; run for {last} steps on {data.get('n_screens')} fresh screens (`longer_episodes`): "
+                 f"{steps[n]:.4f} after step {n}, {steps[last]:.4f} after step {last}, against "
+                 f"those screens' limit mean {rec['limit_strehl']['mean']:.4f}")
+    return text, verdict(d >= -0.03, f"{d:+.4f} from the limit", _notes(run))
 
 
 #: The paper's claims of section 5, in its order. ``tolerance`` is what ``compute`` checks.
@@ -553,7 +576,9 @@ def _figures_5_2(res, d):
          "Small aberrations with one step per episode."),
         (lambda: fg.pv_table_grid(pv_data, d / "5_2_pv_table.png", res.root, PV_TABLE_RMS_NM),
          "Episode length needed against the RMS (paper Table pv_epsize); outlined: the paper's rule."),
-        (lambda: fg.per_step_curves(longer, d / "5_2_longer_episodes.png", LONGER_LABELS),
+        (lambda: fg.per_step_curves(longer, d / "5_2_longer_episodes.png", LONGER_LABELS,
+                                    "Episode-length agents run past their training length "
+                                    "(ringed; dashed beyond)"),
          _longer_caption(longer)),
     ]
 
@@ -626,9 +651,16 @@ def _figures_5_5(res, d):
 
 def _figures_5_6(res, d):
     lim = fg.read_analysis(res.root, "uncontrolled_modes", "uncontrolled_limit", partial=True)[0]
+    longer = fg.read_analysis(res.root, "uncontrolled_modes", "longer_episodes", partial=True)[0]
     return [(lambda: fg.uncontrolled_curve(res.root, lim, d / "5_6_uncontrolled_modes.png"),
              "Learning curve with 27 aberrated modes and 21 controlled, against the limit "
-             "(paper Fig. more_modes).")]
+             "(paper Fig. more_modes)."),
+            (lambda: fg.per_step_curves(longer, d / "5_6_longer_episodes.png",
+                                        title="27 modes, 21 controlled: the trained agents run "
+                                        "for 8 steps (trained for 4, ringed)"),
+             "Beyond the paper: the agents of the learning curve above run for "
+             f"{(longer or {}).get('n_steps', 'more')} steps on {(longer or {}).get('n_screens', 'fresh')} "
+             "fresh screens (analysis `longer_episodes`), against the limit of the same screens.")]
 
 
 #: ``(section, title, what was run, figures(res, figures_dir) -> [(draw() -> png | None, caption)])``.

@@ -270,7 +270,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           "21 modes removed (paper: median 0.72).",
           (SweepRun("uncontrolled_modes", ("n_modes=27", "n_actuators=21"),
                     label="27 modes, 21 controlled"),),
-          analyses=("uncontrolled_limit",)),
+          analyses=("uncontrolled_limit", "longer_episodes")),
 )}
 
 
