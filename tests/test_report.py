@@ -196,3 +196,27 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
     assert "4 steps/episode (reference): 0.9554, 0.9901, 0.9948; 1 step/episode: 0.3300, 0.1000, 0.1800" in md
     # section 5.6 draws its agents run for longer against the limit of the same screens
     assert "figures/reproduction/5_6_longer_episodes.png" in md
+    # section 5.3: the 36-mode agents (here copies of the reference run) run for 12 steps; the
+    # claims add the SR after steps 4, 10 and 12, and both agents after 10 steps
+    for name in ("n_modes_36", "n_modes_36_length_10"):
+        shutil.copytree(root / "reference", root / name)
+    modes = {"n_modes_36": {**runs["reference"], "label": "36 modes",
+                            "strehl_per_step": steps([0.3, 0.5, 0.6, 0.7, 0.75, 0.8, 0.82, 0.84, 0.85,
+                                                      0.86, 0.87, 0.875], 0.05)},
+             "n_modes_36_length_10": {**runs["reference"], "label": "36 modes, 10 steps", "trained_length": 10,
+                                      "strehl_per_step": steps([0.3] * 9 + [0.9, 0.91, 0.92], 0.05)}}
+    (root / "sweeps" / "n_modes").mkdir()
+    (root / "sweeps" / "n_modes" / "longer_episodes.json").write_text(json.dumps(
+        {"analysis": "longer_episodes", "status": "missing runs", "n_steps": 12, "n_screens": 1000,
+         "runs": modes}))
+    md = build_report(root, tmp_path / "docs" / "reproduction.md").read_text()
+    rows = _rows(md)
+    ours, verdict = rows[next(c for c in CLAIMS if c.id == "modes_36").text]
+    assert ours == ("0.9885 (2 seeds, 10 M); run for 12 steps on 1000 fresh screens (`longer_episodes`): "
+                    "0.7000 after step 4, 0.8600 after step 10, 0.8750 after step 12")
+    assert verdict.startswith("not reproduced (0.9885 > 0.95")
+    ours, _ = rows[next(c for c in CLAIMS if c.id == "modes_36_longer").text]
+    assert ours.endswith("; both run for 10 steps on fresh screens (`longer_episodes`): trained with 4 "
+                         "0.8600, with 10 0.9000")
+    assert "figures/reproduction/5_3_longer_episodes.png" in md
+    assert (tmp_path / "docs" / "figures" / "reproduction" / "5_3_longer_episodes.png").stat().st_size > 10_000

@@ -4,8 +4,9 @@
 (``Sweep.analyses``) and writes each to ``OUTPUT/sweeps/<sweep>/<analysis>.json``. Every
 analysis is also a public function returning the same JSON-ready dictionary:
 
-* :func:`longer_episodes` (``episode_length`` and ``uncontrolled_modes``, beyond the paper's 5.2
-  and 5.6): each agent run for more steps than it was trained for, the SR after every step.
+* :func:`longer_episodes` (``episode_length``, ``n_modes`` and ``uncontrolled_modes``, beyond
+  the paper's 5.2, 5.3 and 5.6): each agent run for more steps than it was trained for, the SR
+  after every step.
 * :func:`pv_wrappings` (``pv_table``, paper 5.2 table): peak-to-valley of the pupil phase of
   many screens per RMS, counted per 2 pi "wrapping"; the paper's rule for the minimum episode
   length; and the table's trained cells (OK / X) with the rule they give.
@@ -270,7 +271,9 @@ def _evaluate_runs(output, sweep_name: str, run_names, conditions, n_screens: in
 
 
 #: Steps of the ``longer_episodes`` test episode per sweep (``None``: the longest trained + 1).
-LONGER_EPISODE_STEPS = {"episode_length": None, "uncontrolled_modes": 8}
+#: ``n_modes``: 12, past the longest trained 36-mode episode (10), so that the 4-step 36-mode
+#: agent shows whether more corrections, not more training, is what it lacks (paper 5.3).
+LONGER_EPISODE_STEPS = {"episode_length": None, "n_modes": 12, "uncontrolled_modes": 8}
 
 
 def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000, seed: int = 0,
@@ -286,7 +289,8 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
     policy as good as the reference's with fewer steps to use, or one that fails on the states it
     never saw in training (one step per episode: nothing but uncorrected screens). For an
     agent with uncontrollable modes (``uncontrolled_modes``, paper 5.6) it says whether its
-    distance to the limit is the policy or the four steps it is given.
+    distance to the limit is the policy or the four steps it is given; for the 36-mode agents
+    (``n_modes``, paper 5.3), whether four steps or the policy is what holds them back.
 
     Parameters
     ----------
@@ -329,9 +333,9 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
     if not (isinstance(n_steps, int) and n_steps >= 1):
         raise ConfigError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     out = _header("longer_episodes",
-                  "The episode-length agents, each run for n_steps steps on fresh screens at its "
-                  "own RMS (trained DM scale kept): noise-free SR after every step.",
-                  n_steps=int(n_steps), n_screens=int(n_screens), seed=int(seed),
+                  f"The agents of sweep {sweep_name}, each run for n_steps steps on fresh screens "
+                  "at its own RMS (trained DM scale kept): noise-free SR after every step.",
+                  sweep=sweep_name, n_steps=int(n_steps), n_screens=int(n_screens), seed=int(seed),
                   units={"strehl": "Strehl ratio (noise-free)", "trained_rms_nm": "nm RMS"})
     out["runs"] = {}
     for run in runs:

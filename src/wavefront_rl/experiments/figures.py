@@ -736,14 +736,17 @@ def longer_episode_series(data: dict) -> dict:
 
 
 def per_step_curves(longer_json, path, relabel: Optional[dict] = None,
-                    title: str = "Agents run past their training length (ringed; dashed beyond)"
-                    ) -> Optional[Path]:
+                    title: str = "Agents run past their training length (ringed; dashed beyond)",
+                    only: Optional[tuple] = None) -> Optional[Path]:
     """Mean SR after each step of agents run for more steps than they were trained for
     (``longer_episodes.json``): solid up to the trained length (ringed), dashed beyond it, and
     each run's ``limit_strehl`` mean (a perfect DM on its modes) dotted; ``relabel``
-    ``{run: label}`` overrides the analysis's labels. ``None`` when absent."""
+    ``{run: label}`` overrides the analysis's labels; ``only``: the runs drawn (default all).
+    ``None`` when absent."""
     data = _as_data(longer_json)
     series = longer_episode_series(data) if data is not None else {}
+    if only is not None:
+        series = {k: v for k, v in series.items() if k in only}
     if not series:
         return None
     plt = _plt()

@@ -337,9 +337,24 @@ def _modes_10(res: Results):
     return text, verdict(False, "0.99 not reached by 5 M", _notes(run))
 
 
+def _steps_text(res: Results, sweep: str, run_name: str, at) -> str:
+    """``"; run for N steps on K fresh screens (`longer_episodes`): x after step a, ..."`` for
+    the steps ``at`` (and the last) of ``run_name``'s record, or ``""`` when it is not on disk."""
+    rec, data = _longer_record(res, sweep, run_name)
+    steps = _step_means(rec) if rec is not None else {}
+    if not steps:
+        return ""
+    shown = sorted({k for k in at if k in steps} | {max(steps)})
+    return (f"; run for {max(steps)} steps on {data.get('n_screens')} fresh screens (`longer_episodes`): "
+            + ", ".join(f"{steps[k]:.4f} after step {k}" for k in shown))
+
+
 def _modes_36(res: Results):
     v, run = res.final("n_modes_36")
-    return _v(v, run), verdict(v <= TABLE_OK_SR, f"{v:.4f} > {TABLE_OK_SR}: acceptable already", _notes(run))
+    # Whether four corrections or the policy is what falls short: the same agents run for
+    # longer on fresh screens (the verdict stays on the benchmark, the paper's measure).
+    text = _v(v, run) + _steps_text(res, "n_modes", "n_modes_36", (4, 10))
+    return text, verdict(v <= TABLE_OK_SR, f"{v:.4f} > {TABLE_OK_SR}: acceptable already", _notes(run))
 
 
 def _modes_36_longer(res: Results):
@@ -352,7 +367,14 @@ def _modes_36_longer(res: Results):
         if run is not None and run.complete:
             others.append(f"{n}: {run.final():.4f}")
     d = ten - four
-    return ("final SR by steps/episode " + ", ".join(others) + f" ({f['n_modes_36'][1].describe()})",
+    # step for step: both agents given 10 steps, so that training, not the horizon, differs
+    rec4, _ = _longer_record(res, "n_modes", "n_modes_36")
+    rec10, _ = _longer_record(res, "n_modes", "n_modes_36_length_10")
+    at10 = [_step_means(r).get(10) if r is not None else None for r in (rec4, rec10)]
+    step_for_step = (f"; both run for 10 steps on fresh screens (`longer_episodes`): trained with 4 "
+                     f"{at10[0]:.4f}, with 10 {at10[1]:.4f}" if None not in at10 else "")
+    return ("final SR by steps/episode " + ", ".join(others) + f" ({f['n_modes_36'][1].describe()})"
+            + step_for_step,
             verdict(d >= 0.02, f"10 steps {d:+.4f} from 4 steps", _notes(*(r for _, r in f.values()))))
 
 
@@ -609,6 +631,7 @@ def _figures_5_3(res, d):
     modes = [(n, {"reference": "21 modes"}.get(n, lab)) for n, lab in runs
              if n in ("n_modes_10", "reference", "n_modes_36")]
     longer = [(n, lab) for n, lab in runs if n.startswith("n_modes_36")]
+    per_step = fg.read_analysis(res.root, "n_modes", "longer_episodes", partial=True)[0]
     return [
         (lambda: fg.learning_curves(res.root, modes, d / "5_3_n_modes.png",
                                     "Number of modes (4 steps/episode)"),
@@ -616,6 +639,13 @@ def _figures_5_3(res, d):
         (lambda: fg.learning_curves(res.root, longer, d / "5_3_36_modes_lengths.png",
                                     "36 modes, 4 to 10 steps/episode"),
          "36 modes with longer episodes (paper Fig. 36modes)."),
+        (lambda: fg.per_step_curves(per_step, d / "5_3_longer_episodes.png", {"reference": "21 modes"},
+                                    "Agents of 5.3 run past their training length (ringed; dashed beyond)",
+                                    only=("n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10")),
+         "Beyond the paper: the agents with 10, 21 and 36 modes (4 steps/episode) and with 36 modes "
+         "and 10 steps/episode, run for "
+         f"{(per_step or {}).get('n_steps', 'more')} steps on {(per_step or {}).get('n_screens', 'fresh')} "
+         "fresh screens (analysis `longer_episodes`): whether an agent lacks training or only steps."),
     ]
 
 

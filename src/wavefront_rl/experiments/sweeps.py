@@ -20,7 +20,8 @@ The sweeps (paper section in brackets):
   agent then run for 6 steps (analysis ``longer_episodes``, beyond the paper).
 * ``pv_table`` (table of 5.2): RMS 35-195 nm (each step one more 2 pi "wrapping" of the
   maximum peak-to-valley) times episode lengths 1 to 10, one seed per cell.
-* ``n_modes`` (5.3): 10, 21, 36 modes at length 4; 36 modes at lengths 4 to 10.
+* ``n_modes`` (5.3): 10, 21, 36 modes at length 4; 36 modes at lengths 4 to 10; each agent
+  then run for 12 steps (analysis ``longer_episodes``, beyond the paper).
 * ``rms_generalisation`` (5.4): agents trained at lambda/4 (DM scale covering lambda/3),
   lambda/6 and lambda/3 (DM scale covering lambda/2), tested at five RMS values.
 * ``snr`` (5.5): training at SNR 10 to 1000 and noise-free; an agent with the SNR drawn per
@@ -238,6 +239,7 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
           + tuple(SweepRun(f"n_modes_36_length_{n}",
                            ("n_modes=36", "n_actuators=36", f"episode_length={n}"),
                            label=f"36 modes, {n} steps") for n in range(5, 11)),
+          analyses=("longer_episodes",),
           select=in_stages(("n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10"))),
     Sweep("rms_generalisation", "5.4", "Agents trained at lambda/4 (DM scale covering lambda/3), "
           "lambda/6 and lambda/3 (DM scale covering lambda/2), each tested on 1000 screens at "
