@@ -9,7 +9,7 @@ import pytest
 
 from wavefront_rl.experiments import figures, run, sweeps
 from wavefront_rl.experiments.early_stop import (LATER_GAIN, EarlyStopRule, curve,
-                                                  read_decision)
+                                                  read_decision, run_verdict)
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 #: The complete 10 M-step runs with the decaying learning rate the rule is measured on.
@@ -111,7 +111,7 @@ def _early_sweep():
 
 
 @pytest.mark.slow  # three small trainings in chunks: about half a minute of CPU
-def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch):
+def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch, capsys):
     sweep = _early_sweep()
     trained = []
     real = run.train_runs
@@ -136,6 +136,18 @@ def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch):
     assert trained == [(["easy"], None)]
     assert {p.status for p in planned} == {"complete"}
     assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2]
+    assert "was stopped early and has no checkpoint" not in capsys.readouterr().err
+    # a decided run as committed (no checkpoint): --no-early-stop says it starts over, and does
+    (tmp_path / "easy" / "checkpoint.json").unlink()
+    (tmp_path / "easy" / "checkpoint.msgpack").unlink()
+    summary = json.loads((tmp_path / "easy" / "summary.json").read_text())
+    (tmp_path / "easy" / "summary.json").write_text(json.dumps({**summary, "complete": False, "updates": 1}))
+    trained.clear()
+    sweeps.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
+    assert "easy was stopped early and has no checkpoint; --no-early-stop trains it again from " \
+        "update 0" in capsys.readouterr().err
+    assert trained == [(["easy"], None)]
+    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2]
 
 
 def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
@@ -144,11 +156,23 @@ def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
     shutil.copytree(tiny_run, cell)
     summary = json.loads((cell / "summary.json").read_text())
     (cell / "summary.json").write_text(json.dumps({**summary, "complete": False}))
+    metrics = (cell / "metrics.csv").read_text()
+    head, *rows = metrics.splitlines(keepends=True)  # stopped after its first update
+    (cell / "metrics.csv").write_text(head + "".join(r for r in rows if r.split(",")[0] == "1"))
     (cell / "early_stop.json").write_text(json.dumps(
         {"verdict": "OK", "timesteps": 3_000_000, "strehl_avg": 0.981}))
     (row,) = figures.pv_table(None, tmp_path, rms_values=(35.0,))
     assert row["cells"] == {2: (0.981, "OK")} and row["stopped_early"] == {2: 3_000_000}
     assert figures.pv_table_grid(None, tmp_path / "grid.png", tmp_path, (35.0,)).is_file()
+    assert run_verdict(cell) == "OK"
+    # a decided cell trained on to its end (--no-early-stop) is judged on its end, not the verdict
+    (cell / "summary.json").write_text(json.dumps(summary))
+    (cell / "metrics.csv").write_text(metrics)
+    (row,) = figures.pv_table(None, tmp_path, rms_values=(35.0,))
+    sr, verdict = row["cells"][2]
+    assert verdict == "X" and sr < 0.95  # the tiny run's end, far below the recorded 0.981
+    assert row["stopped_early"] == {}
+    assert run_verdict(cell) == "X"
 
 
 @pytest.mark.parametrize("verdicts, rule, boundary, status, train", [

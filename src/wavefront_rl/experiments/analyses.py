@@ -426,7 +426,10 @@ def _pv_cell(output, rms: float, length: int, require_complete: bool) -> tuple[d
     except KeyError:
         return cell, {"run": name, "available": False, "reason": "not a pv_table cell"}
     avail = run_availability(output, run, require_complete=False)
-    decision = read_decision(Path(output) / name) if avail["available"] else None
+    # a complete run is judged on its end, also when trained on past an early verdict
+    # (--no-early-stop); an incomplete one with a recorded verdict stopped once it was clear
+    decision = (read_decision(Path(output) / name)
+                if avail["available"] and not avail["complete"] else None)
     if decision is not None:  # stopped once its verdict was clear (early_stop.py)
         cell.update(final_strehl_mean=decision["strehl_avg"], verdict=decision["verdict"],
                     complete=avail["complete"], updates=avail["updates"],

@@ -7,7 +7,9 @@ learned), and the issue allows them to stop there. A sweep with an :class:`Early
 trains in chunks of ``chunk_steps``; after each chunk every run still training is checked, and
 a run whose verdict is clear is recorded as decided in ``RUN_DIR/early_stop.json`` and trained
 no further. Its checkpoint stays, so ``wavefront-rl sweep NAME --no-early-stop`` resumes it to
-its full length (its learning-rate schedule was always that of the full length).
+its full length (its learning-rate schedule was always that of the full length); a committed
+result keeps no checkpoint, and such a run trains again from update 0 (the sweep says so). A
+run trained on to its end is judged on its end, its early verdict kept only as a record.
 
 The rule reads the benchmark SR (``bench_strehl_mean`` of ``metrics.csv``, mean over seeds)
 averaged over the last ``window`` updates, ``SR_avg``, at ``s`` steps per seed:
@@ -193,13 +195,14 @@ def check_run(run_dir, rule: EarlyStopRule) -> Optional[dict]:
 
 
 def run_verdict(run_dir, threshold: float = 0.95) -> Optional[str]:
-    """``"OK"`` / ``"X"`` of a run: its recorded early verdict, else, once complete, whether
-    its final mean benchmark SR (``summary.json``) exceeds ``threshold``; ``None`` while it is
-    neither (not trained, training, or unreadable)."""
-    decision = read_decision(run_dir)
-    if decision is not None:
-        return decision["verdict"]
+    """``"OK"`` / ``"X"`` of a run: once complete, whether its final mean benchmark SR
+    (``summary.json``) exceeds ``threshold`` (also for a run trained on past an early verdict
+    with ``--no-early-stop``), else its recorded early verdict; ``None`` while it is neither
+    (not trained, training, or unreadable)."""
     summary = load_json(Path(run_dir) / "summary.json")
+    decision = read_decision(run_dir)
+    if decision is not None and (summary or {}).get("complete") is not True:
+        return decision["verdict"]
     if summary is None:
         return None
     across = summary.get("final_benchmark_strehl_across_seeds") or {}

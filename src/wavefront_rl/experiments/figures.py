@@ -567,11 +567,11 @@ def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTH
                     continue
                 sr = run.final()
                 decision = read_decision(run.path)
-                if decision is not None:  # stopped once its verdict was clear (early_stop.py)
+                if run.complete:  # judged on its end, also when trained on past an early verdict
+                    row["cells"][n] = (sr, "OK" if sr > TABLE_OK_SR else "X")
+                elif decision is not None:  # stopped once its verdict was clear (early_stop.py)
                     row["cells"][n] = (decision["strehl_avg"], decision["verdict"])
                     row["stopped_early"][n] = decision["timesteps"]
-                elif run.complete:
-                    row["cells"][n] = (sr, "OK" if sr > TABLE_OK_SR else "X")
                 else:
                     row["cells"][n] = (sr, "running")
     return [rows[k] for k in sorted(rows)]

@@ -404,6 +404,14 @@ def run_sweep(name, output: Path | str = "results", seeds=None, total_steps=None
           + (f"{count['waiting']} not needed yet, " if count["waiting"] else "")
           + f"{len(planned) - sum(count.values())} to train in {len(programs)} program(s) -> {output}",
           file=sys.stderr)
+    if rule is None and sweep.early_stop is not None:
+        from .early_stop import read_decision
+
+        # a decided run keeps no checkpoint once committed: without one it cannot resume
+        for p in planned:
+            if p.status == "new" and read_decision(p.run_dir) is not None:
+                print(f"sweep {sweep.name}: {p.run.name} was stopped early and has no checkpoint; "
+                      "--no-early-stop trains it again from update 0", file=sys.stderr)
     t0 = time.perf_counter()
     while programs:
         from .executors import run_programs
