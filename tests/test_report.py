@@ -14,6 +14,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from wavefront_rl.cli import main
 from wavefront_rl.experiments import figures as fg
@@ -58,7 +59,8 @@ def test_report_of_the_fixture(tmp_path):
     assert by_id["crossover"] == ("crossover at SNR 17.8", "reproduced")
     assert by_id["rms_lower"][1].startswith("not run yet (rms_generalisation/rms_generalisation.json: "
                                             "missing runs: rms_lambda6, rms_lambda3")
-    assert by_id["pv_rule"][1].startswith("not run yet (table cells missing")
+    # one row against the rule decides the table claim, its other rows still open
+    assert by_id["pv_rule"][1].startswith("not reproduced (40 nm: 1 vs 2; 1 seed per cell; still open: ")
     # every linked figure exists, relative to the Markdown file
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert links and all(not Path(p).is_absolute() for p in links)
@@ -220,3 +222,32 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
                          "0.8600, with 10 0.9000")
     assert "figures/reproduction/5_3_longer_episodes.png" in md
     assert (tmp_path / "docs" / "figures" / "reproduction" / "5_3_longer_episodes.png").stat().st_size > 10_000
+
+
+def test_pv_rule_is_decided_once_the_rules_own_length_fails(tmp_path):
+    """A table row whose rule length is X answers longer than the rule whatever its open cells
+    give: the claim is not reproduced already, the open rows named; with that row still open
+    and its rule length untested, the claim waits."""
+    from wavefront_rl.experiments.report import _pv_rule, NotRunYet
+
+    def row(rms, rule, verdicts):
+        return {"rms_nm": rms, "histogram": [1], "wrappings_of_max_pv": rule - 1,
+                "min_episode_length_paper_rule": rule,
+                "cells": [{"episode_length": n, "run": f"pv_rms{rms:g}_length{n}",
+                           "final_strehl_mean": {"OK": 0.97, "X": 0.6}.get(verdicts.get(n)),
+                           "verdict": verdicts.get(n)} for n in range(1, 11)]}
+
+    def write(rows):
+        folder = tmp_path / "sweeps" / "pv_table"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "pv_wrappings.json").write_text(json.dumps(
+            {"analysis": "pv_wrappings", "status": "ok", "per_rms": rows}))
+        return Results(tmp_path)
+
+    res = write([row(35.0, 1, {1: "OK"}), row(115.0, 3, {2: "X"}), row(155.0, 4, {3: "X", 4: "X", 5: "X"})])
+    text, verdict = _pv_rule(res)
+    assert text.startswith("35 nm: 1 (rule 1); 75 nm: ? (rule ?); 115 nm: ? (rule 3); 155 nm: >5 so far (rule 4)")
+    assert verdict == "not reproduced (155 nm: >5 vs 4; 1 seed per cell; still open: 75 nm, 115 nm)"
+    res = write([row(35.0, 1, {1: "OK"}), row(155.0, 4, {3: "X"})])
+    with pytest.raises(NotRunYet, match="table cells missing at 75 nm, 115 nm, 155 nm"):
+        _pv_rule(res)

@@ -297,12 +297,19 @@ def _pv_rule(res: Results):
     for r in rows:
         ours, decided, status = _min_ok_length(r)
         rule = r["paper_min_length"]
-        parts.append(f"{r['rms_nm']:g} nm: {ours if ours is not None else ('>10' if decided else '?')} "
-                     f"(rule {rule if rule is not None else '?'}"
+        x_lengths = sorted(n for n, (_, v) in r["cells"].items() if v == "X")
+        # the rule's own length failed: the row's answer is longer than the rule whatever its
+        # open cells give (a longer episode taken to do no worse), so the rule is already wrong
+        rule_failed = not decided and rule is not None and rule in x_lengths
+        shown = (ours if ours is not None else '>10' if decided
+                 else f">{max(x_lengths)} so far" if rule_failed else '?')
+        parts.append(f"{r['rms_nm']:g} nm: {shown} (rule {rule if rule is not None else '?'}"
                      + (", not monotone in length" if status == "not monotone" else "") + ")")
         n_tested = sum(v in ("OK", "X") for _, v in r["cells"].values())
         tested, untested = tested + n_tested, untested + len(fg.TABLE_LENGTHS) - n_tested
-        if not decided or rule is None:
+        if rule_failed:
+            wrong.append(f"{r['rms_nm']:g} nm: >{max(x_lengths)} vs {rule}")
+        elif not decided or rule is None:
             pending.append(f"{r['rms_nm']:g} nm")
         elif ours != rule:
             wrong.append(f"{r['rms_nm']:g} nm: {ours or '>10'} vs {rule}")
@@ -312,8 +319,10 @@ def _pv_rule(res: Results):
     if untested and not pending:
         notes.append(f"{tested} cells tested, {untested} not: a longer episode taken to do no "
                      "worse, as the paper's N/T cells")
+    if pending and wrong:  # one row against the rule decides the claim
+        notes.append(f"still open: {', '.join(pending)}")
     text = "; ".join(parts) + f" ({'; '.join(notes)})"
-    if pending:
+    if pending and not wrong:
         raise NotRunYet(f"table cells missing at {', '.join(pending)}", text)
     return text, verdict(not wrong, "; ".join(wrong), notes)
 
