@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from wavefront_rl.agents import ppo
 from wavefront_rl.env import core

@@ -9,7 +9,6 @@ from scipy import stats
 from wavefront_rl.env.core import sample_screen
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.optics.aberrations import mode_bounds_nm, power_law_variance, sample_aberrations
-from wavefront_rl.optics.instrument import make_instrument, pupil_polar
 from wavefront_rl.optics.noise import (
     GAUSSIAN_THRESHOLD,
     add_detector_noise,

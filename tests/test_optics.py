@@ -20,7 +20,7 @@ from wavefront_rl.optics.instrument import (
 )
 from wavefront_rl.optics.mft import mft_blocks, mft_intensity, mft_matrix
 from wavefront_rl.optics.trig import sincos
-from wavefront_rl.optics.zernike import gram_matrix, noll_to_nm, zernike_basis
+from wavefront_rl.optics.zernike import gram_matrix, noll_to_nm
 
 N_DEFAULT = EnvParams().n_pupil
 
