@@ -496,14 +496,13 @@ def _near_limit(res: Results):
     text = f"{_v(v, run)} vs limit {which} {limit:.4f}"
     # Whether the distance is the policy or its four steps: the same agents run for longer on
     # fresh screens, against those screens' own limit (the verdict stays on the benchmark).
-    rec, data = _longer_record(res, "uncontrolled_modes", "uncontrolled_modes")
-    steps = _step_means(rec) if rec is not None else {}
+    rec, _ = _longer_record(res, "uncontrolled_modes", "uncontrolled_modes")
     n = rec.get("trained_length") if rec is not None else None
-    if steps and n in steps and isinstance(rec.get("limit_strehl"), dict) and "mean" in rec["limit_strehl"]:
-        last = max(steps)
-        text += (f"; run for {last} steps on {data.get('n_screens')} fresh screens (`longer_episodes`): "
-                 f"{steps[n]:.4f} after step {n}, {steps[last]:.4f} after step {last}, against "
-                 f"those screens' limit mean {rec['limit_strehl']['mean']:.4f}")
+    limit_there = rec.get("limit_strehl") if rec is not None else None
+    if n is not None and isinstance(limit_there, dict) and "mean" in limit_there:
+        steps = _steps_text(res, "uncontrolled_modes", "uncontrolled_modes", (n,))
+        if steps:
+            text += f"{steps}, against those screens' limit mean {limit_there['mean']:.4f}"
     return text, verdict(d >= -0.03, f"{d:+.4f} from the limit", _notes(run))
 
 
