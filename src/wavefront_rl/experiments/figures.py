@@ -616,17 +616,26 @@ def _plot_run(ax, run: RunData, label: str, color=None):
     return line
 
 
+def _strehl_axes(ax, xlabel: str, ylabel: str, title: str, title_size: float = 10,
+                 x_from_zero: bool = True):
+    """The axes every Strehl-ratio figure shares: SR from 0 to 1.02, grid, legend at the lower
+    right (where a rising curve leaves room)."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.02)
+    if x_from_zero:
+        ax.set_xlim(left=0)
+    ax.grid(alpha=0.3, which="both")
+    ax.set_title(title, fontsize=title_size)
+    ax.legend(loc="lower right", fontsize=8)
+
+
 def _curve_axes(ax, title: str):
     from matplotlib.ticker import FuncFormatter
 
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e6:g}"))
-    ax.set_xlabel("training time steps (millions)")
-    ax.set_ylabel("mean end-of-episode Strehl ratio (benchmark)")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlim(left=0)
-    ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=10)
-    ax.legend(loc="lower right", fontsize=8)
+    _strehl_axes(ax, "training time steps (millions)", "mean end-of-episode Strehl ratio (benchmark)",
+                 title)
 
 
 def learning_curves(results_dir, runs, path, title: str = "", optimal: Optional[float] = 1.0) -> Optional[Path]:
@@ -709,12 +718,9 @@ def sr_vs_snr(snr_json, path) -> Optional[Path]:
         ax.axvline(c, color="0.3", ls=":", lw=1, label=f"crossover SNR {c:.3g} (paper about 20)")
     ax.axhline(1.0, color="red", ls="--", lw=1, label="optimal")
     ax.set_xscale("log")
-    ax.set_xlabel("test SNR (peak pixel, no aberration)")
-    ax.set_ylabel("mean end-of-episode Strehl ratio")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3, which="both")
-    ax.set_title("Generalisation to other noise levels (error bars: 25-75 % of episodes)", fontsize=10)
-    ax.legend(loc="lower right", fontsize=8)
+    _strehl_axes(ax, "test SNR (peak pixel, no aberration)", "mean end-of-episode Strehl ratio",
+                 "Generalisation to other noise levels (error bars: 25-75 % of episodes)",
+                 x_from_zero=False)
     return _save(fig, path)
 
 
@@ -764,13 +770,8 @@ def per_step_curves(longer_json, path, relabel: Optional[dict] = None,
             ax.axhline(limit, color=line.get_color(), ls=":", lw=1.2,
                        label=f"limit of the same screens (controllable modes removed): {limit:.3f}")
     ax.axhline(1.0, color="red", ls="--", lw=1)
-    ax.set_xlabel("step of the test episode (0: before correction)")
-    ax.set_ylabel("mean Strehl ratio after the step (noise-free)")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlim(left=0)
-    ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=9)
-    ax.legend(loc="lower right", fontsize=8)
+    _strehl_axes(ax, "step of the test episode (0: before correction)",
+                 "mean Strehl ratio after the step (noise-free)", title, title_size=9)
     return _save(fig, path)
 
 
