@@ -251,3 +251,19 @@ def test_pv_rule_is_decided_once_the_rules_own_length_fails(tmp_path):
     res = write([row(35.0, 1, {1: "OK"}), row(155.0, 4, {3: "X"})])
     with pytest.raises(NotRunYet, match="table cells missing at 75 nm, 115 nm, 155 nm"):
         _pv_rule(res)
+
+
+def test_snr_test_caption_compares_the_drawn_agent_with_the_better_fixed_one():
+    from wavefront_rl.experiments.report import _snr_test_caption
+
+    def run(*means):
+        return {"label": "x", "results": [{"snr": s, "strehl": {"mean": m}}
+                                          for s, m in zip((10.0, 100.0), means)]}
+
+    data = {"runs": {"reference": run(0.60, 0.99), "snr_10": run(0.80, 0.93)}}
+    assert _snr_test_caption(data).endswith("is not on disk yet.")
+    data["runs"]["snr_drawn"] = run(0.78, 0.985)
+    text = _snr_test_caption(data)
+    # the better fixed agent is snr_10 at SNR 10 and the reference at SNR 100
+    assert "SNR 10: 0.780 (-0.020); SNR 100: 0.985 (-0.005)." in text
+    assert _snr_test_caption(None).endswith("(paper Fig. snr_test).")

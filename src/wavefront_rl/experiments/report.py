@@ -682,9 +682,33 @@ def _figures_5_5(res, d):
          "Learning curves for training SNRs from 10 to no noise (paper Fig. snr_training)."),
         (lambda: fg.observation_examples(pix, d / "5_5_observations.png"),
          "Observations of one screen at SNR 10, 30, 100, 300, 1000 (paper Fig. snr_examples)."),
-        (lambda: fg.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"),
-         "SR against the test SNR for agents trained at SNR 100, 10 and drawn (paper Fig. snr_test)."),
+        (lambda: fg.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"), _snr_test_caption(gen)),
     ]
+
+
+def _snr_test_caption(data: Optional[dict]) -> str:
+    """The SR-against-SNR figure's caption, with what the agent trained on drawn SNRs gives at
+    each test SNR against the better of the two fixed-SNR agents there (the paper's future work)."""
+    text = "SR against the test SNR for agents trained at SNR 100, 10 and drawn (paper Fig. snr_test)."
+    try:
+        series = fg.snr_generalisation_series(data) if data else {}
+    except Unreadable:
+        return text
+    fixed = [series[n] for n in ("reference", "snr_10") if n in series]
+    if not fixed:
+        return text
+    if "snr_drawn" not in series:
+        return text + " The agent trained with the SNR drawn per episode is not on disk yet."
+    best: dict = {}
+    for s in fixed:
+        for x, st in s["points"]:
+            if "mean" in st:
+                best[x] = max(best.get(x, -np.inf), st["mean"])
+    rows = [f"SNR {x:g}: {st['mean']:.3f} ({st['mean'] - best[x]:+.3f})"
+            for x, st in series["snr_drawn"]["points"] if x in best and "mean" in st and np.isfinite(x)]
+    return (text + " Beyond the paper (its future work): the agent trained with the SNR drawn "
+            "log-uniformly in 10-1000 per episode; its mean SR at each test SNR and, in brackets, its "
+            "difference from the better of the two fixed-SNR agents at that SNR: " + "; ".join(rows) + ".")
 
 
 def _figures_5_6(res, d):
