@@ -144,7 +144,7 @@ def test_snr_generalisation_end_to_end(tmp_path):
     assert sr4["strehl"]["mean"] == pytest.approx(four[-1], abs=1e-5) and sr4["screen_std"] > 0
     with pytest.raises(ConfigError, match="n_steps must be an integer >= 1"):
         analyses.longer_episodes(tmp_path, n_steps=0)
-    with pytest.raises(ConfigError, match="longer_episodes is not defined for sweep 'snr'"):
-        analyses.compute_analysis("longer_episodes", tmp_path, quick=True, sweep_name="snr")
+    with pytest.raises(ConfigError, match="longer_episodes is not defined for sweep 'pv_table'"):
+        analyses.compute_analysis("longer_episodes", tmp_path, quick=True, sweep_name="pv_table")
     analyses.write_analysis(longer, tmp_path / "longer.json")
     assert _read_strict(tmp_path / "longer.json")["runs"]["reference"]["trained_length"] == 4

@@ -267,3 +267,36 @@ def test_snr_test_caption_compares_the_drawn_agent_with_the_better_fixed_one():
     # the better fixed agent is snr_10 at SNR 10 and the reference at SNR 100
     assert "SNR 10: 0.780 (-0.020); SNR 100: 0.985 (-0.005)." in text
     assert _snr_test_caption(None).endswith("(paper Fig. snr_test).")
+
+
+def test_snr_order_reads_the_benchmark_and_adds_the_fresh_screens(tmp_path):
+    """With every training SNR complete, the order claim is judged on the benchmark (a fall of
+    0.01 from SNR 300 to 1000 is beyond its 0.005 and fails it); the fresh-screen SR at each
+    agent's trained length (``snr/longer_episodes.json``) is added to the text, not judged;
+    section 5.5 draws the per-step figure."""
+    root = tmp_path / "results"
+    shutil.copytree(FIXTURE, root)
+    bench = {"snr_10": 0.80, "snr_30": 0.95, "snr_300": 0.99, "snr_1000": 0.98, "snr_none": 0.992}
+    for name, v in bench.items():
+        _fake_run(root, name, [v] * 40)
+    fresh = {"snr_10": 0.81, "snr_30": 0.96, "reference": 0.9901, "snr_300": 0.9921,
+             "snr_1000": 0.9925, "snr_none": 0.993}
+    runs = {name: {"label": name, "trained_length": 4, "trained_rms_nm": 125.0, "strehl_initial_mean": 0.14,
+                   "strehl_per_step": [{"step": i + 1, "strehl": {"mean": v - 0.1 * (3 - i) if i < 3 else v}}
+                                       for i in range(8)]}
+            for name, v in fresh.items()}
+    (root / "sweeps" / "snr" / "longer_episodes.json").write_text(json.dumps(
+        {"analysis": "longer_episodes", "status": "missing runs", "n_steps": 8, "n_screens": 1000,
+         "runs": runs}))
+    md = build_report(root, tmp_path / "docs" / "reproduction.md").read_text()
+    ours, verdict = _rows(md)[next(c for c in CLAIMS if c.id == "snr_order").text]
+    assert verdict.startswith("not reproduced (SNR 1000 -0.0100 from SNR 300")
+    assert ours.endswith("; on the 1000 fresh screens of `longer_episodes`, after the trained number of "
+                         "steps: 10: 0.8100, 30: 0.9600, 100: 0.9901, 300: 0.9921, 1000: 0.9925, "
+                         "no noise: 0.9930")
+    assert "figures/reproduction/5_5_longer_episodes.png" in md
+    # without the analysis, the text is the benchmark's alone
+    (root / "sweeps" / "snr" / "longer_episodes.json").unlink()
+    ours, _ = _rows(build_report(root, tmp_path / "docs" / "reproduction.md").read_text())[
+        next(c for c in CLAIMS if c.id == "snr_order").text]
+    assert "fresh screens" not in ours

@@ -273,7 +273,10 @@ def _evaluate_runs(output, sweep_name: str, run_names, conditions, n_screens: in
 #: Steps of the ``longer_episodes`` test episode per sweep (``None``: the longest trained + 1).
 #: ``n_modes``: 12, past the longest trained 36-mode episode (10), so that the 4-step 36-mode
 #: agent shows whether more corrections, not more training, is what it lacks (paper 5.3).
-LONGER_EPISODE_STEPS = {"episode_length": None, "n_modes": 12, "uncontrolled_modes": 8}
+#: ``snr``: 8, twice the trained length, so that an agent trained on noisier images shows whether
+#: more corrections make up for them; its step-4 record is also each training SNR on 1000 fresh
+#: screens, a second measure of the order the paper claims (5.5) beside the 100 of the benchmark.
+LONGER_EPISODE_STEPS = {"episode_length": None, "n_modes": 12, "uncontrolled_modes": 8, "snr": 8}
 
 
 def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000, seed: int = 0,
@@ -301,8 +304,9 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         Steps per test episode, default the longest trained length plus one (6 for
         ``episode_length``).
     n_screens : int
-        Fresh test screens at each run's own RMS (``small_aberrations``: 50 nm), the same
-        screens and noise for every agent and seed (:func:`end_of_episode`).
+        Fresh test screens at each run's own RMS (``small_aberrations``: 50 nm) and images at
+        its own SNR (``snr_drawn``: drawn per episode as in its training), the same screens and
+        noise keys for every agent and seed (:func:`end_of_episode`).
     seed : int
         Seed of the test screens and noise.
     require_complete : bool
@@ -334,7 +338,7 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         raise ConfigError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     out = _header("longer_episodes",
                   f"The agents of sweep {sweep_name}, each run for n_steps steps on fresh screens "
-                  "at its own RMS (trained DM scale kept): noise-free SR after every step.",
+                  "at its own RMS and SNR (trained DM scale kept): noise-free SR after every step.",
                   sweep=sweep_name, n_steps=int(n_steps), n_screens=int(n_screens), seed=int(seed),
                   units={"strehl": "Strehl ratio (noise-free)", "trained_rms_nm": "nm RMS"})
     out["runs"] = {}

@@ -443,6 +443,19 @@ def _snr_order(res: Results):
     bad = [f"SNR {names[i + 1][1]} {vals[i + 1] - vals[i]:+.4f} from SNR {names[i][1]}"
            for i in range(len(vals) - 1) if vals[i + 1] < vals[i] - 0.005]
     text = ", ".join(f"{s}: {v:.4f}" for (_, s), v in zip(names, vals)) + f" ({f['snr_10'][1].describe()})"
+    # A second measure beside the 100 benchmark screens: the same agents on 1000 fresh screens,
+    # each at its own SNR and trained length (the verdict stays on the benchmark).
+    fresh = []
+    for name, snr in names:
+        rec, data = _longer_record(res, "snr", name)
+        steps = _step_means(rec) if rec is not None else {}
+        n = rec.get("trained_length") if rec is not None else None
+        if n not in steps:
+            break
+        fresh.append(f"{snr}: {steps[n]:.4f}")
+    else:
+        text += (f"; on the {data.get('n_screens')} fresh screens of `longer_episodes`, after the "
+                 "trained number of steps: " + ", ".join(fresh))
     return text, verdict(not bad, "; ".join(bad), _notes(*(r for _, r in f.values())))
 
 
@@ -676,6 +689,7 @@ def _figures_5_5(res, d):
     curves = _labels("snr", {"reference": "SNR 100 (reference)"}, skip=("snr_drawn",))
     pix = fg.read_analysis(res.root, "snr", "pixel_snr", partial=True)[0]
     gen = fg.read_analysis(res.root, "snr", "snr_generalisation", partial=True)[0]
+    longer = fg.read_analysis(res.root, "snr", "longer_episodes", partial=True)[0]
     return [
         (lambda: fg.learning_curves(res.root, curves + [("snr_drawn", "SNR drawn in 10-1000")],
                             d / "5_5_snr_training.png", "Training SNR (Strehl read before the noise)"),
@@ -683,6 +697,13 @@ def _figures_5_5(res, d):
         (lambda: fg.observation_examples(pix, d / "5_5_observations.png"),
          "Observations of one screen at SNR 10, 30, 100, 300, 1000 (paper Fig. snr_examples)."),
         (lambda: fg.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"), _snr_test_caption(gen)),
+        (lambda: fg.per_step_curves(longer, d / "5_5_longer_episodes.png",
+                                    {"reference": "SNR 100 (reference)"},
+                                    "Agents of 5.5 run for 8 steps at their own SNR (trained for 4, ringed)"),
+         "Beyond the paper: each training-SNR agent run for "
+         f"{(longer or {}).get('n_steps', 'more')} steps on {(longer or {}).get('n_screens', 'fresh')} "
+         "fresh screens at its own SNR (analysis `longer_episodes`): whether more corrections make "
+         "up for noisier images."),
     ]
 
 

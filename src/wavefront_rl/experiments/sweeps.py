@@ -25,7 +25,8 @@ The sweeps (paper section in brackets):
 * ``rms_generalisation`` (5.4): agents trained at lambda/4 (DM scale covering lambda/3),
   lambda/6 and lambda/3 (DM scale covering lambda/2), tested at five RMS values.
 * ``snr`` (5.5): training at SNR 10 to 1000 and noise-free; an agent with the SNR drawn per
-  episode (log-uniform 10-1000); agents tested over a range of SNRs.
+  episode (log-uniform 10-1000); agents tested over a range of SNRs; each agent then run for
+  8 steps at its own SNR (analysis ``longer_episodes``, beyond the paper).
 * ``uncontrolled_modes`` (5.6): 27 aberrated modes, 21 controlled.
 """
 
@@ -266,7 +267,8 @@ SWEEPS: dict[str, Sweep] = {s.name: s for s in (
            SweepRun("snr_1000", ("snr=1000.0",), label="SNR 1000"),
            SweepRun("snr_none", ("snr=none",), label="noise-free"),
            SweepRun("snr_drawn", ("snr=10.0", "snr_max=1000.0"), label="SNR drawn in 10-1000")),
-          analyses=("pixel_snr", "snr_generalisation"), select=in_stages(("reference", "snr_10"))),
+          analyses=("pixel_snr", "snr_generalisation", "longer_episodes"),
+          select=in_stages(("reference", "snr_10"))),
     Sweep("uncontrolled_modes", "5.6", "27 aberrated modes, 21 controlled, the first 21 at 125 "
           "nm (about 135 nm in all), against the limit of the benchmark screens with their first "
           "21 modes removed (paper: median 0.72).",
