@@ -114,6 +114,25 @@ def test_swept_episode_length_and_drawn_snr_train():
     assert snr.min() >= 10.0 and snr.max() <= 1000.0 and snr.std() > 10.0
 
 
+def test_a_drawn_snr_run_is_benchmarked_at_its_lower_bound():
+    """The benchmark is fixed screens and noise: a run whose SNR is drawn per episode is scored
+    at its lowest SNR (``snr``), the same number as a fixed-SNR run there, not at a drawn one."""
+    from wavefront_rl.env.benchmark import benchmark_metrics
+
+    w = 2.0 * jax.random.normal(jax.random.PRNGKey(3), (ENV.observation_size, ENV.n_actuators))
+
+    def act(obs):  # a policy that reads the images, so that the noise level shows
+        return jax.numpy.tanh(obs @ w)
+
+    keys = ("bench_strehl_mean", "bench_strehl_measured_mean")
+    fixed, drawn, high = ({k: float(m[k]) for k in keys} for m in (
+        benchmark_metrics(act, ENV.replace(snr=snr, snr_max=snr_max))
+        for snr, snr_max in ((10.0, None), (10.0, 1000.0), (1000.0, None))))
+    assert drawn == pytest.approx(fixed, abs=1e-6)
+    # and the score does depend on the SNR (0.203 at SNR 10 against 0.177 at 1000 here)
+    assert abs(high["bench_strehl_mean"] - fixed["bench_strehl_mean"]) > 0.01
+
+
 def test_members_must_share_structure():
     with pytest.raises(ValueError, match="n_modes"):
         ppo.init([0, 1], [ENV, ENV.replace(n_modes=4)], CFG)

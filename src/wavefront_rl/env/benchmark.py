@@ -2,6 +2,10 @@
 
 Every run is scored on the same screens (paper, section 5.1). The screens depend only on the
 seed and on the aberration parameters of ``EnvParams`` (modes, RMS, exponent, wavelength, cap).
+The SNR is fixed too: a run whose SNR is drawn per episode (``snr_max`` set) is scored at its
+lowest SNR, ``snr`` (:func:`~wavefront_rl.env.core.reset_to`'s default), so that its curve reads
+against that of a fixed-SNR run there; its score over the range is the ``snr_generalisation``
+analysis (:mod:`wavefront_rl.experiments.analyses`).
 JAX's threefry generator makes the random draws identical on every machine and JAX >= 0.5;
 the screens computed from them may differ in the last float32 bits (1-3 ulp between JAX 0.5
 and 0.10). ``tests/test_golden.py`` pins both.
@@ -175,7 +179,9 @@ def benchmark_metrics(act, params: EnvParams, horizon: int | None = None) -> dic
     Every call sees the same noise realisation (:func:`episode_noise_keys` of the benchmark
     noise key). With host-number ``params`` the screens are compiled-in constants; with traced
     numbers (a sweep) they are drawn inside the program from the same key, so they follow the
-    member's RMS and exponent (equal to float32 rounding). ``horizon``: see :func:`run_episode`.
+    member's RMS and exponent (equal to float32 rounding). With ``params.snr_max`` set, every
+    screen is observed at ``params.snr``, the lowest SNR of the drawn range (see the module
+    docstring). ``horizon``: see :func:`run_episode`.
 
     Returns
     -------

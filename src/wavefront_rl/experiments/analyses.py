@@ -305,7 +305,7 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         ``episode_length``).
     n_screens : int
         Fresh test screens at each run's own RMS (``small_aberrations``: 50 nm) and images at
-        its own SNR (``snr_drawn``: drawn per episode as in its training), the same screens and
+        its own SNR (``snr_drawn``: its lowest, 10, as on the benchmark), the same screens and
         noise keys for every agent and seed (:func:`end_of_episode`).
     seed : int
         Seed of the test screens and noise.

@@ -691,14 +691,18 @@ def _figures_5_5(res, d):
     gen = fg.read_analysis(res.root, "snr", "snr_generalisation", partial=True)[0]
     longer = fg.read_analysis(res.root, "snr", "longer_episodes", partial=True)[0]
     return [
-        (lambda: fg.learning_curves(res.root, curves + [("snr_drawn", "SNR drawn in 10-1000")],
+        (lambda: fg.learning_curves(res.root, curves + [("snr_drawn", "SNR drawn in 10-1000 "
+                                                                      "(benchmark at SNR 10)")],
                             d / "5_5_snr_training.png", "Training SNR (Strehl read before the noise)"),
-         "Learning curves for training SNRs from 10 to no noise (paper Fig. snr_training)."),
+         "Learning curves for training SNRs from 10 to no noise (paper Fig. snr_training), and of "
+         "the agent trained with the SNR drawn per episode, whose benchmark is read at the lowest "
+         "SNR of its range (10)."),
         (lambda: fg.observation_examples(pix, d / "5_5_observations.png"),
          "Observations of one screen at SNR 10, 30, 100, 300, 1000 (paper Fig. snr_examples)."),
         (lambda: fg.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"), _snr_test_caption(gen)),
         (lambda: fg.per_step_curves(longer, d / "5_5_longer_episodes.png",
-                                    {"reference": "SNR 100 (reference)"},
+                                    {"reference": "SNR 100 (reference)",
+                                     "snr_drawn": "SNR drawn in 10-1000, tested at 10"},
                                     "Agents of 5.5 run for 8 steps at their own SNR (trained for 4, ringed)"),
          "Beyond the paper: each training-SNR agent run for "
          f"{(longer or {}).get('n_steps', 'more')} steps on {(longer or {}).get('n_screens', 'fresh')} "
