@@ -169,10 +169,11 @@ def _step_means(rec: dict) -> dict:
             if isinstance(s, dict) and isinstance(s.get("strehl"), dict) and "mean" in s["strehl"]}
 
 
-def _fresh_screens(res: Results, run_name: str) -> Optional[dict]:
-    """The ``longer_episodes`` record of ``run_name`` at its trained length (fresh screens, with
-    their number as ``n_screens``), or ``None`` when that analysis is not on disk."""
-    rec, data = _longer_record(res, "episode_length", run_name)
+def _fresh_screens(res: Results, run_name: str, sweep: str = "episode_length") -> Optional[dict]:
+    """The ``longer_episodes`` record of ``run_name`` (in ``sweep``'s analysis) at its trained
+    length (fresh screens, with their number as ``n_screens``), or ``None`` when that analysis
+    is not on disk."""
+    rec, data = _longer_record(res, sweep, run_name)
     if rec is None:
         return None
     step = next((s for s in rec.get("strehl_per_step") or []
@@ -445,17 +446,11 @@ def _snr_order(res: Results):
     text = ", ".join(f"{s}: {v:.4f}" for (_, s), v in zip(names, vals)) + f" ({f['snr_10'][1].describe()})"
     # A second measure beside the 100 benchmark screens: the same agents on 1000 fresh screens,
     # each at its own SNR and trained length (the verdict stays on the benchmark).
-    fresh = []
-    for name, snr in names:
-        rec, data = _longer_record(res, "snr", name)
-        steps = _step_means(rec) if rec is not None else {}
-        n = rec.get("trained_length") if rec is not None else None
-        if n not in steps:
-            break
-        fresh.append(f"{snr}: {steps[n]:.4f}")
-    else:
-        text += (f"; on the {data.get('n_screens')} fresh screens of `longer_episodes`, after the "
-                 "trained number of steps: " + ", ".join(fresh))
+    fresh = [_fresh_screens(res, name, "snr") for name, _ in names]
+    if all(r is not None and "mean" in (r.get("strehl") or {}) for r in fresh):
+        text += (f"; on the {fresh[0]['n_screens']} fresh screens of `longer_episodes`, after the "
+                 "trained number of steps: "
+                 + ", ".join(f"{snr}: {r['strehl']['mean']:.4f}" for (_, snr), r in zip(names, fresh)))
     return text, verdict(not bad, "; ".join(bad), _notes(*(r for _, r in f.values())))
 
 
