@@ -142,6 +142,13 @@ def test_snr_generalisation_end_to_end(tmp_path):
                                four, atol=1e-5)
     sr4 = rec["strehl_per_step"][3]
     assert sr4["strehl"]["mean"] == pytest.approx(four[-1], abs=1e-5) and sr4["screen_std"] > 0
+    # the wrapped end states are counted on the same residuals as evaluate_policy's
+    wrap4 = evaluate_policy(policy, n_screens=8, seed=0)["wrapping"]
+    assert sr4["wrapped_screens"] == pytest.approx(wrap4["wrapped_screens"])
+    assert sr4["half_wave_screens"] == pytest.approx(wrap4["half_wave_screens"])
+    for step in rec["strehl_per_step"]:
+        assert 0.0 <= step["wrapped_screens"] <= 1.0 and 0.0 <= step["half_wave_screens"] <= 1.0
+        assert (step["strehl_wrapped_mean"] is None) == (step["wrapped_screens"] == 0.0)
     with pytest.raises(ConfigError, match="n_steps must be an integer >= 1"):
         analyses.longer_episodes(tmp_path, n_steps=0)
     with pytest.raises(ConfigError, match="longer_episodes is not defined for sweep 'pv_table'"):

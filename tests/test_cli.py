@@ -6,7 +6,10 @@ The tests that only read a finished run share one training (the session fixture 
 """
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -113,6 +116,20 @@ def test_bad_input_one_line_errors(tiny_run, tmp_path, capsys):
     assert "corrupt" in capsys.readouterr().err
     assert main(["train", "--resume", str(tmp_path), "--no-progress"]) == 2
     assert "not a wavefront-rl run directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args", [["sweep", "--list"], ["sweep", "reference", "--dry-run", "--output", "x"]])
+def test_a_closed_pipe_ends_the_command_quietly(args, tmp_path):
+    # `wavefront-rl sweep --list | head`: the reader is gone before the command writes (the
+    # parent closes its end at once, while the child still imports JAX), so every write fails;
+    # with Python's block-buffered stdout, the short dry run's 200 bytes only fail at the flush
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    proc = subprocess.Popen([sys.executable, "-m", "wavefront_rl.cli", *args], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
 def test_override_parsing():

@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 import wavefront_rl  # noqa: F401  (registers the environment)
 from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import benchmark_screens
+from wavefront_rl.env.benchmark import benchmark_screens, classify_wrapping, wrapping_summary
 from wavefront_rl.env.gym_env import ENV_ID, PhaseDiversityEnv
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.optics.instrument import images_peak_units, strehl_from_images
@@ -39,6 +39,53 @@ def test_uncorrectable_remainder_sets_the_strehl():
     expected = np.asarray(strehl_from_images(images_peak_units(params.instrument, remainder)))
     np.testing.assert_allclose(np.asarray(info["strehl"]), expected, atol=1e-5)
     assert np.all(expected < 0.99)  # the 6 extra modes really degrade the image
+
+
+def test_residual_wrapping_matches_numpy_and_tells_wrapped_from_large():
+    params = EnvParams(snr=None, action_scale_nm=400.0)
+    screens = np.asarray(benchmark_screens(params))[:8]
+    # corrected: nothing left, nothing wrapped
+    done = core.residual_wrapping(screens, core.perfect_action(screens, params), params)
+    np.testing.assert_allclose(np.asarray(done["rms_nm"]), 0.0, atol=1e-2)
+    assert np.all(np.asarray(done["wrapped_fraction"]) == 0)
+    # the entrance screens and, on a flat wavefront, 400 nm RMS of defocus on the DM (2.8 waves
+    # peak to valley): against a numpy computation of the same definitions, in float64
+    action = np.zeros((9, params.n_actuators), np.float32)
+    action[8, 2] = 1.0  # Noll 4
+    aberration = np.concatenate([screens, np.zeros((1, params.n_modes), np.float32)])
+    got = {k: np.asarray(v) for k, v in core.residual_wrapping(aberration, action, params).items()}
+    inst = params.instrument
+    res = aberration.astype(np.float64) + action * params.resolved_action_scale_nm
+    inside = inst.aperture > 0.5
+    phase = (res @ inst.basis_rad_per_nm.astype(np.float64))[:, inside.ravel()]
+    phase -= phase.mean(axis=1, keepdims=True)
+    centre = np.angle(np.exp(1j * phase).mean(axis=1, keepdims=True))
+    wrapped = np.angle(np.exp(1j * (phase - centre))) + centre
+    nm = params.wavelength_nm / (2 * np.pi)
+    np.testing.assert_allclose(got["rms_nm"], phase.std(axis=1) * nm, rtol=1e-4)
+    np.testing.assert_allclose(got["wrapped_rms_nm"], wrapped.std(axis=1) * nm, rtol=1e-3)
+    np.testing.assert_allclose(got["wrapped_fraction"], (np.abs(phase - centre) > np.pi).mean(axis=1),
+                               atol=2.0 / inside.sum())
+    # the defocus spreads over several waves: it reaches half a wave but is not wrapped (its
+    # images are far from corrected: the wrapped RMS is above lambda/8); nor are the entrance screens
+    is_wrapped, half_wave = (np.asarray(x) for x in classify_wrapping(got, params.wavelength_nm))
+    assert got["rms_nm"][8] == pytest.approx(400.0, rel=0.05) and half_wave[8] and not is_wrapped[8]
+    assert not is_wrapped.any()
+
+
+def test_wrapping_classification_and_summary():
+    w = {"rms_nm": np.array([120.0, 125.0, 40.0, 130.0]), "wrapped_rms_nm": np.array([40.0, 120.0, 40.0, 70.0]),
+         "wrapped_fraction": np.array([0.03, 0.3, 0.0, 0.05])}
+    # wrapped: at most half the RMS modulo one wave, and at most lambda/8 (62.5 nm) of it
+    wrapped, half_wave = classify_wrapping(w, 500.0)
+    assert list(wrapped) == [True, False, False, False] and list(half_wave) == [True, True, False, True]
+    s = wrapping_summary(wrapped, half_wave, np.array([0.8, 0.2, 0.9, 0.3]))
+    assert s["wrapped_screens"] == 0.25 and s["half_wave_screens"] == 0.75
+    assert s["strehl_wrapped_mean"] == pytest.approx(0.8)
+    assert s["strehl_unwrapped_mean"] == pytest.approx((0.2 + 0.9 + 0.3) / 3)
+    assert s["strehl_half_wave_mean"] == pytest.approx((0.8 + 0.2 + 0.3) / 3)
+    none = wrapping_summary(np.zeros(3, bool), np.zeros(3, bool), np.ones(3))
+    assert none["strehl_wrapped_mean"] is None and none["wrapped_screens"] == 0.0
 
 
 @pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it

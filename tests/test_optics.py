@@ -15,8 +15,10 @@ from wavefront_rl.optics.instrument import (
     images_peak_units,
     make_instrument,
     normalize_channels,
+    phase_wrapping,
     strehl_exact,
     strehl_from_images,
+    wrapped_phase_stats,
 )
 from wavefront_rl.optics.mft import mft_blocks, mft_intensity, mft_matrix
 from wavefront_rl.optics.trig import sincos
@@ -115,6 +117,38 @@ def test_centre_pixel_is_mean_of_exp_i_phi():
     expected = np.abs((p * np.exp(1j * phase)).sum(axis=(1, 2)) / p.sum()) ** 2
     np.testing.assert_allclose(img[:, 0, m, m], expected, rtol=2e-5, atol=2e-7)
     np.testing.assert_allclose(np.asarray(strehl_exact(inst, c)), expected, rtol=2e-5, atol=2e-7)
+
+
+def test_phase_wrapping_of_a_small_wavefront_is_its_rms():
+    # within +-pi everywhere nothing wraps: both RMS equal the coefficient norm, to the
+    # pixelated pupil's non-orthogonality (Gram matrix within 0.05 of the identity, above)
+    params = EnvParams()
+    c = np.asarray(sample_screen(jax.random.PRNGKey(5), params, (16,))) * (30.0 / params.rms_nm)
+    w = {k: np.asarray(v) for k, v in phase_wrapping(params.instrument, c).items()}
+    norm = np.sqrt((c.astype(np.float64) ** 2).sum(axis=1))
+    np.testing.assert_allclose(w["rms_nm"], norm, rtol=0.05)
+    np.testing.assert_allclose(w["wrapped_rms_nm"], w["rms_nm"], rtol=1e-4)
+    assert np.all(w["wrapped_fraction"] == 0)
+
+
+def test_wrapped_phase_stats_see_through_2pi_jumps():
+    # a small phase plus 2 pi on part of the pupil: the images (and exp(i phi)) are those of the
+    # small phase, so its wrapped statistics are; the RMS is not, and the jump's area is counted
+    inst = make_instrument(n_pupil=N_DEFAULT)
+    a = inst.aperture
+    y, x = np.mgrid[-1:1:N_DEFAULT * 1j, -1:1:N_DEFAULT * 1j]
+    small = 0.3 * np.sin(3 * x) * np.cos(2 * y)
+    region = (x > 0.3).astype(np.float64)
+    jumped = small + 2 * np.pi * region
+    s, j = (wrapped_phase_stats(ph, a) for ph in (small, jumped))
+    np.testing.assert_allclose(float(j["wrapped_rms_rad"]), float(s["wrapped_rms_rad"]), rtol=1e-4)
+    assert float(s["wrapped_fraction"]) == 0
+    np.testing.assert_allclose(float(j["wrapped_fraction"]), (a * region).sum() / a.sum(), rtol=1e-6)
+    assert float(j["rms_rad"]) > 5 * float(s["rms_rad"])
+    # Marechal on the wrapped RMS, not on the RMS, gives the Strehl ratio of the jumped phase
+    sr = abs((a * np.exp(1j * jumped)).sum() / a.sum()) ** 2
+    assert abs(np.exp(-float(j["wrapped_rms_rad"]) ** 2) - sr) < 0.01
+    assert np.exp(-float(j["rms_rad"]) ** 2) < 0.01
 
 
 def test_unaberrated_peak_on_axis_and_strehl_never_exceeds_one():

@@ -18,7 +18,9 @@ import pytest
 
 from wavefront_rl.cli import main
 from wavefront_rl.experiments import figures as fg
-from wavefront_rl.experiments.report import CLAIMS, SECTIONS, Results, build_report
+from wavefront_rl.experiments.figures import msteps
+from wavefront_rl.experiments.report import (CLAIMS, MODES_36_SPEED_SR, SECTIONS, Results, _first_reach,
+                                           build_report)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "report_results"
 
@@ -47,6 +49,7 @@ def test_report_of_the_fixture(tmp_path):
     assert ours == "0.9885 (2 seeds, 10 M)"
     assert verdict == "not reproduced (-0.0015 from 0.99; reference: 2 seeds (paper 5))"
     assert by_id["limit"][1] == "reproduced" and by_id["limit"][0].startswith("median 0.730")
+    assert "27-mode RMS: mean 135.1 nm (paper: about 135 nm)" in by_id["limit"][0]
     # not reproduced: 0.79 at 2 M against about 0.9
     assert by_id["ref_2M"][0].startswith("0.7900 at 2 M")
     assert by_id["ref_2M"][1].startswith("not reproduced (-0.1100 from 0.9")
@@ -207,6 +210,8 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
                                                       0.86, 0.87, 0.875], 0.05)},
              "n_modes_36_length_10": {**runs["reference"], "label": "36 modes, 10 steps", "trained_length": 10,
                                       "strehl_per_step": steps([0.3] * 9 + [0.9, 0.91, 0.92], 0.05)}}
+    modes["n_modes_36_length_10"]["strehl_per_step"][9].update(
+        wrapped_screens=0.135, strehl_wrapped_mean=0.7312, strehl_unwrapped_mean=0.9895)
     (root / "sweeps" / "n_modes").mkdir()
     (root / "sweeps" / "n_modes" / "longer_episodes.json").write_text(json.dumps(
         {"analysis": "longer_episodes", "status": "missing runs", "n_steps": 12, "n_screens": 1000,
@@ -218,8 +223,15 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
                     "0.7000 after step 4, 0.8600 after step 10, 0.8750 after step 12")
     assert verdict.startswith("not reproduced (0.9885 > 0.95")
     ours, _ = rows[next(c for c in CLAIMS if c.id == "modes_36_longer").text]
+    # how fast: when the mean first reaches 0.8 (the reference fixture: 0.79 at 2 M, then more)
+    first = _first_reach(fg.read_run(root, "reference"), MODES_36_SPEED_SR)
+    assert first is not None and first > 2e6
+    assert ours.startswith(f"final SR by steps/episode (in brackets: steps to a mean SR of 0.8) "
+                           f"4: 0.9885 ({msteps(first)}), 10: 0.9885 ({msteps(first)}) (2 seeds, 10 M)")
     assert ours.endswith("; both run for 10 steps on fresh screens (`longer_episodes`): trained with 4 "
-                         "0.8600, with 10 0.9000")
+                         "0.8600, with 10 0.9000; with 10 steps, 13.5 % of the screens end wrapped "
+                         "(images of a nearly corrected wavefront, whole waves hiding the rest; mean SR "
+                         "0.731, the others 0.990)")
     assert "figures/reproduction/5_3_longer_episodes.png" in md
     assert (tmp_path / "docs" / "figures" / "reproduction" / "5_3_longer_episodes.png").stat().st_size > 10_000
 

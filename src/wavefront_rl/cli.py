@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -292,19 +293,36 @@ def _evaluate(args) -> int:
         results.append(r)
         print(f"seed {policy.seed}: SR mean {r['strehl']['mean']:.4f} median {r['strehl']['median']:.4f} "
               f"(p25 {r['strehl']['p25']:.4f}, p75 {r['strehl']['p75']:.4f}) on {r['screens']}")
+        print("  " + _wrapping_line(r["wrapping"]))
     out.write_text(json.dumps({"run": str(args.run_dir), "results": results}, indent=2, default=str))
     print(f"wrote {out}")
     return 0
 
 
+def _wrapping_line(w: dict) -> str:
+    """The tail a mean hides, in one line: end states that are wrapped or reach half a wave."""
+    sr = lambda v: "-" if v is None else f"{v:.4f}"
+    return (f"wrapped end states {100 * w['wrapped_screens']:.1f} % (SR {sr(w['strehl_wrapped_mean'])}, "
+            f"others {sr(w['strehl_unwrapped_mean'])}); reaching half a wave "
+            f"{100 * w['half_wave_screens']:.1f} % (SR {sr(w['strehl_half_wave_mean'])})")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"train": _train, "evaluate": _evaluate, "compare": _compare,
+        code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
                 "sweep": _sweep, "report": _report}[args.command](args)
+        sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
+        return code
     except ConfigError as e:
         print(f"wavefront-rl: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader went away (``wavefront-rl sweep --list | head``): stop quietly, as
+        # other Unix tools do. Pointing stdout at /dev/null keeps Python's flush at exit from
+        # raising a second BrokenPipeError (the recipe of the Python signal documentation).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -161,6 +161,51 @@ def summary_stats(x, axis=-1) -> dict:
     return {"mean": jnp.mean(x, axis=axis), "median": p50, "p25": p25, "p75": p75}
 
 
+#: A residual *reaches half a wave* when more than this fraction of the pupil is more than pi
+#: from the mean field's phase (``wrapped_fraction`` of
+#: :func:`~wavefront_rl.env.core.residual_wrapping`): wrapped, or merely large.
+HALF_WAVE_PUPIL_FRACTION = 0.01
+#: A residual is *wrapped* when its RMS modulo one wave is at most this fraction of its RMS ...
+WRAPPED_RMS_RATIO = 0.5
+#: ... and at most this many waves RMS (lambda/8: Marechal SR above 0.54), so that its images
+#: are those of a nearly corrected wavefront while the wavefront is not.
+WRAPPED_RMS_MAX_WAVES = 1 / 8
+
+
+def classify_wrapping(wrapping: dict, wavelength_nm: float):
+    """``(wrapped, half_wave)`` boolean arrays of residuals described by ``wrapping``.
+
+    ``wrapping``: :func:`~wavefront_rl.env.core.residual_wrapping`'s ``{"rms_nm",
+    "wrapped_rms_nm", "wrapped_fraction"}`` (any shape; JAX or numpy, works inside a jit).
+    ``wrapped``: the images show less than :data:`WRAPPED_RMS_RATIO` of the residual's RMS,
+    and what they show is below :data:`WRAPPED_RMS_MAX_WAVES`: whole waves hide the rest, an
+    end state that looks nearly corrected and is not. A large smooth residual spread over
+    several waves (images far from corrected; every entrance screen at 125 nm) is not wrapped.
+    ``half_wave``: more than :data:`HALF_WAVE_PUPIL_FRACTION` of the pupil is over half a wave
+    from the mean field's phase, wrapped or merely large.
+    """
+    w, r = wrapping["wrapped_rms_nm"], wrapping["rms_nm"]
+    wrapped = (w <= WRAPPED_RMS_RATIO * r) & (w <= WRAPPED_RMS_MAX_WAVES * wavelength_nm)
+    return wrapped, wrapping["wrapped_fraction"] > HALF_WAVE_PUPIL_FRACTION
+
+
+def wrapping_summary(wrapped, half_wave, strehl) -> dict:
+    """How many end states are wrapped or reach half a wave, and what they score (host numpy).
+
+    Arrays of the same shape, one entry per screen (and seed): :func:`classify_wrapping`'s two
+    masks and the end-of-episode SR. Returns ``wrapped_screens`` and ``half_wave_screens``
+    (fractions of the entries), ``strehl_wrapped_mean``, ``strehl_unwrapped_mean`` and
+    ``strehl_half_wave_mean`` (``None`` for an empty group).
+    """
+    w = np.asarray(wrapped, bool).ravel()
+    h = np.asarray(half_wave, bool).ravel()
+    sr = np.asarray(strehl, np.float64).ravel()
+    mean = lambda x: float(x.mean()) if x.size else None
+    return {"wrapped_screens": float(w.mean()), "strehl_wrapped_mean": mean(sr[w]),
+            "strehl_unwrapped_mean": mean(sr[~w]), "half_wave_screens": float(h.mean()),
+            "strehl_half_wave_mean": mean(sr[h])}
+
+
 @functools.lru_cache(maxsize=16)
 def benchmark_constants(params: EnvParams):
     """The benchmark screens and noise key as numpy, computed eagerly (even while tracing) and

@@ -34,7 +34,8 @@ import numpy as np
 from flax import struct
 
 from ..optics.aberrations import sample_aberrations
-from ..optics.instrument import images_peak_units, normalize_channels, strehl_on_axis, strehl_peak
+from ..optics.instrument import (images_peak_units, normalize_channels, phase_wrapping, strehl_on_axis,
+                                 strehl_peak)
 from ..optics.noise import noisy_images
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
@@ -88,10 +89,27 @@ def perfect_action(aberration_nm, params: EnvParams):
     return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
 
 
+def residual_nm(aberration_nm, action, params: EnvParams):
+    """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to [-1, 1])."""
+    return aberration_nm + dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
+
+
 def residual_rms_nm(aberration_nm, action, params: EnvParams):
     """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1])."""
-    res = aberration_nm + dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
+    res = residual_nm(aberration_nm, action, params)
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
+
+
+def residual_wrapping(aberration_nm, action, params: EnvParams) -> dict:
+    """:func:`~wavefront_rl.optics.instrument.phase_wrapping` of the residual after ``action``
+    (clipped to [-1, 1]): ``{"rms_nm", "wrapped_rms_nm", "wrapped_fraction"}``.
+
+    A residual much larger than its value modulo one wavelength has the images, and the
+    Strehl ratio, of that much smaller phase: a fair Strehl ratio on a wavefront far from flat,
+    with little in the images for the agent to correct
+    (:func:`~wavefront_rl.env.benchmark.classify_wrapping`).
+    """
+    return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params))
 
 
 def observe(key, aberration_nm, action, params: EnvParams, snr=None):

@@ -61,7 +61,8 @@ import numpy as np
 from ..agents import ppo
 from ..env import core
 from ..env.benchmark import (BENCHMARK_SEED, BENCHMARK_SIZE, benchmark_keys, benchmark_screens,
-                             episode_noise_keys, run_episode, summary_stats)
+                             classify_wrapping, episode_noise_keys, run_episode, summary_stats,
+                             wrapping_summary)
 from ..env.params import EnvParams
 from ..optics.instrument import (images_peak_units, normalize_channels, pupil_phase,
                                  strehl_exact, strehl_from_images)
@@ -183,7 +184,9 @@ def _episode_fn(p: EnvParams, act_fn=ppo.deterministic_action):
             info0, infos = run_episode(act, env, screens, noise_key)
             return {"strehl": infos["strehl"][-1], "strehl_initial": info0["strehl"],
                     "strehl_per_step": infos["strehl"],
-                    "residual_rms_nm": infos["residual_rms_nm"][-1]}
+                    "residual_rms_nm": infos["residual_rms_nm"][-1],
+                    **dict(zip(("wrapped_per_step", "half_wave_per_step"), classify_wrapping(
+                        core.residual_wrapping(screens, infos["action"], env), env.wavelength_nm)))}
 
         _EPISODES[key] = jax.jit(episode)
     return _EPISODES[key]
@@ -209,8 +212,11 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
     -------
     dict of float64 arrays ``(n_screens,)``
         ``strehl``: noise-free end-of-episode SR; ``strehl_initial``: before any correction;
-        ``residual_rms_nm``: end-of-episode residual wavefront RMS, nm; and
-        ``strehl_per_step`` ``(episode_length, n_screens)``: the noise-free SR after each step.
+        ``residual_rms_nm``: end-of-episode residual wavefront RMS, nm;
+        ``strehl_per_step`` ``(episode_length, n_screens)``: the noise-free SR after each step;
+        and ``wrapped_per_step``, ``half_wave_per_step`` (same shape, 1.0 or 0.0): whether
+        the residual after each step is wrapped, or reaches half a wave
+        (:func:`~wavefront_rl.env.benchmark.classify_wrapping`).
     """
     p = env_params.replace(action_scale_nm=policy.action_scale_nm,
                            strehl_definition=policy.env_params.strehl_definition)
@@ -324,7 +330,10 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         (statistics over seeds x screens pooled), ``strehl_per_seed_mean`` ``{seed: mean}``,
         ``screen_std`` (standard deviation over screens of the SR averaged over seeds: the
         mean of ``k`` screens, such as the 100 of the benchmark, has a standard error of
-        ``screen_std / sqrt(k)``).
+        ``screen_std / sqrt(k)``), and the fields of
+        :func:`~wavefront_rl.env.benchmark.wrapping_summary` (seeds x screens pooled: the
+        fraction of screens whose residual after that step is wrapped, i.e. looks nearly
+        corrected modulo whole waves and is not, or reaches half a wave, and their SR).
         Also ``n_steps``, ``n_screens``, ``seed``.
     """
     from .policy import load_policies
@@ -362,6 +371,8 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         per_seed = [end_of_episode(pol, pol.env_params.replace(episode_length=n_steps),
                                    int(n_screens), int(seed)) for pol in policies]
         sr = np.stack([r["strehl_per_step"] for r in per_seed])  # (seeds, steps, screens)
+        wrapped = np.stack([r["wrapped_per_step"] for r in per_seed]) > 0.5
+        half_wave = np.stack([r["half_wave_per_step"] for r in per_seed]) > 0.5
         out["runs"][run.name] = {
             "label": run.label, "seeds": [p.seed for p in policies],
             "complete": avail["complete"], "updates": avail["updates"],
@@ -372,7 +383,8 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
                 {"step": i + 1, "strehl": _stats(sr[:, i]),
                  "strehl_per_seed_mean": {str(p.seed): float(x.mean())
                                           for p, x in zip(policies, sr[:, i])},
-                 "screen_std": float(np.std(sr[:, i].mean(axis=0), ddof=1)) if n_screens > 1 else None}
+                 "screen_std": float(np.std(sr[:, i].mean(axis=0), ddof=1)) if n_screens > 1 else None,
+                 **wrapping_summary(wrapped[:, i], half_wave[:, i], sr[:, i])}
                 for i in range(n_steps)],
         }
         if limit is not None:

@@ -638,18 +638,25 @@ def _curve_axes(ax, title: str):
                  title)
 
 
-def learning_curves(results_dir, runs, path, title: str = "", optimal: Optional[float] = 1.0) -> Optional[Path]:
+def learning_curves(results_dir, runs, path, title: str = "", optimal: Optional[float] = 1.0,
+                    ordered: bool = False) -> Optional[Path]:
     """Mean benchmark SR across seeds against steps, 25-75 % band across seeds, for each
     ``(run_name, label)`` present in ``results_dir`` (others skipped; a run not at its full
-    length is marked "(x M of 10 M steps)"); ``None`` when none is present."""
+    length is marked "(x M of 10 M steps)"); ``None`` when none is present.
+
+    ``ordered``: the runs are values of one ordered axis (episode lengths 4 to 10), so they are
+    coloured along a sequential colour map in the order given, dark to light, instead of the
+    default cycle: a reader sees the order without matching seven colours to the legend."""
     data = [(read_run(results_dir, name), label) for name, label in runs]
     data = [(r, label) for r, label in data if r is not None]
     if not data:
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    for run, label in data:
-        _plot_run(ax, run, label)
+    # viridis stops at 0.85: its last yellows are hard to see on white
+    colours = plt.cm.viridis(np.linspace(0.0, 0.85, len(data))) if ordered else [None] * len(data)
+    for (run, label), colour in zip(data, colours):
+        _plot_run(ax, run, label, colour)
     if optimal is not None:
         ax.axhline(optimal, color="red", ls="--", lw=1, label="optimal")
     ax.text(0.01, 0.01, "bands: 25-75 % across seeds", transform=ax.transAxes, fontsize=7, color="0.4")

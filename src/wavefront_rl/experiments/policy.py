@@ -20,7 +20,8 @@ import numpy as np
 
 from ..agents import offpolicy, ppo
 from ..env import core
-from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
+from ..env.benchmark import (benchmark_keys, benchmark_screens, classify_wrapping, run_episode, summary_stats,
+                             wrapping_summary)
 from ..env.params import EnvParams
 from .config import ConfigError
 
@@ -120,7 +121,10 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     (paper, section 5.4), whatever ``rms_nm`` is evaluated, and so is its Strehl definition
     (``strehl`` and ``strehl_measured`` are read as the run was trained; ``strehl_on_axis`` and
     ``strehl_peak`` give both definitions, noise-free). Returns summary statistics (mean,
-    median, 25 and 75 %) of these end-of-episode values and of ``residual_rms_nm``.
+    median, 25 and 75 %) of these end-of-episode values, of ``residual_rms_nm`` and of
+    ``residual_wrapped_rms_nm`` (the residual modulo one wavelength, what the images see), and
+    under ``wrapping`` the :func:`~wavefront_rl.env.benchmark.wrapping_summary` of the end
+    states (wrapped ones, and ones that reach half a wave).
     """
     p = env_params or policy.env_params
     p = p.replace(action_scale_nm=policy.action_scale_nm,
@@ -146,7 +150,10 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     }
     last = {k: np.asarray(infos[k])[-1] for k in ("strehl", "strehl_measured", "strehl_on_axis",
                                                   "strehl_peak", "residual_rms_nm")}
+    wrap = core.residual_wrapping(screens, infos["action"][-1], p)
+    last["residual_wrapped_rms_nm"] = np.asarray(wrap["wrapped_rms_nm"])
     out["strehl_definition"] = p.strehl_definition
     for name, x in last.items():
         out[name] = {k: float(v) for k, v in summary_stats(x).items()}
+    out["wrapping"] = wrapping_summary(*classify_wrapping(wrap, p.wavelength_nm), last["strehl"])
     return out

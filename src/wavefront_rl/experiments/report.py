@@ -181,6 +181,17 @@ def _fresh_screens(res: Results, run_name: str, sweep: str = "episode_length") -
     return None if step is None else {**step, "n_screens": data.get("n_screens")}
 
 
+def _wrapped_text(step: Optional[dict]) -> str:
+    """``"x % of the screens end wrapped ..."`` from a ``longer_episodes`` step record with
+    :func:`~wavefront_rl.env.benchmark.wrapping_summary` fields; ``""`` without them."""
+    if not step or not step.get("wrapped_screens") or step.get("strehl_wrapped_mean") is None:
+        return ""
+    other = step.get("strehl_unwrapped_mean")
+    return (f"{100 * step['wrapped_screens']:.1f} % of the screens end wrapped (images of a nearly "
+            f"corrected wavefront, whole waves hiding the rest; mean SR {step['strehl_wrapped_mean']:.3f}"
+            + (f", the others {other:.3f})" if other is not None else ")"))
+
+
 def _ref_10m(res: Results):
     v, run = res.final("reference")
     text = _v(v, run)
@@ -367,6 +378,10 @@ def _modes_36(res: Results):
     return text, verdict(v <= TABLE_OK_SR, f"{v:.4f} > {TABLE_OK_SR}: acceptable already", _notes(run))
 
 
+#: The mean benchmark SR whose first crossing says how fast a 36-mode agent learns.
+MODES_36_SPEED_SR = 0.8
+
+
 def _modes_36_longer(res: Results):
     names = ["n_modes_36"] + [f"n_modes_36_length_{n}" for n in range(5, 11)]
     f = _finals(res, ["n_modes_36", "n_modes_36_length_10"])
@@ -375,7 +390,10 @@ def _modes_36_longer(res: Results):
     for n, name in zip(range(4, 11), names):
         run = res.run(name)
         if run is not None and run.complete:
-            others.append(f"{n}: {run.final():.4f}")
+            # "learn faster": when the mean first reaches 0.8, which the 4-step agent reaches
+            # only late (the verdict stays on the final SR, the criterion set before the runs)
+            first = _first_reach(run, MODES_36_SPEED_SR)
+            others.append(f"{n}: {run.final():.4f} ({msteps(first) if first else 'never'})")
     d = ten - four
     # step for step: both agents given 10 steps, so that training, not the horizon, differs
     rec4, _ = _longer_record(res, "n_modes", "n_modes_36")
@@ -383,7 +401,11 @@ def _modes_36_longer(res: Results):
     at10 = [_step_means(r).get(10) if r is not None else None for r in (rec4, rec10)]
     step_for_step = (f"; both run for 10 steps on fresh screens (`longer_episodes`): trained with 4 "
                      f"{at10[0]:.4f}, with 10 {at10[1]:.4f}" if None not in at10 else "")
-    return ("final SR by steps/episode " + ", ".join(others) + f" ({f['n_modes_36'][1].describe()})"
+    # the tail the mean hides: end states whose images look nearly corrected while whole waves remain
+    wrapped = _wrapped_text(_fresh_screens(res, "n_modes_36_length_10", "n_modes"))
+    step_for_step += f"; with 10 steps, {wrapped}" if wrapped else ""
+    return (f"final SR by steps/episode (in brackets: steps to a mean SR of {MODES_36_SPEED_SR}) "
+            + ", ".join(others) + f" ({f['n_modes_36'][1].describe()})"
             + step_for_step,
             verdict(d >= 0.02, f"10 steps {d:+.4f} from 4 steps", _notes(*(r for _, r in f.values()))))
 
@@ -486,12 +508,19 @@ def _crossover(res: Results):
 
 
 def _limit(res: Results):
-    s = fg.limit_stats(res.analysis("uncontrolled_modes", "uncontrolled_limit"))
+    data = res.analysis("uncontrolled_modes", "uncontrolled_limit")
+    s = fg.limit_stats(data)
     m = s.get("median")
     if m is None:
         raise Unreadable("uncontrolled_limit.json: no median")
     text = f"median {m:.3f}" + (f", mean {s['mean']:.3f}" if "mean" in s else "") + \
         (f", 25-75 %: {s['p25']:.3f}-{s['p75']:.3f}" if "p25" in s and "p75" in s else "")
+    # The limit is the SR of the 6 uncontrolled modes, so it is set by how the aberration
+    # spectrum shares the RMS between orders: say that the screens match the paper's total.
+    total = data.get("total_rms_nm")
+    if isinstance(total, dict) and "mean" in total:
+        text += (f"; these screens' 27-mode RMS: mean {total['mean']:.1f} nm (paper: about 135 nm); "
+                 "the limit depends on the aberration exponent (docs/physics.md)")
     return text, verdict(abs(m - 0.72) <= 0.03, f"{m - 0.72:+.3f} from 0.72")
 
 
@@ -653,7 +682,7 @@ def _figures_5_3(res, d):
                                     "Number of modes (4 steps/episode)"),
          "Learning curves for 10, 21 and 36 modes (paper Fig. nmodes)."),
         (lambda: fg.learning_curves(res.root, longer, d / "5_3_36_modes_lengths.png",
-                                    "36 modes, 4 to 10 steps/episode"),
+                                    "36 modes, 4 to 10 steps/episode", ordered=True),
          "36 modes with longer episodes (paper Fig. 36modes)."),
         (lambda: fg.per_step_curves(per_step, d / "5_3_longer_episodes.png", {"reference": "21 modes"},
                                     "Agents of 5.3 run past their training length (ringed; dashed beyond)",

@@ -7,17 +7,21 @@ from .instrument import (
     images_peak_units,
     make_instrument,
     normalize_channels,
+    phase_wrapping,
     pupil_phase,
     strehl_exact,
     strehl_from_images,
     strehl_on_axis,
     strehl_peak,
+    wrap_phase,
+    wrapped_phase_stats,
 )
 from .noise import add_detector_noise, noisy_images, peak_photons
 
 __all__ = [
     "Instrument", "make_instrument", "images_peak_units", "normalize_channels", "pupil_phase",
-    "strehl_exact", "strehl_from_images", "strehl_on_axis", "strehl_peak",
+    "phase_wrapping", "wrap_phase", "wrapped_phase_stats", "strehl_exact", "strehl_from_images",
+    "strehl_on_axis", "strehl_peak",
     "STREHL_DEFINITIONS", "add_detector_noise", "noisy_images", "peak_photons",
     "mode_bounds_nm", "power_law_variance", "sample_aberrations", "tiptilt_cap_nm",
 ]

@@ -216,6 +216,84 @@ def strehl_from_images(images_peak, definition: str = "on_axis"):
     raise ValueError(f"strehl_definition must be one of {STREHL_DEFINITIONS}, got {definition!r}")
 
 
+def wrap_phase(phase_rad, aperture):
+    """The pupil phase with its piston removed, and the same taken modulo 2 pi.
+
+    Parameters
+    ----------
+    phase_rad : array ``(..., N, N)``
+        Pupil phase, radians.
+    aperture : array ``(N, N)``
+        Pupil amplitude (0 outside); means are weighted by it.
+
+    Returns
+    -------
+    phase, wrapped : arrays ``(..., N, N)``, radians
+        ``phase`` minus its mean, and that phase minus a whole number of turns so that it lies
+        in ``[-pi, pi]`` around the phase of the mean field ``<exp(i phi)>`` (JAX gives that
+        phase 0 when the mean field is exactly 0, where any centre is as good).
+    """
+    phase = jnp.asarray(phase_rad, jnp.float32)
+    a = jnp.asarray(aperture, jnp.float32)
+    n = a.sum()
+    mean = lambda x: (jnp.sum(a * x, axis=(-2, -1)) / n)[..., None, None]
+    phase = phase - mean(phase)
+    centre = jnp.arctan2(mean(jnp.sin(phase)), mean(jnp.cos(phase)))
+    d = phase - centre
+    return phase, d - 2 * jnp.pi * jnp.round(d / (2 * jnp.pi)) + centre
+
+
+def wrapped_phase_stats(phase_rad, aperture):
+    """A pupil phase's RMS against its RMS modulo 2 pi, and the pupil fraction where they differ.
+
+    A focal-plane image depends on the phase only through ``exp(i phi)``: a residual made of a
+    small phase plus whole waves on part of the pupil gives the images (and Strehl ratio) of
+    the small phase, however large its RMS. ``docs/training.md`` shows agents ending so.
+
+    Parameters
+    ----------
+    phase_rad : array ``(..., N, N)``
+        Pupil phase, radians.
+    aperture : array ``(N, N)``
+        Pupil amplitude (0 outside); the statistics are weighted by it.
+
+    Returns
+    -------
+    dict of arrays ``(...)``
+        ``rms_rad``: RMS of the phase about its mean (piston removed).
+        ``wrapped_rms_rad``: RMS, about its mean, of the phase modulo 2 pi (:func:`wrap_phase`):
+        equal to ``rms_rad`` when nothing wraps. While it is small (below about 1 rad),
+        Marechal's ``exp(-wrapped_rms_rad**2)`` approximates the Strehl ratio whether or not
+        the phase wraps; a phase spread evenly over whole waves gives ``pi / sqrt(3)``.
+        ``wrapped_fraction``: fraction of the pupil where the two differ, i.e. where the phase
+        is more than pi from that of the mean field: any residual that reaches half a wave
+        there, wrapped or merely large.
+    """
+    a = jnp.asarray(aperture, jnp.float32)
+    n = a.sum()
+    mean = lambda x: jnp.sum(a * x, axis=(-2, -1)) / n
+    phase, wrapped = wrap_phase(phase_rad, a)
+    # two passes: the RMS about its own mean, so that a phase that does not wrap gets exactly its RMS
+    w = wrapped - mean(wrapped)[..., None, None]
+    return {"rms_rad": jnp.sqrt(mean(phase * phase)),
+            "wrapped_rms_rad": jnp.sqrt(mean(w * w)),
+            "wrapped_fraction": mean((jnp.abs(wrapped - phase) > jnp.pi).astype(jnp.float32))}
+
+
+def phase_wrapping(inst: Instrument, coeffs_nm):
+    """:func:`wrapped_phase_stats` of the wavefront ``coeffs_nm`` (nm RMS, Noll 2 ..), in nm.
+
+    Returns ``{"rms_nm", "wrapped_rms_nm", "wrapped_fraction"}``, each of shape ``(...)``:
+    the wavefront RMS (equal to the coefficient norm up to the pixelated pupil's
+    non-orthogonality, a few per cent), its RMS modulo one wavelength, and the fraction of the
+    pupil where the two differ.
+    """
+    s = wrapped_phase_stats(pupil_phase(inst, coeffs_nm), inst.aperture)
+    nm_per_rad = inst.wavelength_nm / (2 * np.pi)
+    return {"rms_nm": s["rms_rad"] * nm_per_rad, "wrapped_rms_nm": s["wrapped_rms_rad"] * nm_per_rad,
+            "wrapped_fraction": s["wrapped_fraction"]}
+
+
 def strehl_exact(inst: Instrument, coeffs_nm):
     """On-axis Strehl ``|mean over the pupil of exp(i phi)|^2`` (equals the centre pixel)."""
     phase = pupil_phase(inst, coeffs_nm)
