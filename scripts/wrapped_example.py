@@ -3,7 +3,7 @@
 Usage: python scripts/wrapped_example.py [RUN_DIR] [--screens 1000] [--output docs/figures/wrapped_end_state.png]
 
 Runs the first seed of a trained run (default ``results/n_modes_36_length_10``, the 36-mode
-agent with 10 steps) for one episode on fresh screens (``evaluate_policy``'s screens and noise),
+agent with 10 steps) for one episode on fresh screens (``run_policy_episode``, as ``evaluate_policy``),
 then picks two end states: the wrapped one
 (:func:`wavefront_rl.env.benchmark.classify_wrapping`: images of a nearly corrected wavefront,
 whole waves hiding the rest) whose Strehl ratio is the median of the wrapped ones, and the
@@ -18,25 +18,21 @@ pi between pixels, and this says whether its Strehl ratio is the pupil's samplin
 import argparse
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import classify_wrapping, run_episode
+from wavefront_rl.env.benchmark import classify_wrapping
 from wavefront_rl.experiments.figures import _plt, _save
-from wavefront_rl.experiments.policy import load_policies
-from wavefront_rl.optics.instrument import images_peak_units, make_instrument, pupil_phase, strehl_exact, wrap_phase
+from wavefront_rl.experiments.policy import load_policies, run_policy_episode
+from wavefront_rl.optics.instrument import (images_peak_units, make_instrument, phase_wrapping, pupil_phase,
+                                            strehl_exact, wrap_phase)
 
 
 def end_states(policy, n_screens: int, seed: int = 0):
     """``(residual_nm (n, n_modes), strehl (n,), wrapping dict)`` at the end of one episode."""
-    p = policy.env_params
-    k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
-    screens = core.sample_screen(k_screen, p, (n_screens,))
-    act = lambda obs: policy.act_fn(policy.params, obs)
-    _, infos = jax.jit(lambda s, k: run_episode(act, p, s, k))(screens, noise_key)
+    p, screens, _, infos = run_policy_episode(policy, n_screens=n_screens, seed=seed)
     residual = core.residual_nm(screens, infos["action"][-1], p)
-    wrap = {k: np.asarray(v) for k, v in core.residual_wrapping(screens, infos["action"][-1], p).items()}
+    wrap = {k: np.asarray(v) for k, v in phase_wrapping(p.instrument, residual).items()}
     return np.asarray(residual), np.asarray(infos["strehl"][-1]), wrap
 
 

@@ -113,18 +113,15 @@ def _episode(act_fn, params, env_params: EnvParams, screens, noise_key):
     return run_episode(lambda obs: act_fn(params, obs), env_params, screens, noise_key)
 
 
-def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
-                    seed: int = 0) -> dict:
-    """Score a policy for one episode per screen: the benchmark (default) or ``n_screens`` fresh ones.
+def run_policy_episode(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
+                       seed: int = 0):
+    """One episode of ``policy`` per screen: the benchmark (default) or ``n_screens`` fresh ones.
 
-    ``env_params`` defaults to the training ones; the agent's trained action scale is always kept
-    (paper, section 5.4), whatever ``rms_nm`` is evaluated, and so is its Strehl definition
-    (``strehl`` and ``strehl_measured`` are read as the run was trained; ``strehl_on_axis`` and
-    ``strehl_peak`` give both definitions, noise-free). Returns summary statistics (mean,
-    median, 25 and 75 %) of these end-of-episode values, of ``residual_rms_nm`` and of
-    ``residual_wrapped_rms_nm`` (the residual modulo one wavelength, what the images see), and
-    under ``wrapping`` the :func:`~wavefront_rl.env.benchmark.wrapping_summary` of the end
-    states (wrapped ones, and ones that reach half a wave).
+    ``env_params`` defaults to the training ones; the agent's trained action scale and Strehl
+    definition are always kept (paper, section 5.4). Fresh screens and their noise come from
+    ``split(PRNGKey(seed))``. Returns ``(params, screens, info0, infos)``: the parameters the
+    episode ran with, the screens ``(n, n_modes)`` in nm, and
+    :func:`~wavefront_rl.env.benchmark.run_episode`'s infos (``infos`` stacked over steps).
     """
     p = env_params or policy.env_params
     p = p.replace(action_scale_nm=policy.action_scale_nm,
@@ -140,6 +137,23 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
         k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
         screens = core.sample_screen(k_screen, p, (n_screens,))
     info0, infos = _episode(policy.act_fn, policy.params, p, screens, noise_key)
+    return p, screens, info0, infos
+
+
+def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_screens: int | None = None,
+                    seed: int = 0) -> dict:
+    """Score a policy for one episode per screen: the benchmark (default) or ``n_screens`` fresh ones.
+
+    The episode is :func:`run_policy_episode`'s: the agent's trained action scale is always
+    kept (paper, section 5.4), whatever ``rms_nm`` is evaluated, and so is its Strehl definition
+    (``strehl`` and ``strehl_measured`` are read as the run was trained; ``strehl_on_axis`` and
+    ``strehl_peak`` give both definitions, noise-free). Returns summary statistics (mean,
+    median, 25 and 75 %) of these end-of-episode values, of ``residual_rms_nm`` and of
+    ``residual_wrapped_rms_nm`` (the residual modulo one wavelength, what the images see), and
+    under ``wrapping`` the :func:`~wavefront_rl.env.benchmark.wrapping_summary` of the end
+    states (wrapped ones, and ones that reach half a wave).
+    """
+    p, screens, info0, infos = run_policy_episode(policy, env_params, n_screens, seed)
     sr = np.asarray(infos["strehl"])
     out = {
         "n_screens": int(sr.shape[1]),
