@@ -32,8 +32,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from wavefront_rl.experiments.config import read_config_file, resolve
-from wavefront_rl.experiments.run import init_state, agent_module, load_run_config, read_metrics
+from wavefront_rl.runs.config import read_config_file, resolve
+from wavefront_rl.runs.trainer import init_state
+from wavefront_rl import agents
+from wavefront_rl.runs.rundir import load_run_config, read_metrics
 
 
 def steps_to(run_dir: Path, threshold: float):
@@ -50,7 +52,7 @@ def steps_to(run_dir: Path, threshold: float):
 
 def measure(cfg, updates: int) -> dict:
     """Seconds per update of ``cfg`` (compiled first), median of ``updates`` timed ones."""
-    mod = agent_module(cfg)
+    mod = agents.get(cfg.agent).module
     state = init_state(cfg)
     t0 = time.perf_counter()
     state, m = mod.update(state)

@@ -4,7 +4,7 @@ Why it matters: on a 2-core machine XLA's compilation, not the training, is most
 of a short run (a smoke test, a ``--quick`` sweep profile, the test suite), and a sweep or a
 hyperparameter comparison compiles one update per configuration. :func:`wavefront_rl.agents.ppo.update`
 dispatches two programs, the update (rollout, GAE, epochs) and the benchmark evaluation
-(:func:`wavefront_rl.agents.loop.update_then_evaluate`); this script measures, in one run and
+(:func:`wavefront_rl.agents.common.update_then_evaluate`); this script measures, in one run and
 side by side, what that costs or saves against the single fused program it replaced:
 
 * ``fused``: one program, the evaluation inside the update (what ``update`` compiled before);
@@ -34,7 +34,7 @@ import time
 
 import jax
 
-from wavefront_rl.agents import loop, ppo
+from wavefront_rl.agents import common, ppo
 from wavefront_rl.env.benchmark import benchmark_evaluator
 from wavefront_rl.env.params import EnvParams
 
@@ -56,15 +56,15 @@ def fused_update(state):
         new, metrics = ppo._update_one(member, t)
         metrics.update(member.evaluate(new.params, ppo.member_env(member), member.horizon))
         return new, metrics
-    return loop.update_members(one, state)
+    return common.update_members(one, state)
 
 
 def split_parts(state):
     """The two programs of :func:`ppo.update`: the update without evaluation, and the
     evaluation of the parameters (the function that
-    :func:`wavefront_rl.agents.loop.evaluate_members` compiles, compiled afresh)."""
-    update_only = lambda s: loop.update_members(ppo._update_one, s)
-    evaluation = functools.partial(loop._evaluate_members.__wrapped__, state.evaluate,
+    :func:`wavefront_rl.agents.common.evaluate_members` compiles, compiled afresh)."""
+    update_only = lambda s: common.update_members(ppo._update_one, s)
+    evaluation = functools.partial(common._evaluate_members.__wrapped__, state.evaluate,
                                    state.env_params, state.horizon)
     return (update_only, (state.replace(evaluate=None),)), \
         (evaluation, (state.params, state.numbers["env"]))

@@ -24,7 +24,7 @@ from wavefront_rl.env.benchmark import benchmark_screens
 from wavefront_rl.estimators import (LinearPhaseDiversity, PhaseDiversity, SupervisedConfig,
                                      SupervisedEstimator)
 from wavefront_rl.estimators.supervised import _init_params
-from wavefront_rl.experiments.policy import load_policies
+from wavefront_rl.runs.policy import load_policies
 
 
 def seconds(act, obs, repeats=5):

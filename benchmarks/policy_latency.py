@@ -15,7 +15,7 @@ import numpy as np
 
 from wavefront_rl.agents import ppo
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.experiments.policy import Policy, load_policy
+from wavefront_rl.runs.policy import Policy, load_policy
 
 
 def main():

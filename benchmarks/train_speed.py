@@ -8,7 +8,7 @@ of an update as separately jit-compiled programs on the same state:
 * rollout: ``num_steps`` policy + environment steps of ``num_envs`` environments (with the
   auto-reset), :func:`ppo.rollout`;
 * learn: GAE and ``n_epochs`` x ``num_minibatches`` Adam steps, :func:`ppo.learn`;
-* evaluation: the deterministic policy on the 100 benchmark screens, :func:`ppo.evaluate`.
+* evaluation: the deterministic policy on the 100 benchmark screens, :func:`common.evaluate_members`.
 
 Each phase is run ``--repeats`` times after its compilation; the phase split is the median time
 of each. The sum of the three is compared with the median time of a whole :func:`ppo.update`
@@ -32,7 +32,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from wavefront_rl.agents import ppo
+from wavefront_rl.agents import common, ppo
 from wavefront_rl.env.benchmark import benchmark_evaluator
 from wavefront_rl.env.params import EnvParams
 
@@ -113,7 +113,7 @@ def main(argv=None):
 
     t_roll, (traj, _, last_obs, _, _) = timed(rollout_all, final, t_sync, repeats=args.repeats)
     t_learn, _ = timed(learn_all, final, traj, last_obs, repeats=args.repeats)
-    t_eval, _ = timed(ppo.evaluate, final, repeats=args.repeats)
+    t_eval, _ = timed(common.evaluate_members, final, repeats=args.repeats)
     t_update, _ = timed(ppo.update, final, repeats=args.repeats)
     total = t_roll + t_learn + t_eval
     n_eval = 100 * env_params.episode_length

@@ -31,8 +31,8 @@ import numpy as np
 
 from wavefront_rl.env import core
 from wavefront_rl.env.benchmark import benchmark_constants, benchmark_metrics, run_episode
-from wavefront_rl.experiments.policy import evaluate_policy, load_policies
-from wavefront_rl.experiments.run import read_metrics
+from wavefront_rl.runs.policy import evaluate_policy, load_policies
+from wavefront_rl.runs.rundir import read_metrics
 
 
 def per_mode_residual_nm(policy):

@@ -10,7 +10,7 @@ import argparse
 
 import numpy as np
 
-from wavefront_rl.experiments.run import read_metrics
+from wavefront_rl.runs.rundir import read_metrics
 
 
 def main():

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.experiments import analyses, sweeps
-from wavefront_rl.experiments.config import ConfigError
+from wavefront_rl.reproduction import analyses, catalogue
+from wavefront_rl.runs import sweep as sweep_engine
+from wavefront_rl.runs.config import ConfigError
 
 
 def _read_strict(path):
@@ -78,7 +79,7 @@ def test_uncontrolled_limit():
 
 
 def test_run_analyses_missing_runs(tmp_path):
-    sweep = sweeps.Sweep("missing", "-", "runs never trained", (),
+    sweep = sweep_engine.Sweep("missing", "-", "runs never trained", (),
                          analyses=("rms_generalisation", "snr_generalisation"))
     paths = analyses.run_analyses(sweep, tmp_path, quick=True)
     assert set(paths) == {"rms_generalisation", "snr_generalisation"}
@@ -90,7 +91,7 @@ def test_run_analyses_missing_runs(tmp_path):
     assert snr["missing_runs"] == ["reference", "snr_10", "snr_drawn"]
     assert snr["crossover"]["snr"] is None
     # an analysis that fails is written as an error, the others still run, then it is raised
-    bad = sweeps.Sweep("bad", "-", "-", (), analyses=("no_such_analysis", "rms_generalisation"))
+    bad = sweep_engine.Sweep("bad", "-", "-", (), analyses=("no_such_analysis", "rms_generalisation"))
     with pytest.raises(ConfigError):
         analyses.run_analyses(bad, tmp_path, quick=True)
     assert _read_strict(tmp_path / "sweeps" / "bad" / "no_such_analysis.json")["status"] == "error"
@@ -108,10 +109,10 @@ def test_crossover_interpolation():
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_snr_generalisation_end_to_end(tmp_path):
-    from wavefront_rl.experiments.executors import train_program
-    from wavefront_rl.experiments.policy import evaluate_policy, load_policies
+    from wavefront_rl.runs.programs import train_program
+    from wavefront_rl.runs.policy import evaluate_policy, load_policies
 
-    cfg = sweeps.SWEEPS["snr"].runs[2].resolve(quick=True)  # reference, quick: 2 tiny updates
+    cfg = catalogue.SWEEPS["snr"].runs[2].resolve(quick=catalogue.QUICK)  # reference, quick: 2 tiny updates
     train_program([(cfg, tmp_path / "reference")], progress=False)
     out = analyses.snr_generalisation(tmp_path, snrs=(10, 100), n_episodes=8)
     assert out["status"] == "missing runs" and out["missing_runs"] == ["snr_10", "snr_drawn"]

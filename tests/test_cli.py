@@ -17,8 +17,8 @@ from conftest import TINY, TINY_SEEDS
 
 from wavefront_rl import load_policy
 from wavefront_rl.cli import main
-from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
-from wavefront_rl.experiments.run import read_metrics
+from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
+from wavefront_rl.runs.rundir import read_metrics
 
 
 def test_train_writes_a_complete_run(tiny_run):
@@ -84,12 +84,12 @@ def test_resume_is_bitwise_and_metrics_identical(tmp_path):
     # them, so that the compiled update of the shared run is reused
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["train", *TINY, "--seeds", "3,4", "--output", str(a)]) == 0
-    from wavefront_rl.experiments import run
+    from wavefront_rl.runs import rundir, trainer
 
     cfg = resolve(read_config_file("quick"), ["ppo.num_envs=8", "ppo.num_steps=50", "ppo.minibatch_size=100"],
                   [3, 4], 4000)
-    run.prepare_run_dir(b, cfg)
-    run.train_run(cfg, b, progress=False, max_updates=4, checkpoint_every=2)
+    rundir.prepare_run_dir(b, cfg)
+    trainer.train_run(cfg, b, progress=False, max_updates=4, checkpoint_every=2)
     # pretend a crash after update 4 left extra rows behind the checkpoint: resume must drop them
     with open(b / "metrics.csv", "a") as f:
         f.write("5,3,5000,0.0" + ",0" * 14 + "\n")
@@ -134,7 +134,7 @@ def test_a_closed_pipe_ends_the_command_quietly(args, tmp_path):
 
 def test_override_parsing():
     cfg = resolve(read_config_file("reference"), ["snr=none", "ppo.gamma=0.5", "normalization=per_image"])
-    assert cfg.env.snr is None and cfg.ppo.gamma == 0.5 and cfg.env.normalization == "per_image"
+    assert cfg.env.snr is None and cfg.algo.gamma == 0.5 and cfg.env.normalization == "per_image"
     # the resolved config round-trips through its TOML, None included
     import tomllib
 
@@ -145,10 +145,10 @@ def test_override_parsing():
     # optional algorithm keys: an int is read as a float, "none" switches it off, and an off key
     # is left out of the TOML (so the fingerprint of runs made before it existed is unchanged)
     kl = resolve(read_config_file("reference"), ["ppo.target_kl=1"])
-    assert kl.ppo.target_kl == 1.0 and "target_kl = 1.0" in kl.to_toml()
+    assert kl.algo.target_kl == 1.0 and "target_kl = 1.0" in kl.to_toml()
     assert resolve(tomllib.loads(kl.to_toml())) == kl
     off = resolve(read_config_file("reference"), ["target_kl=none"])
-    assert off.ppo.target_kl is None and "target_kl" not in off.to_toml()
+    assert off.algo.target_kl is None and "target_kl" not in off.to_toml()
     with pytest.raises(ConfigError, match="target_kl"):
         resolve({}, ["ppo.target_kl=-0.1"])
 
@@ -158,7 +158,7 @@ def test_policy_numpy_path_matches_jax(tmp_path):
 
     from wavefront_rl.agents import ppo
     from wavefront_rl.env.params import EnvParams
-    from wavefront_rl.experiments.policy import Policy
+    from wavefront_rl.runs.policy import Policy
 
     p = EnvParams()
     params = ppo.init_params(jax.random.PRNGKey(1), p.observation_size, p.n_actuators, ppo.PPOConfig())

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wavefront_rl.cli import main
-from wavefront_rl.experiments.run import load_run_config
+from wavefront_rl.runs.rundir import load_run_config
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it

@@ -1,4 +1,4 @@
-"""Early stopping of sweep runs whose verdict is clear (experiments/early_stop.py)."""
+"""Early stopping of sweep runs whose verdict is clear (runs/early_stop.py, the rule of reproduction/catalogue.py)."""
 
 import json
 import shutil
@@ -7,9 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wavefront_rl.experiments import figures, run, sweeps
-from wavefront_rl.experiments.early_stop import (LATER_GAIN, EarlyStopRule, curve,
-                                                  read_decision, run_verdict)
+from wavefront_rl.reproduction import catalogue, figures
+from wavefront_rl.reproduction.catalogue import LATER_GAIN
+from wavefront_rl.runs import rundir, trainer
+from wavefront_rl.runs import sweep as sweep_engine
+from wavefront_rl.runs.early_stop import EarlyStopRule, curve, read_decision
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 #: The complete 10 M-step runs with the decaying learning rate the rule is measured on.
@@ -20,7 +22,7 @@ RULE_RUNS = ("reference", "n_modes_10", "wide_action_scale", "rms_lambda6", "rms
 def _seed_curves(name):
     """``[(timesteps, SR)]`` per seed of a committed run."""
     by_seed = {}
-    for r in run.read_metrics(RESULTS / name):
+    for r in rundir.read_metrics(RESULTS / name):
         by_seed.setdefault(int(r["seed"]), []).append((int(r["timesteps"]), float(r["bench_strehl_mean"])))
     out = []
     for rows in by_seed.values():
@@ -44,7 +46,7 @@ def measured_later_gain(window=3, chunk=1_000_000):
 
 
 def test_rule_decides_ok_x_and_waits():
-    rule = EarlyStopRule()
+    rule = catalogue.PV_TABLE_EARLY_STOP
     ts = np.arange(1, 401) * 8000.0  # 3.2 M steps
     assert rule.decide(ts[:200], np.full(200, 0.99)) is None  # before 2 M: nothing is decided
     ok = rule.decide(ts[:260], np.full(260, 0.975))
@@ -87,7 +89,7 @@ def test_later_gain_table_covers_the_committed_runs():
 def test_rule_decides_no_committed_run_wrongly():
     """At every check (each 1 M steps) of every seed curve of the rule's runs and of the
     constant-learning-rate run, a decision agrees with the final SR's verdict."""
-    rule = EarlyStopRule()
+    rule = catalogue.PV_TABLE_EARLY_STOP
     decided = {"OK": 0, "X": 0}
     for name in RULE_RUNS + ("no_lr_decay",):
         for ts, sr in _seed_curves(name):
@@ -102,11 +104,11 @@ def test_rule_decides_no_committed_run_wrongly():
 
 
 def _early_sweep():
-    extra = ("n_modes=3", "n_actuators=3") + sweeps.QUICK_PPO  # 32 steps per update
+    extra = ("n_modes=3", "n_actuators=3") + catalogue.QUICK_PPO  # 32 steps per update
     rule = EarlyStopRule(threshold=0.5, ok_strehl=0.9, min_steps=0, later_gain=(), chunk_steps=32)
-    return sweeps.Sweep("tiny_early", "test", "a run that is clear at once and one that is not", (
-        sweeps.SweepRun("easy", extra + ("rms_nm=5.0",), (0,), 64, "quick"),
-        sweeps.SweepRun("hard", extra + ("rms_nm=125.0",), (0,), 64, "quick"),
+    return sweep_engine.Sweep("tiny_early", "test", "a run that is clear at once and one that is not", (
+        sweep_engine.SweepRun("easy", extra + ("rms_nm=5.0",), (0,), 64, "quick"),
+        sweep_engine.SweepRun("hard", extra + ("rms_nm=125.0",), (0,), 64, "quick"),
     ), early_stop=rule)
 
 
@@ -114,10 +116,10 @@ def _early_sweep():
 def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch, capsys):
     sweep = _early_sweep()
     trained = []
-    real = run.train_runs
-    monkeypatch.setattr(run, "train_runs", lambda runs, **kw: trained.append(
+    real = trainer.train_runs
+    monkeypatch.setattr(trainer, "train_runs", lambda runs, **kw: trained.append(
         ([d.name for _, d in runs], kw.get("stop_at_timesteps"))) or real(runs, **kw))
-    planned = sweeps.run_sweep(sweep, tmp_path, progress=False)
+    planned = sweep_engine.run_sweep(sweep, tmp_path, progress=False)
     # both train to the first check (32 steps = 1 update); "easy" is then clear, "hard" goes on alone
     assert trained == [(["easy", "hard"], 32), (["hard"], 64)]
     status = {p.run.name: (p.status, p.update) for p in planned}
@@ -127,15 +129,15 @@ def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch, capsys):
     assert decision["verdict"] == "OK" and decision["timesteps"] == 32
     assert decision["strehl_avg"] == pytest.approx(sr[-1]) and sr[-1] >= 0.9
     assert read_decision(tmp_path / "hard") is None
-    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "hard")] == [1, 2]
+    assert [int(r["update"]) for r in rundir.read_metrics(tmp_path / "hard")] == [1, 2]
     # a second pass trains nothing; without the rule the decided run resumes to its end
     trained.clear()
-    sweeps.run_sweep(sweep, tmp_path, progress=False)
+    sweep_engine.run_sweep(sweep, tmp_path, progress=False)
     assert trained == []
-    planned = sweeps.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
+    planned = sweep_engine.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
     assert trained == [(["easy"], None)]
     assert {p.status for p in planned} == {"complete"}
-    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2]
+    assert [int(r["update"]) for r in rundir.read_metrics(tmp_path / "easy")] == [1, 2]
     assert "was stopped early and has no checkpoint" not in capsys.readouterr().err
     # a decided run as committed (no checkpoint): --no-early-stop says it starts over, and does
     (tmp_path / "easy" / "checkpoint.json").unlink()
@@ -143,11 +145,11 @@ def test_sweep_stops_runs_whose_verdict_is_clear(tmp_path, monkeypatch, capsys):
     summary = json.loads((tmp_path / "easy" / "summary.json").read_text())
     (tmp_path / "easy" / "summary.json").write_text(json.dumps({**summary, "complete": False, "updates": 1}))
     trained.clear()
-    sweeps.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
+    sweep_engine.run_sweep(sweep, tmp_path, progress=False, early_stop=False)
     assert "easy was stopped early and has no checkpoint; --no-early-stop trains it again from " \
         "update 0" in capsys.readouterr().err
     assert trained == [(["easy"], None)]
-    assert [int(r["update"]) for r in run.read_metrics(tmp_path / "easy")] == [1, 2]
+    assert [int(r["update"]) for r in rundir.read_metrics(tmp_path / "easy")] == [1, 2]
 
 
 def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
@@ -164,7 +166,7 @@ def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
     (row,) = figures.pv_table(None, tmp_path, rms_values=(35.0,))
     assert row["cells"] == {2: (0.981, "OK")} and row["stopped_early"] == {2: 3_000_000}
     assert figures.pv_table_grid(None, tmp_path / "grid.png", tmp_path, (35.0,)).is_file()
-    assert run_verdict(cell) == "OK"
+    assert catalogue.cell_verdict(cell) == "OK"
     # a decided cell trained on to its end (--no-early-stop) is judged on its end, not the verdict
     (cell / "summary.json").write_text(json.dumps(summary))
     (cell / "metrics.csv").write_text(metrics)
@@ -172,7 +174,7 @@ def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
     sr, verdict = row["cells"][2]
     assert verdict == "X" and sr < 0.95  # the tiny run's end, far below the recorded 0.981
     assert row["stopped_early"] == {}
-    assert run_verdict(cell) == "X"
+    assert catalogue.cell_verdict(cell) == "X"
 
 
 @pytest.mark.parametrize("verdicts, rule, boundary, status, train", [
@@ -187,49 +189,50 @@ def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
     ({2: "OK", 3: "X"}, 3, 2, "not monotone", set()),    # a longer episode failed: stop, report it
 ])
 def test_table_boundary_search(verdicts, rule, boundary, status, train):
-    assert sweeps.table_boundary(verdicts) == (boundary, status)
-    assert sweeps.boundary_lengths(verdicts, rule) == train
+    assert catalogue.table_boundary(verdicts) == (boundary, status)
+    assert catalogue.boundary_lengths(verdicts, rule) == train
 
 
 def test_rule_lengths_match_the_committed_wrappings():
     data = json.loads((RESULTS / "sweeps" / "pv_table" / "pv_wrappings.json").read_text())
     assert data["n_screens"] == 1_000_000
     rule = {r["rms_nm"]: r["min_episode_length_paper_rule"] for r in data["per_rms"]}
-    assert tuple(rule[r] for r in sweeps.PV_TABLE_RMS_NM) == sweeps.PV_TABLE_RULE_LENGTHS
+    assert tuple(rule[r] for r in catalogue.PV_TABLE_RMS_NM) == catalogue.PV_TABLE_RULE_LENGTHS
 
 
 def _fake_cell(root, rms, n, verdict):
-    d = root / sweeps.pv_cell_name(rms, n)
+    d = root / catalogue.pv_cell_name(rms, n)
     d.mkdir()
     (d / "early_stop.json").write_text(json.dumps({"verdict": verdict, "timesteps": 3_000_000,
                                                    "strehl_avg": 0.98 if verdict == "OK" else 0.3}))
 
 
 def test_pv_table_selects_the_boundary_cells_first(tmp_path):
-    names = sweeps.pv_cells_to_train(tmp_path)
-    assert names == {sweeps.pv_cell_name(r, n) for r, rule in
-                     zip(sweeps.PV_TABLE_RMS_NM, sweeps.PV_TABLE_RULE_LENGTHS)
+    names = catalogue.pv_cells_to_train(tmp_path)
+    assert names == {catalogue.pv_cell_name(r, n) for r, rule in
+                     zip(catalogue.PV_TABLE_RMS_NM, catalogue.PV_TABLE_RULE_LENGTHS)
                      for n in (rule - 1, rule) if n >= 1}
     assert len(names) == 9
     # the 115 nm row: 2 is X and 3 is OK, the row is decided; 75 nm: 1 is OK, so 1 is the answer
     _fake_cell(tmp_path, 115.0, 2, "X")
     _fake_cell(tmp_path, 115.0, 3, "OK")
     _fake_cell(tmp_path, 75.0, 1, "OK")
-    after = sweeps.pv_cells_to_train(tmp_path)
+    after = catalogue.pv_cells_to_train(tmp_path)
     assert not any(n.startswith(("pv_rms115_", "pv_rms75_")) for n in after)
-    assert sweeps.pv_cell_name(155.0, 4) in after and len(after) == 5
+    assert catalogue.pv_cell_name(155.0, 4) in after and len(after) == 5
     # the plan trains the selected cells and lists the others as waiting (--all-runs: every cell)
-    sweep = sweeps.get_sweep("pv_table")
-    planned, programs = sweeps.plan(sweep, tmp_path / "empty")
+    sweep = catalogue.get_sweep("pv_table")
+    planned, programs = sweep_engine.plan(sweep, tmp_path / "empty")
     assert sum(len(p) for p in programs) == 9
     assert sum(p.status == "waiting" for p in planned) == 41
-    planned, programs = sweeps.plan(sweep, tmp_path / "empty", all_runs=True)
+    planned, programs = sweep_engine.plan(sweep, tmp_path / "empty", all_runs=True)
     assert sum(len(p) for p in programs) == 50
 
 
 def test_interrupted_sweep_stops_instead_of_training_on(tmp_path, monkeypatch):
-    """A SIGTERM or Ctrl-C inside a chunk ends the sweep; it does not go on to the next chunk."""
-    from wavefront_rl.experiments import executors
+    """A SIGTERM or Ctrl-C inside a chunk ends the sweep with SweepInterrupted (the command
+    line exits 130); it does not go on to the next chunk."""
+    from wavefront_rl.runs import executors
 
     calls = []
 
@@ -238,6 +241,8 @@ def test_interrupted_sweep_stops_instead_of_training_on(tmp_path, monkeypatch):
         return [[{"interrupted": True} for _ in prog] for prog in programs]
 
     monkeypatch.setattr(executors, "run_programs", interrupted)
-    planned = sweeps.run_sweep(_early_sweep(), tmp_path, progress=False)
+    with pytest.raises(sweep_engine.SweepInterrupted, match="run it again to resume"):
+        sweep_engine.run_sweep(_early_sweep(), tmp_path, progress=False)
     assert calls == [[32]]
+    planned, _ = sweep_engine.plan(_early_sweep(), tmp_path)
     assert {p.status for p in planned} == {"new"}

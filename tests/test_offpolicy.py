@@ -11,8 +11,8 @@ import pytest
 
 from wavefront_rl.agents import offpolicy, replay
 from wavefront_rl.cli import main
-from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
-from wavefront_rl.experiments.run import read_metrics
+from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
+from wavefront_rl.runs.rundir import read_metrics
 
 #: A run of the quick problem (3 modes) that trains in seconds: 8 environments, 5 iterations
 #: per update (40 steps), small networks.

@@ -9,11 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wavefront_rl.agents import ppo
+from wavefront_rl.agents import common, ppo
 from wavefront_rl.env import core
 from wavefront_rl.env.benchmark import benchmark_evaluator, benchmark_keys, benchmark_screens
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.experiments.policy import Policy
+from wavefront_rl.runs.policy import Policy
 
 ENV = EnvParams(n_modes=3, n_actuators=3)  # SNR 100, episode length 4
 UPDATES = 30
@@ -303,7 +303,7 @@ def test_truncation_bootstraps_with_terminal_value(rollout_run):
 def test_training_improves_benchmark_strehl(trained):
     state0, state, history = trained
     assert len(history) == UPDATES and np.all(np.asarray(state.update) == UPDATES)
-    before = ppo.evaluate(state0)["bench_strehl_mean"]
+    before = common.evaluate_members(state0)["bench_strehl_mean"]
     after = np.mean([h["bench_strehl_mean"] for h in history[-5:]], axis=0)
     # measured: 0.23 before, 0.86 and 0.90 over the last 5 of 30 updates (seeds 0, 1)
     assert np.all(after > np.asarray(before) + 0.2), (before, after)
@@ -321,11 +321,11 @@ def test_training_improves_benchmark_strehl(trained):
 
 def test_evaluation_is_fixed_and_uses_the_mean_action(trained):
     _, state, _ = trained
-    m1, m2 = jax.device_get(ppo.evaluate(state)), jax.device_get(ppo.evaluate(state))
+    m1, m2 = jax.device_get(common.evaluate_members(state)), jax.device_get(common.evaluate_members(state))
     for k in m1:
         np.testing.assert_array_equal(m1[k], m2[k])
     # an independent loop over the documented keys, with the deterministic action
-    params = ppo.seed_params(state, 1)
+    params = common.seed_params(state, 1)
     screens = np.asarray(benchmark_screens(ENV))
     noise_key = benchmark_keys()[1]
 
@@ -349,7 +349,7 @@ def test_evaluation_is_fixed_and_uses_the_mean_action(trained):
 def test_testbed_policy_matches_deterministic_action(trained):
     """The testbed controller (numpy, one frame at a time) is the training's evaluation action."""
     _, state, _ = trained
-    params = ppo.seed_params(state, 0)
+    params = common.seed_params(state, 0)
     obs = np.asarray(state.obs[0])[:8]
     m = ENV.detector_pixels
     images = obs[:, : 2 * m * m].reshape(-1, 2, m, m)
@@ -366,7 +366,7 @@ def test_evaluation_is_what_the_caller_passes():
     _, history = ppo.train(state, num_updates=1)
     assert "bench_strehl_mean" not in history[0] and "policy_loss" in history[0]
     with pytest.raises(ValueError, match="no evaluate function"):
-        ppo.evaluate(state)
+        common.evaluate_members(state)
     assert "benchmark" not in ppo.__dict__ and not hasattr(ppo, "benchmark_metrics")
 
 

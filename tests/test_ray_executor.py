@@ -6,8 +6,8 @@ import os
 
 import pytest
 
-from wavefront_rl.experiments.config import ConfigError, read_config_file, resolve
-from wavefront_rl.experiments.executors import run_programs
+from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
+from wavefront_rl.runs.executors import run_programs
 
 # the test extra installs Ray (CI runs this module); the guard is for machines without it
 ray = pytest.importorskip("ray")

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from wavefront_rl.experiments.policy import evaluate_policy, load_policies
+from wavefront_rl.runs.policy import evaluate_policy, load_policies
 
 RUN = Path(__file__).resolve().parents[1] / "results" / "reference"
 

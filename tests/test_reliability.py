@@ -17,7 +17,7 @@ import pytest
 
 from wavefront_rl import load_policy
 from wavefront_rl.cli import main
-from wavefront_rl.experiments.run import read_metrics
+from wavefront_rl.runs.rundir import read_metrics
 from conftest import trained_once
 
 TINY = ["--config", "quick", "--no-progress", "--set", "ppo.num_envs=8", "--set", "ppo.num_steps=50",
@@ -134,12 +134,12 @@ print("inherited SIGINT handler:", signal.getsignal(signal.SIGINT), "blocked:",
 signal.signal(signal.SIGINT, signal.default_int_handler)
 signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
 from wavefront_rl.cli import main
-from wavefront_rl.experiments import run
-rows = run.metrics_rows
+from wavefront_rl.runs import checkpoint, rundir, trainer
+rows = rundir.metrics_rows
 def slow_rows(*args, **kwargs):
     time.sleep(0.25)
     return rows(*args, **kwargs)
-run.metrics_rows = slow_rows
+rundir.metrics_rows = slow_rows
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -196,7 +196,7 @@ def test_dm_scale_is_resolved_in_the_run_files(run_dir):
     assert scale > 0
     assert json.loads((run_dir / "summary.json").read_text())["action_scale_nm"] == scale
     assert json.loads((run_dir / "checkpoint.json").read_text())["action_scale_nm"] == scale
-    from wavefront_rl.experiments.config import read_config_file, resolve
+    from wavefront_rl.runs.config import read_config_file, resolve
 
     changed = resolve(read_config_file(str(run_dir / "config.toml")), ["rms_nm=200"])
     assert changed.env.action_scale_nm == scale
@@ -226,16 +226,16 @@ def test_training_with_other_readings(tmp_path, change):
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_non_finite_metric_fails_the_run(tmp_path, monkeypatch, capsys):
     """A NaN metric stops the run with a one-line error; nothing non-finite reaches the files."""
-    from wavefront_rl.experiments import run as run_mod
+    from wavefront_rl.runs import trainer
 
-    real = run_mod.metrics_rows
+    real = trainer.metrics_rows
 
     def poisoned(metrics, seeds, update, wall_s, *columns):
         if update == 2:
             metrics = dict(metrics, policy_loss=np.full(len(seeds), np.nan))
         return real(metrics, seeds, update, wall_s, *columns)
 
-    monkeypatch.setattr(run_mod, "metrics_rows", poisoned)
+    monkeypatch.setattr(trainer, "metrics_rows", poisoned)
     out = tmp_path / "run"
     one_line_error(capsys, ["train", *TINY, "--total-steps", "2400", "--output", str(out)], "training diverged")
     assert json.loads((out / "checkpoint.json").read_text())["update"] == 1

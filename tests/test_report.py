@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from wavefront_rl.cli import main
-from wavefront_rl.experiments import figures as fg
-from wavefront_rl.experiments.figures import msteps
-from wavefront_rl.experiments.report import (CLAIMS, MODES_36_SPEED_SR, SECTIONS, Results, _first_reach,
+from wavefront_rl.reproduction import figures as fg
+from wavefront_rl.reproduction.figures import msteps
+from wavefront_rl.reproduction.report import (CLAIMS, MODES_36_SPEED_SR, SECTIONS, Results, _first_reach,
                                            build_report)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "report_results"
@@ -240,7 +240,7 @@ def test_pv_rule_is_decided_once_the_rules_own_length_fails(tmp_path):
     """A table row whose rule length is X answers longer than the rule whatever its open cells
     give: the claim is not reproduced already, the open rows named; with that row still open
     and its rule length untested, the claim waits."""
-    from wavefront_rl.experiments.report import _pv_rule, NotRunYet
+    from wavefront_rl.reproduction.report import _pv_rule, NotRunYet
 
     def row(rms, rule, verdicts):
         return {"rms_nm": rms, "histogram": [1], "wrappings_of_max_pv": rule - 1,
@@ -266,7 +266,7 @@ def test_pv_rule_is_decided_once_the_rules_own_length_fails(tmp_path):
 
 
 def test_snr_test_caption_compares_the_drawn_agent_with_the_better_fixed_one():
-    from wavefront_rl.experiments.report import _snr_test_caption
+    from wavefront_rl.reproduction.report import _snr_test_caption
 
     def run(*means):
         return {"label": "x", "results": [{"snr": s, "strehl": {"mean": m}}

@@ -12,9 +12,9 @@ from wavefront_rl.cli import main
 from wavefront_rl.env import core
 from wavefront_rl.env.core import sample_screen
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.experiments.config import ConfigError, resolve
-from wavefront_rl.experiments.policy import evaluate_policy
-from wavefront_rl.experiments.run import fingerprint, load_run_config
+from wavefront_rl.runs.config import ConfigError, resolve
+from wavefront_rl.runs.policy import evaluate_policy
+from wavefront_rl.runs.rundir import fingerprint, load_run_config
 from wavefront_rl.optics.instrument import (
     images_peak_units,
     strehl_exact,

@@ -11,34 +11,36 @@ from wavefront_rl.agents import ppo
 from wavefront_rl.cli import main
 from wavefront_rl.env.benchmark import benchmark_evaluator
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.experiments import run, sweeps
-from wavefront_rl.experiments.config import ConfigError
+from wavefront_rl.reproduction import catalogue
+from wavefront_rl.runs import rundir, trainer
+from wavefront_rl.runs import sweep as sweep_engine
+from wavefront_rl.runs.config import ConfigError
 
 ENV = EnvParams(n_modes=3, n_actuators=3, action_scale_nm=60.0)
 CFG = ppo.PPOConfig(num_envs=8, num_steps=4, minibatch_size=16, n_epochs=1, total_timesteps=96)
 EVAL = benchmark_evaluator(ppo.policy_mean, ENV.canonical())
 
 
-@pytest.mark.parametrize("name", list(sweeps.SWEEPS))
+@pytest.mark.parametrize("name", list(catalogue.SWEEPS))
 def test_every_sweep_resolves_and_plans(name, tmp_path):
-    sweep = sweeps.get_sweep(name)
+    sweep = catalogue.get_sweep(name)
     for quick in (False, True):
-        planned, programs = sweeps.plan(sweep, tmp_path, quick=quick, all_runs=True)
+        planned, programs = sweep_engine.plan(sweep, tmp_path, quick=quick, all_runs=True)
         assert [p.status for p in planned] == ["new"] * len(sweep.runs)
         # every run in exactly one program; members of a program share shapes and code
         names = sorted(p.run.name for prog in programs for p in prog)
         assert names == sorted({r.name for r in sweep.runs})
         for prog in programs:
-            assert len({run.program_key(p.cfg) for p in prog}) == 1
+            assert len({trainer.program_key(p.cfg) for p in prog}) == 1
     assert len({r.name for r in sweep.runs}) == len(sweep.runs)
 
 
 def test_sweeps_batch_numeric_runs_into_few_programs(tmp_path):
     # SNR values share a program; noise-free and the drawn SNR are other code
-    _, programs = sweeps.plan(sweeps.get_sweep("snr"), tmp_path, all_runs=True)
+    _, programs = sweep_engine.plan(catalogue.get_sweep("snr"), tmp_path, all_runs=True)
     assert sorted(len(p) for p in programs) == [1, 1, 5]
     # the 50 cells of the episode-length table (RMS x length) are one program
-    _, programs = sweeps.plan(sweeps.get_sweep("pv_table"), tmp_path, all_runs=True)
+    _, programs = sweep_engine.plan(catalogue.get_sweep("pv_table"), tmp_path, all_runs=True)
     assert [len(p) for p in programs] == [50]
 
 
@@ -142,41 +144,41 @@ def test_members_must_share_structure():
 
 def _tiny_sweep():
     extra = ("n_modes=3", "n_actuators=3")
-    return sweeps.Sweep("tiny", "test", "two SNRs and a noise-free run", (
-        sweeps.SweepRun("a", extra + ("snr=100.0",), (0,), 64, "quick"),
-        sweeps.SweepRun("b", extra + ("snr=30.0",), (0,), 64, "quick"),
-        sweeps.SweepRun("c", extra + ("snr=none",), (0,), 64, "quick"),
-    ))
+    return sweep_engine.Sweep("tiny", "test", "two SNRs and a noise-free run", (
+        sweep_engine.SweepRun("a", extra + ("snr=100.0",), (0,), 64, "quick"),
+        sweep_engine.SweepRun("b", extra + ("snr=30.0",), (0,), 64, "quick"),
+        sweep_engine.SweepRun("c", extra + ("snr=none",), (0,), 64, "quick"),
+    ), quick=catalogue.QUICK)
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
 def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, monkeypatch):
     sweep = _tiny_sweep()
-    planned, programs = sweeps.plan(sweep, tmp_path, quick=True)
+    planned, programs = sweep_engine.plan(sweep, tmp_path, quick=True)
     assert sorted(len(p) for p in programs) == [1, 2]
     # "c" finishes; "a" and "b" are interrupted after their first update
     noisy = next(p for p in programs if len(p) == 2)
-    from wavefront_rl.experiments.executors import prepare_program, train_program
+    from wavefront_rl.runs.programs import prepare_program, train_program
 
     train_program([(p.cfg, p.run_dir) for p in planned if p.run.name == "c"], progress=False)
     prepare_program([(p.cfg, p.run_dir) for p in noisy])
-    run.train_runs([(p.cfg, p.run_dir) for p in noisy], progress=False, max_updates=1)
-    status = {p.run.name: (p.status, p.update) for p in sweeps.plan(sweep, tmp_path, quick=True)[0]}
+    trainer.train_runs([(p.cfg, p.run_dir) for p in noisy], progress=False, max_updates=1)
+    status = {p.run.name: (p.status, p.update) for p in sweep_engine.plan(sweep, tmp_path, quick=True)[0]}
     assert status == {"a": ("resume", 1), "b": ("resume", 1), "c": ("complete", 2)}
-    first_rows = run.read_metrics(tmp_path / "a")
+    first_rows = rundir.read_metrics(tmp_path / "a")
     c_metrics = (tmp_path / "c" / "metrics.csv").read_bytes()
     c_mtime = (tmp_path / "c" / "metrics.csv").stat().st_mtime_ns
 
     trained = []
-    real = run.train_runs
-    monkeypatch.setattr(run, "train_runs", lambda runs, **kw: trained.append(
+    real = trainer.train_runs
+    monkeypatch.setattr(trainer, "train_runs", lambda runs, **kw: trained.append(
         [d.name for _, d in runs]) or real(runs, **kw))
-    planned = sweeps.run_sweep(sweep, tmp_path, quick=True, progress=False)
+    planned = sweep_engine.run_sweep(sweep, tmp_path, quick=True, progress=False)
     assert trained == [["a", "b"]]  # "c" was not trained again
     assert [p.status for p in planned] == ["complete"] * 3
     assert (tmp_path / "c" / "metrics.csv").stat().st_mtime_ns == c_mtime
     assert (tmp_path / "c" / "metrics.csv").read_bytes() == c_metrics
-    rows = run.read_metrics(tmp_path / "a")
+    rows = rundir.read_metrics(tmp_path / "a")
     assert [int(r["update"]) for r in rows] == [1, 2]
     assert rows[0]["bench_strehl_mean"] == first_rows[0]["bench_strehl_mean"]
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
@@ -185,16 +187,16 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, monke
 
 def test_sweep_refuses_a_folder_holding_another_run(tmp_path):
     sweep = _tiny_sweep()
-    other = sweep.runs[1].resolve(quick=True)
-    run.prepare_run_dir(tmp_path / "a", other)
+    other = sweep.runs[1].resolve(quick=sweep.quick)
+    rundir.prepare_run_dir(tmp_path / "a", other)
     with pytest.raises(ConfigError, match="different run"):
-        sweeps.plan(sweep, tmp_path, quick=True)
+        sweep_engine.plan(sweep, tmp_path, quick=True)
 
 
 def test_sweep_cli_list_dry_run_and_errors(tmp_path, capsys):
     assert main(["sweep", "--list"]) == 0
     out = capsys.readouterr().out
-    for name in sweeps.SWEEPS:
+    for name in catalogue.SWEEPS:
         assert name in out
     assert main(["sweep", "snr", "--dry-run", "--all-runs", "--output", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -221,7 +223,7 @@ QUICK_GROUPS = (("reference", "n_modes", "snr"),
 
 
 def test_quick_groups_cover_every_sweep_once():
-    assert sorted(sum(QUICK_GROUPS, ())) == sorted(sweeps.SWEEPS) == sorted(REPORT_SECTION)
+    assert sorted(sum(QUICK_GROUPS, ())) == sorted(catalogue.SWEEPS) == sorted(REPORT_SECTION)
 
 
 @pytest.mark.slow  # a few compiled programs per sweep and the analyses: a few minutes per group
@@ -232,19 +234,19 @@ def test_quick_profile_of_every_sweep_runs_end_to_end(group, tmp_path):
     pass trains nothing; the report built from the folder judges a claim in each sweep's section."""
     for name in group:
         assert main(["sweep", name, "--quick", "--output", str(tmp_path), "--no-progress"]) == 0, name
-        for r in sweeps.get_sweep(name).runs:
+        for r in catalogue.get_sweep(name).runs:
             summary = json.loads((tmp_path / r.name / "summary.json").read_text())
-            assert summary["complete"] and summary["timesteps"] == sweeps.QUICK_STEPS, r.name
-        for analysis in sweeps.get_sweep(name).analyses:
+            assert summary["complete"] and summary["timesteps"] == catalogue.QUICK_STEPS, r.name
+        for analysis in catalogue.get_sweep(name).analyses:
             data = json.loads((tmp_path / "sweeps" / name / f"{analysis}.json").read_text())
             assert data["status"] in ("ok", "missing runs"), (name, analysis, data["status"])
     if "reference" in group:  # trained in one program, each with its own schedule
-        rates = {r: [float(m["learning_rate"]) for m in run.read_metrics(tmp_path / r)]
+        rates = {r: [float(m["learning_rate"]) for m in rundir.read_metrics(tmp_path / r)]
                  for r in ("reference", "no_lr_decay")}
         assert rates["no_lr_decay"] == pytest.approx([1e-3] * 2, rel=1e-6), rates
         assert rates["reference"][0] < 0.9e-3, rates
     for name in group:
-        planned = sweeps.run_sweep(name, tmp_path, quick=True, progress=False, analyses=False)
+        planned = sweep_engine.run_sweep(catalogue.get_sweep(name), tmp_path, quick=True, progress=False)
         assert {p.status for p in planned} == {"complete"}, name
     assert main(["report", str(tmp_path), "--output", str(tmp_path / "reproduction.md")]) == 0
     md = (tmp_path / "reproduction.md").read_text()
@@ -258,7 +260,7 @@ def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
     equal to the checkpoint's, and a foreign policy file is refused in one line."""
     import shutil
 
-    from wavefront_rl.experiments.policy import load_policies
+    from wavefront_rl.runs.policy import load_policies
 
     run_dir = tmp_path / "run"
     shutil.copytree(tiny_run, run_dir)
@@ -278,16 +280,16 @@ def test_policy_file_alone_loads_the_trained_policies(tiny_run, tmp_path):
 def test_staged_sweep_trains_its_first_stage_first(tmp_path):
     """n_modes trains the 36-mode runs at 4 and 10 steps (the claims) first, lengths 5-9 once
     those are complete."""
-    sweep = sweeps.get_sweep("n_modes")
-    _, programs = sweeps.plan(sweep, tmp_path)
+    sweep = catalogue.get_sweep("n_modes")
+    _, programs = sweep_engine.plan(sweep, tmp_path)
     first = {"n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10"}
     assert {p.run.name for prog in programs for p in prog} == first
     for name in first:  # once the first stage is complete, the rest is selected
         d = tmp_path / name
-        run.prepare_run_dir(d, next(r for r in sweep.runs if r.name == name).resolve())
+        rundir.prepare_run_dir(d, next(r for r in sweep.runs if r.name == name).resolve())
         (d / "summary.json").write_text(json.dumps({"complete": True}))
-    planned, programs = sweeps.plan(sweep, tmp_path)
+    planned, programs = sweep_engine.plan(sweep, tmp_path)
     assert {p.run.name for prog in programs for p in prog} == {
         f"n_modes_36_length_{n}" for n in range(5, 10)}
     assert not any(p.status == "waiting" for p in planned)
-    assert sweeps.in_stages(("a",), ("b",))(tmp_path) == {"a"}
+    assert sweep_engine.in_stages(("a",), ("b",))(tmp_path) == {"a"}

@@ -3,23 +3,17 @@
 Importing the package registers the Gymnasium environment ``"wavefront_rl/PhaseDiversity-v0"``.
 """
 
-from importlib.metadata import PackageNotFoundError as _NotFound
-from importlib.metadata import version as _version
-
 import gymnasium as _gym
 
+from ._version import __version__
 from .env.params import EnvParams
 
-try:  # the one version string is pyproject.toml's, read from the installed metadata
-    __version__ = _version("wavefront-rl")
-except _NotFound:  # running from a source tree that was never installed
-    __version__ = "0+unknown"
 __all__ = ["EnvParams", "load_policy", "__version__"]
 
 
 def load_policy(run_dir, seed_index: int = 0):
-    """Load a trained policy from a run directory (see :mod:`wavefront_rl.experiments.policy`)."""
-    from .experiments.policy import load_policy as _load
+    """Load a trained policy from a run directory (see :mod:`wavefront_rl.runs.policy`)."""
+    from .runs.policy import load_policy as _load
 
     return _load(run_dir, seed_index)
 

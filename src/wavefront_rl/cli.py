@@ -22,7 +22,8 @@ import os
 import sys
 from pathlib import Path
 
-from .experiments.config import AGENTS, ConfigError, named_configs, read_config_file, resolve
+from . import agents
+from .runs.config import ConfigError, named_configs, read_config_file, resolve
 
 
 def _seeds(text: str) -> list[int]:
@@ -39,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "the paper's reference case or another configuration")
     t.add_argument("--config",
                    help=f"named config ({', '.join(named_configs())}) or a .toml path; default reference")
-    t.add_argument("--agent", choices=tuple(AGENTS),
+    t.add_argument("--agent", choices=agents.names(),
                    help="the agent to train (default: the config's, else ppo; docs/agents.md)")
     t.add_argument("--total-steps", type=int, help="environment steps per seed (overrides total_timesteps)")
     g = t.add_mutually_exclusive_group()
@@ -125,21 +126,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _sweep(args) -> int:
-    from .experiments import sweeps
+    from .reproduction import catalogue
+    from .runs import sweep as sweeps
 
     if args.list or not args.name:
         if not args.list:
             raise ConfigError("name a sweep (wavefront-rl sweep --list shows them)")
-        for s in sweeps.SWEEPS.values():
+        for s in catalogue.SWEEPS.values():
             print(sweeps.describe(s) + "\n")
         return 0
-    sweep = sweeps.get_sweep(args.name)
+    sweep = catalogue.get_sweep(args.name)
+    if args.address is not None and args.executor != "ray":
+        raise ConfigError(f"--address {args.address} is for the ray executor; add --executor ray")
     for name, v in (("--total-steps", args.total_steps), ("--stop-at-steps", args.stop_at_steps)):
         if v is not None and v < 1:
             raise ConfigError(f"{name} must be an integer >= 1, got {v}")
     output = args.output or Path("runs/quick" if args.quick else "results")
     if args.dry_run:
-        from .experiments.early_stop import read_decision
+        from .runs.early_stop import read_decision
 
         planned, programs = sweeps.plan(sweep, output, args.seeds, args.total_steps, args.quick,
                                         early_stop=not args.no_early_stop, all_runs=args.all_runs)
@@ -150,9 +154,12 @@ def _sweep(args) -> int:
                   f"{p.run_dir}{extra}")
         print(f"{len(programs)} program(s) to train")
         return 0
-    planned = sweeps.run_sweep(args.name, output, args.seeds, args.total_steps, args.quick,
+    from .reproduction.analyses import run_analyses
+
+    planned = sweeps.run_sweep(sweep, output, args.seeds, args.total_steps, args.quick,
                                args.executor, args.address, progress=not args.no_progress,
-                               analyses=not args.no_analyses, stop_at_steps=args.stop_at_steps,
+                               analyse=None if args.no_analyses else run_analyses,
+                               stop_at_steps=args.stop_at_steps,
                                early_stop=not args.no_early_stop, all_runs=args.all_runs)
     for p in planned:
         print(f"{p.run.name:28s} {p.status:9s} {p.run_dir}")
@@ -160,7 +167,7 @@ def _sweep(args) -> int:
 
 
 def _report(args) -> int:
-    from .experiments.report import build_report
+    from .reproduction.report import build_report
 
     if not args.results_dir.is_dir():
         raise ConfigError(f"results folder {args.results_dir} does not exist" if not args.results_dir.exists()
@@ -171,7 +178,7 @@ def _report(args) -> int:
 
 
 def _train(args) -> int:
-    from .experiments import run
+    from .runs import rundir, trainer
 
     if args.stop_at_steps is not None and args.stop_at_steps < 1:
         raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
@@ -185,8 +192,8 @@ def _train(args) -> int:
                  if v not in (None, [])]
         if given:
             raise ConfigError(f"--resume continues a run as configured; it takes no {', '.join(given)}")
-        cfg = run.load_run_config(args.resume)
-        summary = run.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
+        cfg = rundir.load_run_config(args.resume)
+        summary = trainer.train_run(cfg, args.resume, resume=True, checkpoint_every=args.checkpoint_every,
                                 progress=not args.no_progress, tensorboard=args.tensorboard or None,
                                 stop_at_timesteps=args.stop_at_steps)
         out = args.resume
@@ -195,11 +202,11 @@ def _train(args) -> int:
         config = args.config or "reference"
         cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
         name = Path(config).stem if config.endswith(".toml") else config
-        if cfg.agent != "ppo":
+        if cfg.agent != agents.DEFAULT_AGENT:
             name = f"{name}-{cfg.agent}"
         out = args.output or Path("runs") / name
-        run.prepare_run_dir(out, cfg)
-        summary = run.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
+        rundir.prepare_run_dir(out, cfg)
+        summary = trainer.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
                                 tensorboard=args.tensorboard, stop_at_timesteps=args.stop_at_steps)
     across = summary["final_benchmark_strehl_across_seeds"]
     if across:
@@ -244,7 +251,7 @@ def _env_changes(args, fields) -> dict:
 
 def _compare(args) -> int:
     from .estimators import PhaseDiversityConfig
-    from .experiments.compare import ESTIMATORS, compare
+    from .runs.compare import ESTIMATORS, compare
 
     names = [] if args.estimators.strip().lower() == "none" else \
         [e.strip() for e in args.estimators.split(",") if e.strip()]
@@ -273,8 +280,8 @@ def _compare(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from .experiments.policy import evaluate_policy, load_policies
-    from .experiments.run import load_run_config
+    from .runs.policy import evaluate_policy, load_policies
+    from .runs.rundir import load_run_config
 
     cfg = load_run_config(args.run_dir)
     if args.screens is not None and args.screens < 1:
@@ -309,12 +316,16 @@ def _wrapping_line(w: dict) -> str:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .runs.programs import ProgramsFailed
+    from .runs.rundir import TrainingDiverged
+    from .runs.sweep import SweepInterrupted
+
     try:
         code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
                 "sweep": _sweep, "report": _report}[args.command](args)
         sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
         return code
-    except ConfigError as e:
+    except (ConfigError, TrainingDiverged, ProgramsFailed) as e:
         print(f"wavefront-rl: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:
@@ -323,6 +334,11 @@ def main(argv=None) -> int:
         # raising a second BrokenPipeError (the recipe of the Python signal documentation).
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except (SweepInterrupted, KeyboardInterrupt):
+        # A sweep whose training was interrupted (it said how to resume), Ctrl-C twice (the
+        # training stopped at once, its last update saved) or Ctrl-C outside a training: the
+        # shell's convention for an interrupted command, so that `&&` does not go on.
+        return 130
 
 
 if __name__ == "__main__":

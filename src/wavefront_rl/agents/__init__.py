@@ -1,1 +1,139 @@
-"""Agents: the PPO trainer (:mod:`wavefront_rl.agents.ppo`)."""
+"""Agents: the registry of trainable agents and the protocol every agent module follows.
+
+``agents.get(name)`` returns the :class:`Agent` of a name (``"ppo"``, ``"td3"``, ``"sac"``,
+``"naf"``); everything outside this package trains, loads and acts through it, never by
+comparing agent names. An agent's module provides:
+
+``Config``
+    Its frozen hyperparameter dataclass (:class:`~wavefront_rl.agents.common.AgentConfigMethods`).
+``make_config(name, **fields)``
+    A validated ``Config`` for the agent ``name`` (one module may serve several agents, as
+    :mod:`~wavefront_rl.agents.offpolicy` serves TD3, SAC and NAF).
+``IMPLIED_FIELDS``
+    ``Config`` fields set by the agent's name, not written in a run's configuration.
+``init(seeds, env_params, cfg, evaluate=None)`` and ``train(state, num_updates, callback)``
+    The batched train state of several members and the host loop over compiled updates.
+``policy_function(cfg)``
+    ``act(params, obs) -> command`` of one member, the deterministic policy (hashable, what the
+    benchmark and a loaded policy both run; the environment clips the command to ``[-1, 1]``).
+``host_policy(params, cfg)``
+    A numpy version of the policy for one observation at a time (a testbed's latency), or
+    ``None`` when the agent has none.
+``restore_params(params, env_params, cfg, n_members)``
+    Policy parameters read from a file, checked against the run's shapes (``ValueError``).
+``acting_params(params)``
+    The part of the parameters that acting needs (what a policy file keeps).
+``memory_estimate(env_params, cfg, n_members)``
+    Its largest arrays as ``[(bytes, what, parameter to lower), ...]``, from the configuration
+    alone (a training that cannot fit is refused before it allocates).
+``METRICS_COLUMNS``
+    Its columns of ``metrics.csv`` after the run's and the benchmark's.
+
+Adding an agent means adding its module and one line to :data:`AGENTS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from types import ModuleType
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """One trainable agent: its name, the module that implements it, and its file formats.
+
+    ``section`` is the name of its hyperparameter table in a run's ``config.toml``; the
+    formats are the strings written into its checkpoints and policy files (kept as runs have
+    always written them, so that committed runs still load).
+    """
+
+    name: str
+    module_name: str
+    section: str
+    checkpoint_format: str
+    policy_format: str
+    summary: str
+
+    @property
+    def module(self) -> ModuleType:
+        """The implementing module (imported on first use: the registry itself is light)."""
+        return importlib.import_module(self.module_name)
+
+    @property
+    def config_class(self) -> type:
+        return self.module.Config
+
+    @property
+    def implied_fields(self) -> tuple[str, ...]:
+        return tuple(self.module.IMPLIED_FIELDS)
+
+    @property
+    def config_fields(self) -> tuple[str, ...]:
+        """The fields a configuration may set (those of ``Config`` less the implied ones)."""
+        return tuple(f.name for f in dataclasses.fields(self.config_class)
+                     if f.name not in self.implied_fields)
+
+    @property
+    def metrics_columns(self) -> tuple[str, ...]:
+        return tuple(self.module.METRICS_COLUMNS)
+
+    def make_config(self, **fields):
+        """A validated hyperparameter record for this agent (``ValueError`` naming a bad field)."""
+        return self.module.make_config(self.name, **fields)
+
+    def init(self, seeds, env_params, cfg, evaluate=None):
+        return self.module.init(seeds, env_params, cfg, evaluate=evaluate)
+
+    def train(self, state, num_updates=None, callback=None):
+        return self.module.train(state, num_updates=num_updates, callback=callback)
+
+    def policy_function(self, cfg):
+        return self.module.policy_function(cfg)
+
+    def host_policy(self, params, cfg):
+        return self.module.host_policy(params, cfg)
+
+    def restore_params(self, params, env_params, cfg, n_members: int):
+        return self.module.restore_params(params, env_params, cfg, n_members)
+
+    def acting_params(self, params):
+        return self.module.acting_params(params)
+
+    def memory_estimate(self, env_params, cfg, n_members: int) -> list:
+        return self.module.memory_estimate(env_params, cfg, n_members)
+
+
+_PPO = "wavefront_rl.agents.ppo"
+_OFFPOLICY = "wavefront_rl.agents.offpolicy"
+_OFF_CKPT, _OFF_POLICY = "wavefront-rl/offpolicy-checkpoint/1", "wavefront-rl/offpolicy-policy/1"
+
+#: Every agent a run can train, by name.
+AGENTS: dict[str, Agent] = {a.name: a for a in (
+    Agent("ppo", _PPO, "ppo", "wavefront-rl/ppo-checkpoint/1", "wavefront-rl/ppo-policy/1",
+          "PPO as Stable-Baselines3 2.x, the paper's agent"),
+    Agent("td3", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+          "deterministic actor, critic ensemble (gamma = 0 TD3)"),
+    Agent("sac", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+          "entropy-regularised actor, critic ensemble (gamma = 0 SAC)"),
+    Agent("naf", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+          "quadratic-advantage critic whose maximiser is the policy"),
+)}
+#: The agent of a configuration that names none (the paper's).
+DEFAULT_AGENT = "ppo"
+
+
+def names() -> tuple[str, ...]:
+    return tuple(AGENTS)
+
+
+def sections() -> tuple[str, ...]:
+    """The hyperparameter sections of all agents, each once, in registry order."""
+    return tuple(dict.fromkeys(a.section for a in AGENTS.values()))
+
+
+def get(name: str) -> Agent:
+    """The :class:`Agent` called ``name``; ``ValueError`` naming the agents otherwise."""
+    if name not in AGENTS:
+        raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {name!r}")
+    return AGENTS[name]

@@ -8,7 +8,7 @@ buffer and reused many times (the replay ratio ``gradient_steps * minibatch_size
 about 10 by default), and that the actor follows the critic's action gradient instead of a
 likelihood-ratio estimate.
 
-Two families (``algorithm``):
+Three algorithms (``algorithm``, set by the agent's name: ``--agent td3 | sac | naf``):
 
 ``"td3"``
     Deterministic actor ``a = mu(o)`` (tanh output), Gaussian exploration noise of fixed std
@@ -57,9 +57,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import warnings
 from typing import Any, Callable, Optional, Sequence
 
 import flax.linen as nn
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,9 +70,10 @@ from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from . import replay
-from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
-                   linear_schedule_flag, members, run_updates, split_seed_key, stack_numbers,
-                   step_count, swept_numbers, update_members, update_then_evaluate)
+from .common import (AgentConfigMethods, MemberStateMethods, gaussian_log_prob,
+                     linear_schedule_flag, member_setup, split_seed_key, step_count,
+                     train_loop, update_members, update_then_evaluate)
+from .networks import image_patches
 from ..env import core
 from ..env.params import EnvParams
 
@@ -257,6 +260,9 @@ def _validate_config(c: OffPolicyConfig) -> None:
             "an integer >= 1", c.minibatch_size)
     require(is_int(c.buffer_size) and c.buffer_size >= c.num_envs, "buffer_size",
             f"an integer >= num_envs = {c.num_envs}", c.buffer_size)
+    require(c.minibatch_size <= c.buffer_size, "minibatch_size",
+            f"an integer in [1, buffer_size = {c.buffer_size}] (a minibatch is drawn from the "
+            "buffer)", c.minibatch_size)
     require(is_int(c.learning_starts) and 0 <= c.learning_starts <= c.buffer_size,
             "learning_starts", f"an integer in [0, buffer_size = {c.buffer_size}]",
             c.learning_starts)
@@ -309,6 +315,11 @@ def _validate_config(c: OffPolicyConfig) -> None:
             "total_timesteps",
             f"an integer in [num_envs * steps_per_update = {c.batch_size}, 2**31)",
             c.total_timesteps)
+    if c.learning_starts < c.minibatch_size:
+        warnings.warn(f"learning_starts = {c.learning_starts} is below minibatch_size = "
+                      f"{c.minibatch_size}: the first minibatches repeat the few transitions "
+                      "collected (raise learning_starts to at least minibatch_size)",
+                      stacklevel=4)
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,8 +396,9 @@ def preprocess(obs_norm: dict, obs, n_actions: int, cfg: OffPolicyConfig):
 
 
 class Encoder(nn.Module):
-    """``"mlp"``: the observation as it is; ``"cnn"``: two convolutions over the two images
-    (``(2, M, M)`` channels), flattened, then the previous command appended."""
+    """``"mlp"``: the observation as it is; ``"cnn"``: two 3x3 convolutions over the two images
+    (``(2, M, M)`` channels, 16 then 32 channels, the second of stride 2), flattened, then the
+    previous command appended."""
 
     kind: str
     n_actions: int
@@ -399,8 +411,10 @@ class Encoder(nn.Module):
         m = int(round(math.sqrt(n_img // 2)))
         img = x[..., :n_img].reshape(x.shape[:-1] + (2, m, m))
         img = jnp.moveaxis(img, -3, -1)  # channels last
-        img = nn.relu(nn.Conv(16, (3, 3))(img))
-        img = nn.relu(nn.Conv(32, (3, 3), strides=(2, 2))(img))
+        # two 3x3 convolutions (stride 1, then 2) as patches times a dense kernel: nn.Conv's
+        # gradient inside the training scan is about 40x slower on XLA:CPU (networks.py)
+        img = nn.relu(nn.Dense(16)(image_patches(img, 1)))
+        img = nn.relu(nn.Dense(32)(image_patches(img, 2)))
         return jnp.concatenate([img.reshape(x.shape[:-1] + (-1,)), x[..., n_img:]], axis=-1)
 
 
@@ -524,8 +538,7 @@ def reduce_q(q, cfg: OffPolicyConfig):
 
 def _squash_log_prob(u, mean, log_std):
     """Log-density of ``a = tanh(u)``, ``u ~ N(mean, std)``, summed over the last axis."""
-    z = (u - mean) * jnp.exp(-log_std)
-    log_gauss = jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
+    log_gauss = gaussian_log_prob(u, mean, log_std)
     # log(1 - tanh(u)^2), written stably
     log_det = jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
     return log_gauss - log_det
@@ -593,31 +606,28 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=OffPolicyConfig(),
          evaluate: Optional[Callable[..., dict]] = None) -> TrainState:
     """Initial train state of several members (leading axis ``len(seeds)``); the arguments are
     those of :func:`wavefront_rl.agents.ppo.init` (``cfg``: :class:`OffPolicyConfig`)."""
-    seeds, envs, cfgs = members(seeds, env_params, cfg, OffPolicyConfig, evaluate)
-    n = len(seeds)
-    numbers = {"env": stack_numbers([e.numbers() for e in envs]),
-               "offpolicy": stack_numbers([c.numbers() for c in cfgs])}
-    horizon = max(e.episode_length for e in envs)
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-    obs_size, n_act = envs[0].observation_size, envs[0].n_actuators
-    static_cfg = cfgs[0].replace(**{k: getattr(OffPolicyConfig, k) for k in NUMERIC_FIELDS})
-    params = jax.vmap(lambda k: init_params(split_seed_key(k)[0], obs_size, n_act, static_cfg))(keys)
+    m = member_setup(seeds, env_params, cfg, OffPolicyConfig, evaluate, "offpolicy")
+    obs_size, n_act = m.envs[0].observation_size, m.envs[0].n_actuators
+    params = jax.vmap(lambda k: init_params(split_seed_key(k)[0], obs_size, n_act, m.cfg))(m.keys)
+    opt_state = jax.vmap(_init_optimizers)(params)
+    buffer = jax.vmap(lambda _: replay.init(m.cfg.buffer_size, _transition_example(obs_size, n_act)))(
+        jnp.arange(len(m.seeds)))
+    return TrainState(params, opt_state, buffer, m.env_state, m.obs, m.key,
+                      jnp.zeros((len(m.seeds),), jnp.int32), m.numbers, m.env_params, m.cfg,
+                      evaluate, m.swept, m.horizon)
+
+
+def _init_optimizers(params) -> dict:
+    """The Adam states of one member: actor, critic, temperature."""
     tx = _optimizer()
-    opt_state = jax.vmap(lambda p: {"actor": tx.init(p["actor"]), "critic": tx.init(p["critic"]),
-                                    "alpha": tx.init(p["log_alpha"])})(params)
-    example = {"obs": jnp.zeros((obs_size,), jnp.float32),
-               "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
-    buffer = jax.vmap(lambda _: replay.init(static_cfg.buffer_size, example))(jnp.arange(n))
-    env_state, obs, key = init_member_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
-                                           envs[0].canonical(), static_cfg.num_envs)
-    return TrainState(params, opt_state, buffer, env_state, obs, key, jnp.zeros((n,), jnp.int32),
-                      jax.tree.map(jnp.asarray, numbers), envs[0].canonical(), static_cfg,
-                      evaluate, swept_numbers(numbers), horizon)
+    return {"actor": tx.init(params["actor"]), "critic": tx.init(params["critic"]),
+            "alpha": tx.init(params["log_alpha"])}
 
 
-def seed_params(state: TrainState, i: int):
-    """Policy parameters of member number ``i`` of a batched state."""
-    return jax.tree.map(lambda x: x[i], state.params)
+def _transition_example(obs_size: int, n_act: int) -> dict:
+    """One transition as the replay buffer stores it (zeros)."""
+    return {"obs": jnp.zeros((obs_size,), jnp.float32),
+            "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -865,7 +875,7 @@ def _update_one(state: TrainState, t):
 
 def update(state: TrainState):
     """One update of every member (see the module docstring), then ``state.evaluate``: two
-    compiled programs (:func:`~wavefront_rl.agents.loop.update_then_evaluate`).
+    compiled programs (:func:`~wavefront_rl.agents.common.update_then_evaluate`).
 
     Returns ``(state, metrics)``; ``metrics`` (leading axis members): ``timesteps``,
     ``train_reward_mean``, ``train_strehl_mean`` (of the exploring policy), ``critic_loss``
@@ -884,18 +894,11 @@ def _update_all(state: TrainState):
     return update_members(_update_one, state)
 
 
-def evaluate(state: TrainState):
-    """``state.evaluate`` of every member of a batched state (leading axis: members): the same
-    compiled program as the training's evaluation."""
-    return evaluate_members(state)
-
-
 def train(state: TrainState, num_updates: Optional[int] = None,
           callback: Optional[Callable[[TrainState, dict], Optional[bool]]] = None):
     """Run :func:`update` until ``cfg.num_updates`` (or ``num_updates`` more) on the host: see
-    :func:`wavefront_rl.agents.loop.run_updates`."""
-    done = int(np.asarray(state.update).max())
-    return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)
+    :func:`wavefront_rl.agents.common.run_updates`."""
+    return train_loop(update, state, num_updates, callback)
 
 
 # --------------------------------------------------------------------------------------------
@@ -957,12 +960,8 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     key = jax.random.PRNGKey(seed)
     k_net, key = jax.random.split(key)
     params = init_params(k_net, obs_size, n_act, cfg)
-    tx = _optimizer()
-    opt_state = {"actor": tx.init(params["actor"]), "critic": tx.init(params["critic"]),
-                 "alpha": tx.init(params["log_alpha"])}
-    example = {"obs": jnp.zeros((obs_size,), jnp.float32),
-               "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
-    buffer = replay.init(cfg.buffer_size, example)
+    opt_state = _init_optimizers(params)
+    buffer = replay.init(cfg.buffer_size, _transition_example(obs_size, n_act))
     obs, _ = env.reset(seed=seed)
     pending = {"obs": [], "action": [], "reward": []}
     hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
@@ -991,3 +990,65 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
             if callback is not None and callback(step + 1, info) is False:
                 break
     return params
+
+
+# --------------------------------------------------------------------------------------------
+# The agent protocol (wavefront_rl.agents): what runs, policies and sweeps call
+# --------------------------------------------------------------------------------------------
+
+Config = OffPolicyConfig
+#: ``algorithm`` is the agent's name (td3, sac, naf), not written in a run's configuration.
+IMPLIED_FIELDS = ("algorithm",)
+#: The off-policy agents' columns of ``metrics.csv`` (after the run's and the benchmark's):
+#: see :func:`update`.
+METRICS_COLUMNS = (
+    "train_reward_mean", "train_strehl_mean",
+    "critic_loss", "critic_error_fresh", "q_mean", "actor_loss", "entropy", "temperature",
+    "exploration_std", "critic_learning_rate", "actor_learning_rate", "gradient_steps",
+)
+
+
+def make_config(name: str, **fields) -> OffPolicyConfig:
+    """A validated :class:`OffPolicyConfig` for the agent ``name`` (its ``algorithm``)."""
+    return OffPolicyConfig(algorithm=name, **fields)
+
+
+def host_policy(params, cfg: OffPolicyConfig):
+    """None: the off-policy actors act through their jitted :func:`policy_function`."""
+    return None
+
+
+def acting_params(params) -> dict:
+    """What acting needs: the actor and the observation statistics it normalises with."""
+    return {"actor": params["actor"], "obs_norm": params["obs_norm"]}
+
+
+def restore_params(params, env_params: EnvParams, cfg: OffPolicyConfig, n_members: int) -> dict:
+    """Parameters read from a file (leading axis members) in the structure and shapes of the
+    run's networks: the acting part (:func:`acting_params`) and, where the file has them, the
+    rest (``ValueError`` otherwise)."""
+    obs, act = env_params.observation_size, env_params.n_actuators
+    full = jax.eval_shape(jax.vmap(lambda k: init_params(k, obs, act, cfg)),
+                          jnp.zeros((n_members, 2), jnp.uint32))
+    missing = [k for k in acting_params(full) if k not in params]
+    if missing:
+        raise ValueError(f"no {', '.join(missing)} parameters")
+    template = {k: v for k, v in full.items() if k in params}
+    restored = flax.serialization.from_state_dict(template, params)
+    for want, got in zip(jax.tree.leaves(template), jax.tree.leaves(restored)):
+        if tuple(want.shape) != tuple(np.shape(got)):
+            raise ValueError(f"a parameter has shape {np.shape(got)}, expected {want.shape}")
+    return restored
+
+
+def memory_estimate(env_params: EnvParams, cfg: OffPolicyConfig, n_members: int) -> list:
+    """The replay buffer of every member (float32 observation, action, reward per transition),
+    the minibatches of one gradient step and the environments' states."""
+    per_transition = env_params.observation_size + env_params.n_actuators + 1
+    buffer = 4 * n_members * cfg.buffer_size * per_transition
+    # a minibatch is gathered, preprocessed and differentiated through: a few copies of it
+    minibatch = 4 * 4 * n_members * cfg.minibatch_size * per_transition
+    envs = 4 * n_members * cfg.num_envs * (env_params.observation_size + 4 * env_params.n_modes)
+    return [(buffer, f"the replay buffers of {n_members} member(s)", "buffer_size"),
+            (minibatch, "the minibatches", "minibatch_size"),
+            (envs, "the environments", "num_envs")]

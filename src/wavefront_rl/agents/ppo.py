@@ -7,9 +7,9 @@ evaluation the caller passed to :func:`init` (the paper's benchmark, in a traini
 update is jit-compiled as one XLA program (``lax.scan`` over rollout steps, epochs and
 minibatches) and ``vmap``-ed over seeds, the evaluation as a second one that every config on
 the same environment shares. What is not the algorithm lives elsewhere: the benchmark in
-:mod:`wavefront_rl.env.benchmark`, the host loop in :mod:`wavefront_rl.agents.loop`, run
-directories in :mod:`wavefront_rl.experiments.run` and the testbed controller in
-:mod:`wavefront_rl.experiments.policy`.
+:mod:`wavefront_rl.env.benchmark`, the host loop in :mod:`wavefront_rl.agents.common`, run
+directories in :mod:`wavefront_rl.runs.trainer` and the testbed controller in
+:mod:`wavefront_rl.runs.policy`.
 
 Behaviour reproduced from SB3 ``PPO`` (``MlpPolicy``, defaults except those of the paper,
 section 3.3: ``n_steps * n_envs = 8000``, ``batch_size = 500``, ``learning_rate`` 1e-3 decayed
@@ -57,7 +57,7 @@ Typical use::
     state = ppo.init([0, 1, 2], env, ppo.PPOConfig(),
                      evaluate=benchmark_evaluator(ppo.policy_mean, env))
     state, history = ppo.train(state, callback=lambda s, m: print(m["bench_strehl_mean"]))
-    action = ppo.deterministic_action(ppo.seed_params(state, 0), observations)
+    action = ppo.deterministic_action(common.seed_params(state, 0), observations)
 """
 
 from __future__ import annotations
@@ -66,7 +66,6 @@ import dataclasses
 import math
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,9 +73,10 @@ import optax
 from flax import struct
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .loop import (AgentConfigMethods, MemberStateMethods, evaluate_members, init_member_envs,
-                   linear_schedule_flag, members, run_updates, split_seed_key, stack_numbers,
-                   step_count, swept_numbers, update_members, update_then_evaluate)
+from .common import (AgentConfigMethods, MemberStateMethods, gaussian_log_prob,
+                     linear_schedule_flag, member_setup,
+                     split_seed_key, step_count, train_loop, update_members, update_then_evaluate)
+from .networks import MLP, mlp_of
 from ..env import core
 from ..env.params import EnvParams
 
@@ -233,55 +233,6 @@ def _validate_config(c: PPOConfig) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def orthogonal_init(gain: float):
-    """Orthogonal kernel initialiser (``torch.nn.init.orthogonal_`` semantics), run on the host.
-
-    A standard-normal matrix is drawn with JAX from ``key`` and orthonormalised with numpy's QR
-    (signs fixed by ``diag(R)``), then scaled by ``gain``. The QR runs in numpy on purpose: XLA's
-    LAPACK custom call inside a vmapped program intermittently deadlocks XLA:CPU in jaxlib
-    0.10.2. With a traced key it falls back to ``flax.linen.initializers.orthogonal`` (same
-    distribution); :func:`init` initialises networks eagerly, so it never does.
-    """
-
-    def init(key, shape, dtype=jnp.float32):
-        if isinstance(key, jax.core.Tracer):  # traced (e.g. flax's eval_shape check in apply)
-            return nn.initializers.orthogonal(gain)(key, shape, dtype)
-        rows, cols = shape
-        z = np.asarray(jax.random.normal(key, (max(rows, cols), min(rows, cols)), jnp.float32),
-                       np.float64)
-        q, r = np.linalg.qr(z)
-        q = q * np.sign(np.diag(r))
-        if rows < cols:
-            q = q.T
-        return jnp.asarray(gain * q, dtype)
-
-    return init
-
-
-class MLP(nn.Module):
-    """Tanh MLP with SB3's orthogonal init: gain sqrt(2) hidden, ``out_gain`` output, zero bias."""
-
-    hidden_sizes: tuple[int, ...]
-    out_features: int
-    out_gain: float
-
-    @nn.compact
-    def __call__(self, x):
-        for width in self.hidden_sizes:
-            x = nn.Dense(width, kernel_init=orthogonal_init(math.sqrt(2.0)),
-                         bias_init=nn.initializers.zeros)(x)
-            x = jnp.tanh(x)
-        return nn.Dense(self.out_features, kernel_init=orthogonal_init(self.out_gain),
-                        bias_init=nn.initializers.zeros)(x)
-
-
-def _mlp_of(net_params, out_gain: float = 1.0) -> MLP:
-    """The :class:`MLP` whose parameters are ``net_params`` (widths read from the kernels)."""
-    kernels = [net_params[f"Dense_{i}"]["kernel"] for i in range(len(net_params))]
-    return MLP(tuple(int(k.shape[-1]) for k in kernels[:-1]), int(kernels[-1].shape[-1]),
-               out_gain)
-
-
 def init_params(key, obs_size: int, action_size: int, cfg: PPOConfig):
     """Fresh policy parameters ``{"actor", "critic", "log_std"}`` for one seed (eager, host)."""
     k_actor, k_critic = jax.random.split(key)
@@ -294,23 +245,17 @@ def init_params(key, obs_size: int, action_size: int, cfg: PPOConfig):
 
 def policy_mean(params, obs):
     """Mean action (unclipped) of the actor for observations ``(..., obs_size)``."""
-    return _mlp_of(params["actor"]).apply({"params": params["actor"]}, obs)
+    return mlp_of(params["actor"]).apply({"params": params["actor"]}, obs)
 
 
 def value(params, obs):
     """Critic value ``V(obs)`` for observations ``(..., obs_size)``, shape ``(...)``."""
-    return _mlp_of(params["critic"]).apply({"params": params["critic"]}, obs)[..., 0]
+    return mlp_of(params["critic"]).apply({"params": params["critic"]}, obs)[..., 0]
 
 
 def deterministic_action(params, obs):
     """The evaluation action: the policy mean clipped to ``[-1, 1]``."""
     return jnp.clip(policy_mean(params, obs), -1.0, 1.0)
-
-
-def gaussian_log_prob(action, mean, log_std):
-    """Log-density of a diagonal Gaussian, summed over the last axis."""
-    z = (action - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
 
 
 def gaussian_entropy(log_std):
@@ -527,35 +472,18 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=PPOConfig(),
         ``benchmark_evaluator(ppo.policy_mean, env_params)`` for the paper's benchmark. It must be hashable and the same object for the same evaluation, since it
         is part of the compiled program's static structure.
     """
-    seeds, envs, cfgs = members(seeds, env_params, cfg, PPOConfig, evaluate)
-    n = len(seeds)
-    numbers = {"env": stack_numbers([e.numbers() for e in envs]),
-               "ppo": stack_numbers([c.numbers() for c in cfgs])}
-    swept = swept_numbers(numbers)
-    horizon = max(e.episode_length for e in envs)
-    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    m = member_setup(seeds, env_params, cfg, PPOConfig, evaluate, "ppo")
     # Members with the same seed and config start from the same networks: initialise each pair
     # once (a sweep such as pv_table has 50 members of one seed; each init is eager, ~0.3 s).
-    pairs = [(int(s), c) for s, c in zip(seeds, cfgs)]
+    pairs = [(int(s), c) for s, c in zip(m.seeds, m.cfgs)]
     nets = {}
-    for pair, k in zip(pairs, keys):
+    for pair, k in zip(pairs, m.keys):
         if pair not in nets:
-            nets[pair] = _init_networks(k, envs[0], pair[1])
+            nets[pair] = _init_networks(k, m.envs[0], pair[1])
     params, opt_state = jax.tree.map(lambda *xs: jnp.stack(xs), *[nets[p] for p in pairs])
-    # The static part holds placeholders for the numbers, so that runs differing only in
-    # numbers (SNR, RMS, learning rate...) reuse one compiled update.
-    static_cfg = cfgs[0].replace(**{k: getattr(PPOConfig, k) for k in NUMERIC_FIELDS})
-    env_state, obs, key = init_member_envs(keys, jax.tree.map(jnp.asarray, numbers["env"]),
-                                           envs[0].canonical(), static_cfg.num_envs)
-    update = jnp.zeros((n,), jnp.int32)
-    return TrainState(params, opt_state, env_state, obs, key, update,
-                      jax.tree.map(jnp.asarray, numbers), envs[0].canonical(), static_cfg,
-                      evaluate, swept, horizon)
-
-
-def seed_params(state: TrainState, i: int):
-    """Policy parameters of seed number ``i`` (its position in ``seeds``) of a batched state."""
-    return jax.tree.map(lambda x: x[i], state.params)
+    update = jnp.zeros((len(m.seeds),), jnp.int32)
+    return TrainState(params, opt_state, m.env_state, m.obs, m.key, update, m.numbers,
+                      m.env_params, m.cfg, evaluate, m.swept, m.horizon)
 
 
 # --------------------------------------------------------------------------------------------
@@ -629,12 +557,6 @@ def member_env(state: TrainState, numbers=None) -> EnvParams:
     """The environment of one member inside a trace: the static record with ``numbers``
     (default ``state.numbers["env"]``, unbatched) as its numeric fields."""
     return state.env_params.with_numbers(state.numbers["env"] if numbers is None else numbers)
-
-
-def evaluate(state: TrainState):
-    """``state.evaluate`` of every member of a batched state (leading axis: members): the same
-    compiled program as the training's evaluation."""
-    return evaluate_members(state)
 
 
 # --------------------------------------------------------------------------------------------
@@ -790,7 +712,7 @@ def update(state: TrainState):
     """One PPO update of every seed: rollout, GAE, ``n_epochs`` epochs, then ``state.evaluate``.
 
     Two compiled programs, dispatched asynchronously: the update, then the evaluation
-    (:func:`~wavefront_rl.agents.loop.update_then_evaluate`).
+    (:func:`~wavefront_rl.agents.common.update_then_evaluate`).
 
     Parameters
     ----------
@@ -819,6 +741,83 @@ def train(state: TrainState, num_updates: Optional[int] = None,
           callback: Optional[Callable[[TrainState, dict], Optional[bool]]] = None):
     """Run :func:`update` from ``state.update`` until ``cfg.num_updates`` (or ``num_updates``
     more), on the host, with one update in flight ahead: see
-    :func:`wavefront_rl.agents.loop.run_updates` for ``callback`` and the return values."""
-    done = int(np.asarray(state.update).max())
-    return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)
+    :func:`wavefront_rl.agents.common.run_updates` for ``callback`` and the return values."""
+    return train_loop(update, state, num_updates, callback)
+
+
+# --------------------------------------------------------------------------------------------
+# The agent protocol (wavefront_rl.agents): what runs, policies and sweeps call
+# --------------------------------------------------------------------------------------------
+
+Config = PPOConfig
+IMPLIED_FIELDS: tuple[str, ...] = ()
+#: PPO's columns of ``metrics.csv`` (after the run's and the benchmark's): see :func:`update`.
+METRICS_COLUMNS = (
+    "train_reward_mean", "train_strehl_mean",
+    "policy_loss", "value_loss", "entropy", "approx_kl", "approx_kl_tiptilt", "approx_kl_higher",
+    "clip_fraction", "learning_rate", "std", "std_tiptilt", "std_higher",
+    "minibatch_steps",
+)
+
+
+def make_config(name: str, **fields) -> PPOConfig:
+    """A validated :class:`PPOConfig` (``name``: the agent's, ``"ppo"``)."""
+    return PPOConfig(**fields)
+
+
+def policy_function(cfg: PPOConfig):
+    """The deterministic policy: :func:`policy_mean`, the unclipped mean (the environment clips
+    it; the benchmark's clip fractions count the commands beyond ``[-1, 1]``)."""
+    return policy_mean
+
+
+def host_policy(params, cfg: PPOConfig):
+    """The actor's tanh MLP in numpy float32 for one observation at a time: no JAX dispatch
+    (the latency a testbed sees). Returns ``act(obs) -> unclipped command``."""
+    actor = params["actor"]
+    layers = [(np.asarray(actor[f"Dense_{i}"]["kernel"], np.float32),
+               np.asarray(actor[f"Dense_{i}"]["bias"], np.float32)) for i in range(len(actor))]
+
+    def act(x):
+        for i, (w, b) in enumerate(layers):
+            x = x @ w + b
+            if i < len(layers) - 1:
+                x = np.tanh(x)
+        return x
+    return act
+
+
+def acting_params(params) -> dict:
+    """What acting needs: the actor and its ``log_std`` (the critic only trains)."""
+    return {"actor": params["actor"], "log_std": params["log_std"]}
+
+
+def restore_params(params, env_params: EnvParams, cfg: PPOConfig, n_members: int) -> dict:
+    """Parameters read from a file (leading axis members), checked against the run's networks:
+    the actor and ``log_std``, and the critic where the file has one (``ValueError``)."""
+    obs, act = env_params.observation_size, env_params.n_actuators
+    sizes = (obs, *cfg.hidden_sizes)
+    nets = [("actor", act)] + ([("critic", 1)] if "critic" in params else [])
+    for net, out in nets:
+        layers = [params[net][f"Dense_{i}"] for i in range(len(sizes))]
+        if len(params[net]) != len(sizes):
+            raise ValueError(f"{net} has {len(params[net])} layers, expected {len(sizes)}")
+        for i, layer in enumerate(layers):
+            width = sizes[i + 1] if i + 1 < len(sizes) else out
+            ok = (np.shape(layer["kernel"]) == (n_members, sizes[i], width)
+                  and np.shape(layer["bias"]) == (n_members, width))
+            if not ok:
+                raise ValueError(f"{net} layer {i} shape")
+    if np.shape(params["log_std"]) != (n_members, act):
+        raise ValueError("log_std shape")
+    return params
+
+
+def memory_estimate(env_params: EnvParams, cfg: PPOConfig, n_members: int) -> list:
+    """The rollout buffer (observations, actions, log-probabilities, values, rewards) of every
+    member, float32, and the environments' states."""
+    per_step = env_params.observation_size + env_params.n_actuators + 6
+    rollout = 4 * n_members * cfg.batch_size * per_step
+    envs = 4 * n_members * cfg.num_envs * (env_params.observation_size + 4 * env_params.n_modes)
+    return [(rollout, f"the rollout buffers of {n_members} member(s)", "num_envs or num_steps"),
+            (envs, "the environments", "num_envs")]

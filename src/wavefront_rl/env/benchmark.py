@@ -5,7 +5,7 @@ seed and on the aberration parameters of ``EnvParams`` (modes, RMS, exponent, wa
 The SNR is fixed too: a run whose SNR is drawn per episode (``snr_max`` set) is scored at its
 lowest SNR, ``snr`` (:func:`~wavefront_rl.env.core.reset_to`'s default), so that its curve reads
 against that of a fixed-SNR run there; its score over the range is the ``snr_generalisation``
-analysis (:mod:`wavefront_rl.experiments.analyses`).
+analysis (:mod:`wavefront_rl.reproduction.analyses`).
 JAX's threefry generator makes the random draws identical on every machine and JAX >= 0.5;
 the screens computed from them may differ in the last float32 bits (1-3 ulp between JAX 0.5
 and 0.10). ``tests/test_golden.py`` pins both.

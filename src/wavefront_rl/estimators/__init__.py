@@ -9,7 +9,7 @@ modes (nm) and runs in closed loop through :func:`closed_loop.closed_loop_policy
 * :mod:`.oracle`: perfect correction of the controllable modes;
 * :mod:`.crb`: the Cramer-Rao bound of any unbiased estimator.
 
-``wavefront-rl compare`` puts them beside trained agents (:mod:`wavefront_rl.experiments.compare`).
+``wavefront-rl compare`` puts them beside trained agents (:mod:`wavefront_rl.runs.compare`).
 """
 
 from .closed_loop import closed_loop_policy, images_from_observation

@@ -35,7 +35,7 @@ import optax
 from tqdm import tqdm
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from ..agents.ppo import MLP
+from ..agents.networks import CNN, MLP
 from ..env import core
 from ..env.params import EnvParams
 from .closed_loop import closed_loop_policy, images_from_observation
@@ -109,28 +109,6 @@ class SupervisedConfig:
     def n_batches(self) -> int:
         """Gradient steps, ``ceil(n_samples / batch_size)``."""
         return -(-self.n_samples // self.batch_size)
-
-
-class CNN(nn.Module):
-    """The ``"cnn"`` network: ``(n, 2, M, M)`` images to ``(n, out_features)``.
-
-    Each convolution is its 3x3 stride-2 "SAME" patches (``lax.conv_general_dilated_patches``)
-    times a dense kernel: the same layer as ``nn.Conv``, but inside the training scan XLA:CPU
-    (jaxlib 0.10.2) runs ``nn.Conv``'s kernel gradient about 40x slower than outside a loop
-    (0.35 against 0.03 s CPU per batch of 512, whole network); as a matrix product it is not.
-    """
-
-    out_features: int
-
-    @nn.compact
-    def __call__(self, x):
-        x = jnp.moveaxis(x, -3, -1)  # channels last
-        for channels in (16, 32):
-            x = jax.lax.conv_general_dilated_patches(
-                x, (3, 3), (2, 2), "SAME", dimension_numbers=("NHWC", "OIHW", "NHWC"))
-            x = nn.relu(nn.Dense(channels)(x))
-        x = nn.relu(nn.Dense(64)(x.reshape(x.shape[:-3] + (-1,))))
-        return nn.Dense(self.out_features)(x)
 
 
 def _network(config: SupervisedConfig, n_out: int) -> nn.Module:

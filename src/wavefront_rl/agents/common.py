@@ -1,18 +1,25 @@
-"""The host-side training loop shared by the agents: compiled updates, one in flight ahead.
+"""What the agents share: members, the host loop over compiled updates, schedules, the Gaussian.
 
-An agent provides ``update(state) -> (state, metrics)``, one jit-compiled program per update
-(every seed at once); :func:`run_updates` calls it repeatedly on the host and hands each
-update's metrics, as numpy, to a callback (progress, logs, checkpoints) while the next update
-already computes.
+*Members.* An agent trains several members (seeds times numeric parameters) side by side in one
+compiled program: :func:`member_setup` checks them and builds what every agent's train state
+holds (their traced numbers, environments and keys), :func:`update_members` vmaps one member's
+update over them, and :func:`evaluate_members` scores them.
+
+*The host loop.* An agent provides ``update(state) -> (state, metrics)``, one jit-compiled
+program per update (every member at once); :func:`run_updates` calls it repeatedly on the host
+and hands each update's metrics, as numpy, to a callback (progress, logs, checkpoints) while the
+next update already computes; :func:`train_loop` runs it to the end of the training.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable, Optional
+import math
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._checks import is_int, require
@@ -273,3 +280,59 @@ def update_then_evaluate(update_all: Callable, state):
     if state.evaluate is not None:
         metrics = {**metrics, **evaluate_members(new_state)}
     return new_state, metrics
+
+
+def seed_params(state, i: int):
+    """Policy parameters of member number ``i`` (its position in ``seeds``) of a batched state."""
+    return jax.tree.map(lambda x: x[i], state.params)
+
+
+def train_loop(update: Callable, state, num_updates: Optional[int] = None,
+               callback: Optional[Callable[[Any, dict], Optional[bool]]] = None):
+    """Run ``update`` from ``state.update`` until ``state.cfg.num_updates`` (or ``num_updates``
+    more), on the host, with one update in flight ahead: see :func:`run_updates` for
+    ``callback`` and the return values."""
+    done = int(np.asarray(state.update).max())
+    return run_updates(update, state, max(state.cfg.num_updates - done, 0), num_updates, callback)
+
+
+class MemberSetup(NamedTuple):
+    """What :func:`member_setup` builds for an agent's ``init``."""
+
+    seeds: list
+    envs: list
+    cfgs: list
+    keys: jax.Array           #: root key of every member
+    numbers: dict             #: ``{"env": ..., section: ...}``, traced, leading axis members
+    swept: tuple              #: the numbers that differ between members
+    horizon: int              #: the longest episode of the members
+    env_params: Any           #: the static environment record (placeholders for the numbers)
+    cfg: Any                  #: the static agent config (placeholders for the numbers)
+    env_state: Any            #: ``num_envs`` fresh environments of every member
+    obs: jax.Array
+    key: jax.Array            #: the run key of every member
+
+
+def member_setup(seeds, env_params, cfg, cfg_cls, evaluate, section: str) -> MemberSetup:
+    """Check the members of an agent's ``init`` (:func:`members`) and build their numbers,
+    keys and fresh environments. ``section``: the key of the agent's numbers in
+    ``state.numbers`` (what its checkpoints hold)."""
+    seeds, envs, cfgs = members(seeds, env_params, cfg, cfg_cls, evaluate)
+    numbers = {"env": stack_numbers([e.numbers() for e in envs]),
+               section: stack_numbers([c.numbers() for c in cfgs])}
+    keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    # The static parts hold placeholders for the numbers, so that runs differing only in
+    # numbers (SNR, RMS, learning rate...) reuse one compiled update.
+    static_cfg = cfgs[0].replace(**{k: getattr(cfg_cls, k) for k in cfg_cls.numeric_fields})
+    traced = jax.tree.map(jnp.asarray, numbers)
+    env_state, obs, key = init_member_envs(keys, traced["env"], envs[0].canonical(),
+                                           static_cfg.num_envs)
+    return MemberSetup(seeds, envs, cfgs, keys, traced, swept_numbers(numbers),
+                       max(e.episode_length for e in envs), envs[0].canonical(), static_cfg,
+                       env_state, obs, key)
+
+
+def gaussian_log_prob(action, mean, log_std):
+    """Log-density of a diagonal Gaussian, summed over the last axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)

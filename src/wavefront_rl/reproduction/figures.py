@@ -7,7 +7,7 @@ and returns its path, or ``None`` when there is nothing on disk to plot yet.
 Readers
 -------
 All knowledge of the file layouts is in the "Readers" section below, so that it can be aligned
-with :mod:`wavefront_rl.experiments.analyses` in one place:
+with :mod:`wavefront_rl.reproduction.analyses` in one place:
 
 * run directories (:func:`read_run`): ``config.toml`` (seeds, ``[ppo] total_timesteps``,
   ``[env] rms_nm``...), ``metrics.csv`` (``timesteps``, ``seed``, ``bench_strehl_mean``),
@@ -16,7 +16,7 @@ with :mod:`wavefront_rl.experiments.analyses` in one place:
   file or one with ``"status": "missing runs"`` reading as absent, and their normalisers
   (:func:`rms_generalisation_series`, :func:`snr_generalisation_series`, :func:`crossover_snr`,
   :func:`pixel_snr_stats`, :func:`pixel_snr_examples`, :func:`limit_stats`, :func:`pv_rows`).
-  They read the layouts :mod:`~wavefront_rl.experiments.analyses` writes (``runs: {run:
+  They read the layouts :mod:`~wavefront_rl.reproduction.analyses` writes (``runs: {run:
   {label, trained_rms_nm | trained_snr, results: [{rms_nm | snr, strehl: {mean, median, p25,
   p75}}]}}``, ``crossover: {snr}``, ``per_snr: [{snr, max_pixel_snr_in_focus}]``, ``examples:
   {"<snr>": {in_focus, diversity}}`` with ``example_noise_free`` / ``example_phase_rad``,
@@ -30,7 +30,6 @@ with :mod:`wavefront_rl.experiments.analyses` in one place:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import tomllib
 import warnings
@@ -39,12 +38,9 @@ from typing import Optional
 
 import numpy as np
 
-#: Length of a full training in the paper (steps per seed).
-PAPER_STEPS = 10_000_000
-#: Episode lengths of the paper's table (columns of :func:`pv_table_grid`).
-TABLE_LENGTHS = tuple(range(1, 11))
-#: A table cell is "OK" when its final mean benchmark SR exceeds this (paper's table caption).
-TABLE_OK_SR = 0.95
+from ..runs.rundir import load_json
+from .catalogue import PAPER_STEPS, TABLE_OK_SR, sr_verdict
+from .catalogue import PV_TABLE_LENGTHS as TABLE_LENGTHS
 
 
 # ------------------------------------------------------------------------------------------------
@@ -140,7 +136,7 @@ def read_run(results_dir, name: str) -> Optional[RunData]:
 
 
 def _read_run(path: Path, name: str) -> Optional[RunData]:
-    from .run import read_metrics
+    from ..runs.rundir import read_metrics
 
     try:
         config = tomllib.loads((path / "config.toml").read_text())
@@ -161,15 +157,6 @@ def _read_run(path: Path, name: str) -> Optional[RunData]:
                 or PAPER_STEPS)
     complete = bool(summary.get("complete")) or int(steps[-1]) >= total
     return RunData(name, path, seeds, steps, values, total, complete, config)
-
-
-def load_json(path) -> Optional[dict]:
-    """A JSON object from ``path``, or ``None`` if it is missing, corrupt or not an object."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    return data if isinstance(data, dict) else None
 
 
 def analysis_path(results_dir, sweep: str, name: str) -> Path:
@@ -557,7 +544,7 @@ def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTH
         rows.setdefault(float(rms), {"rms_nm": float(rms), "max_wrappings": None, "paper_min_length": None,
                                      "our_min_length": None, "histogram": None, "cells": {}})
     if results_dir is not None:
-        from .early_stop import read_decision
+        from ..runs.early_stop import read_decision
 
         for rms, row in rows.items():
             row.setdefault("stopped_early", {})
@@ -568,7 +555,7 @@ def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTH
                 sr = run.final()
                 decision = read_decision(run.path)
                 if run.complete:  # judged on its end, also when trained on past an early verdict
-                    row["cells"][n] = (sr, "OK" if sr > TABLE_OK_SR else "X")
+                    row["cells"][n] = (sr, sr_verdict(sr))
                 elif decision is not None:  # stopped once its verdict was clear (early_stop.py)
                     row["cells"][n] = (decision["strehl_avg"], decision["verdict"])
                     row["stopped_early"][n] = decision["timesteps"]
@@ -824,7 +811,7 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
     n_rows, lengths = len(rows), TABLE_LENGTHS
     fig, ax = plt.subplots(figsize=(7.6, 0.55 * n_rows + 1.8), dpi=120)
     colours = {"OK": "#66bb6a", "X": "#e53935", "running": "#ffb74d", None: "#d9d9d9"}
-    from .sweeps import table_boundary
+    from .catalogue import table_boundary
 
     for i, row in enumerate(rows):
         known = {n: v for n, (_, v) in row["cells"].items() if v in ("OK", "X")}
@@ -832,7 +819,7 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
         for j, n in enumerate(lengths):
             sr, verdict = row["cells"].get(n, (None, None))
             v = verdict if verdict in ("OK", "X", "running") else (
-                None if sr is None else ("OK" if sr > TABLE_OK_SR else "X"))
+                None if sr is None else sr_verdict(sr))
             likely = None  # an untested cell of a decided row, as the paper's hashed N/T cells
             if v is None and status == "found":
                 likely = "OK" if n > boundary else "X"

@@ -1,7 +1,7 @@
 """Run a sweep's programs as Ray tasks: on a cluster, or on a GPU machine.
 
 Each program (a list of ``(RunConfig, run_dir)`` trained side by side in one compiled JAX
-program, :func:`wavefront_rl.experiments.executors.train_program`) becomes one Ray task. A user
+program, :func:`wavefront_rl.runs.programs.train_program`) becomes one Ray task. A user
 with a Ray cluster, or with one machine and a GPU, trains the full suite with::
 
     pip install 'wavefront-rl[ray]'
@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from .config import ConfigError, RunConfig
-from .executors import per_program_stops
+from .programs import ProgramsFailed, per_program_stops, train_program
 
 #: The error when the ``ray`` extra is not installed.
 RAY_MISSING = "the ray executor needs Ray: pip install 'wavefront-rl[ray]'"
@@ -54,8 +54,6 @@ def _import_ray():
 
 def _train_program_task(program: list, stop_at_steps: int | None = None) -> list[dict]:
     """The body of one Ray task: train one program (no progress bar) and return its summaries."""
-    from .executors import train_program
-
     return train_program(program, progress=False, stop_at_steps=stop_at_steps)
 
 
@@ -117,7 +115,7 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
     ----------
     programs : list of list of (RunConfig, path)
         The programs; each one's runs train side by side in one compiled program
-        (:func:`wavefront_rl.experiments.executors.train_program`). The run directories must
+        (:func:`wavefront_rl.runs.programs.train_program`). The run directories must
         lie on a filesystem shared by every node, under the same path (see the module's notes).
     address : str, optional
         The Ray cluster to use, as ``ray.init(address=...)`` takes it (``"ray://host:10001"``,
@@ -133,7 +131,7 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
         lost worker or node; a retry resumes from the checkpoints the failed attempt left.
     stop_at_steps : int or sequence of int, optional
         Stop every run at this many environment steps per seed instead of at its end
-        (:func:`wavefront_rl.experiments.executors.train_program`), one value for all programs
+        (:func:`wavefront_rl.runs.programs.train_program`), one value for all programs
         or one per program; running again resumes.
 
     Returns
@@ -144,8 +142,9 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
     Raises
     ------
     ConfigError
-        When Ray is not installed; or, once every task has finished, when some program still
-        failed after its retries or was interrupted (one line per failed program: its run
+        When Ray is not installed or cannot start.
+    ProgramsFailed
+        Once every task has finished, when some program still failed after its retries or was interrupted (one line per failed program: its run
         names and the error). The programs that succeeded keep their results on disk.
     """
     ray = _import_ray()
@@ -211,7 +210,7 @@ def run_programs_ray(programs: list[list[tuple[RunConfig, Path]]], address: str 
         if failures:
             failures.sort()
             lines = [f"program {i + 1} ({_run_names(programs[i])}): {msg}" for i, msg in failures]
-            raise ConfigError(f"{len(failures)} of {len(programs)} program(s) failed under Ray "
+            raise ProgramsFailed(f"{len(failures)} of {len(programs)} program(s) failed under Ray "
                               f"(each tried up to {max_retries + 1} times; the other programs "
                               "finished):\n  " + "\n  ".join(lines))
         return results

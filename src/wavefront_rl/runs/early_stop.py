@@ -1,36 +1,21 @@
-"""Stopping a sweep run once its verdict is clear (the cells of the episode-length table).
+"""Stopping a sweep run once its verdict is clear.
 
-A cell of the ``pv_table`` sweep is judged on one number: is its final mean benchmark Strehl
-ratio above 0.95 (paper, table of section 5.2)? Many cells answer long before 10 M steps (at
-35 nm the uncorrected SR is already 0.82; at 195 nm with one step per episode nothing is
-learned), and the issue allows them to stop there. A sweep with an :class:`EarlyStopRule`
+Some sweeps judge each run on one number: is its final mean benchmark Strehl ratio above a
+``threshold``? Many runs answer long before their end. A sweep with an :class:`EarlyStopRule`
 trains in chunks of ``chunk_steps``; after each chunk every run still training is checked, and
-a run whose verdict is clear is recorded as decided in ``RUN_DIR/early_stop.json`` and trained
-no further. Its checkpoint stays, so ``wavefront-rl sweep NAME --no-early-stop`` resumes it to
-its full length (its learning-rate schedule was always that of the full length); a committed
-result keeps no checkpoint, and such a run trains again from update 0 (the sweep says so). A
-run trained on to its end is judged on its end, its early verdict kept only as a record.
+a run whose verdict is clear is recorded as decided in ``RUN_DIR/early_stop.json``
+(:func:`check_run`) and trained no further. Its checkpoint stays, so ``wavefront-rl sweep NAME
+--no-early-stop`` resumes it to its full length (its learning-rate schedule was always that of
+the full length); a run without its checkpoint trains again from update 0 (the sweep says so).
+A run trained on to its end is judged on its end, its early verdict kept only as a record.
 
 The rule reads the benchmark SR (``bench_strehl_mean`` of ``metrics.csv``, mean over seeds)
 averaged over the last ``window`` updates, ``SR_avg``, at ``s`` steps per seed:
 
-* **OK** when ``s >= min_steps`` and ``SR_avg >= ok_strehl`` (0.97).
+* **OK** when ``s >= min_steps`` and ``SR_avg >= ok_strehl``.
 * **X** when ``s >= min_steps`` and ``SR_avg < threshold - max(safety * G(s), min_margin)``,
-  ``G(s)`` the largest gain from ``s`` to the end (final SR minus ``SR_avg``) in our complete
-  runs.
-
-Both come from the complete 10 M-step runs with the decaying learning rate in ``results/``,
-read seed by seed (the table's cells have one seed): ``reference`` (5 seeds), ``n_modes_10``,
-``wide_action_scale``, ``rms_lambda6``, ``rms_lambda3`` and ``uncontrolled_modes`` (2 each),
-15 curves. From 2 M steps, every time ``SR_avg`` was >= 0.97 the final SR ended at most
-0.0001 below it (and every such run ended above 0.95); the largest gains ``G(s)`` are in
-:data:`LATER_GAIN` (all from ``rms_lambda3`` seed 0 but the last, ``uncontrolled_modes``).
-With ``safety = 2`` a cell is declared X at 3 M steps below an SR of 0.68 and at 5 M below
-0.83; from 8 M the margin ``min_margin = 0.03`` sets the line (0.92), because a run's SR still
-swings by 0.02-0.03 between updates when its learning rate stays high (the constant-rate
-``no_lr_decay`` run, at 0.933 at 9 M, ends at 0.953 on seed 0). ``tests/test_early_stop.py``
-checks the table against those runs and that the rule decides none of them wrongly, nor the
-constant-rate run.
+  ``G(s)`` the largest gain still to come from ``s`` to the end, measured on complete runs of
+  the same kind (``later_gain``; without it, no run is declared X).
 """
 
 from __future__ import annotations
@@ -43,17 +28,10 @@ from typing import Optional
 
 import numpy as np
 
-from .figures import load_json
+from .rundir import atomic_write, load_json, read_metrics
 
 #: File recording a run's early verdict (JSON, see :func:`write_decision`).
 DECISION_FILE = "early_stop.json"
-
-#: ``(steps per seed, G)``: the largest gain from a point in ``[steps, steps + 1 M)`` to the
-#: end of training (final SR minus the 3-update average), over the 15 seed curves named in the
-#: module docstring. Measured with ``tests/test_early_stop.py::measured_later_gain``.
-LATER_GAIN = ((2_000_000, 0.255), (3_000_000, 0.135), (4_000_000, 0.101), (5_000_000, 0.058),
-              (6_000_000, 0.034), (7_000_000, 0.032), (8_000_000, 0.018), (9_000_000, 0.004))
-
 
 @dataclasses.dataclass(frozen=True)
 class EarlyStopRule:
@@ -69,7 +47,8 @@ class EarlyStopRule:
         Steps per seed before any decision (default 2 M: before it, SR swings by up to 0.1).
     later_gain : tuple of (int, float)
         ``(steps, G)`` pairs, increasing steps: the largest gain still to come from ``steps``
-        on (:data:`LATER_GAIN`); a step before the first pair decides no X.
+        on, measured on complete runs; a step before the first pair decides no X (default
+        empty: no X at all).
     safety : float
         Factor on ``G`` in the X rule (default 2).
     min_margin : float
@@ -83,7 +62,7 @@ class EarlyStopRule:
     threshold: float = 0.95
     ok_strehl: float = 0.97
     min_steps: int = 2_000_000
-    later_gain: tuple = LATER_GAIN
+    later_gain: tuple = ()
     safety: float = 2.0
     min_margin: float = 0.03
     window: int = 3
@@ -152,8 +131,6 @@ class EarlyStopRule:
 def curve(run_dir) -> tuple[np.ndarray, np.ndarray]:
     """``(timesteps, mean SR over seeds)`` per update of ``RUN_DIR/metrics.csv`` (updates
     every seed has written)."""
-    from .run import read_metrics
-
     by_update: dict = {}
     for r in read_metrics(Path(run_dir)):
         by_update.setdefault(int(r["update"]), []).append(
@@ -175,9 +152,7 @@ def read_decision(run_dir) -> Optional[dict]:
 def write_decision(run_dir, decision: dict) -> None:
     """Write ``decision`` (from :meth:`EarlyStopRule.decide`) to ``RUN_DIR/early_stop.json``
     atomically."""
-    from .run import _atomic_write
-
-    _atomic_write(Path(run_dir) / DECISION_FILE,
+    atomic_write(Path(run_dir) / DECISION_FILE,
                   (json.dumps(decision, indent=2, allow_nan=False) + "\n").encode())
 
 
@@ -194,7 +169,7 @@ def check_run(run_dir, rule: EarlyStopRule) -> Optional[dict]:
     return decision
 
 
-def run_verdict(run_dir, threshold: float = 0.95) -> Optional[str]:
+def run_verdict(run_dir, threshold: float) -> Optional[str]:
     """``"OK"`` / ``"X"`` of a run: once complete, whether its final mean benchmark SR
     (``summary.json``) exceeds ``threshold`` (also for a run trained on past an early verdict
     with ``--no-early-stop``), else its recorded early verdict; ``None`` while it is neither

@@ -34,6 +34,7 @@ from ..env.params import EnvParams
 from ..estimators import LinearPhaseDiversity, PhaseDiversity, PhaseDiversityConfig, oracle_policy_for
 from ..estimators.crb import cramer_rao_bound
 from .config import ConfigError
+from .rundir import check_output_dir, make_output_dir, read_summary
 
 ESTIMATORS = ("pd", "linear", "supervised", "supervised_cnn", "oracle")
 #: Columns of ``comparison.csv`` (SR: noise-free end-of-episode Strehl under the run's definition).
@@ -66,10 +67,7 @@ def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
 
     policies = load_policies(run_dir)
     trained = policies[0].env_params
-    n_samples = None
-    summary = Path(run_dir) / "summary.json"
-    if summary.exists():
-        n_samples = json.loads(summary.read_text()).get("timesteps")
+    n_samples = (read_summary(run_dir) or {}).get("timesteps")
 
     def make_policy(p, screens):
         return policies[0].act_fn, [pol.params for pol in policies]
@@ -94,7 +92,7 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
         n_samples = supervised_samples[arch]
         cache = output / f"supervised_{arch}"
         est = None
-        if (cache / "config.json").exists():
+        if cache.is_dir():  # a network cached by an earlier comparison: reused if it fits
             try:
                 est = SupervisedEstimator.load(cache)
                 if est.env_params != p or est.n_samples < n_samples:
@@ -105,7 +103,13 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
             print(f"training the supervised {arch} on {n_samples:,} samples ...", flush=True)
             est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=n_samples),
                                    progress=progress)
-            est.save(cache)
+            try:
+                est.save(cache)
+            except OSError as e:
+                raise ConfigError(f"cannot cache the supervised network in {cache}: "
+                                  f"{e.strerror or e}") from None
+        else:
+            print(f"supervised {arch}: reusing {cache} ({est.n_samples:,} samples)", flush=True)
         return Method(f"supervised {arch}", lambda q, s, e=est: _stateless(e.policy(q)), est.n_samples)
     raise ConfigError(f"--estimators must be a comma-separated subset of {ESTIMATORS}, got {name!r}")
 
@@ -179,8 +183,14 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
     """
     if not run_dirs and not estimators:
         raise ConfigError("give at least one RUN_DIR or one estimator")
+    unknown = [e for e in estimators if e not in ESTIMATORS]
+    if unknown:
+        raise ConfigError(f"--estimators must be a comma-separated subset of {ESTIMATORS}, "
+                          f"got {unknown[0]!r}")
+    # Every input is checked, and the output made, before any work: a bad input leaves no
+    # folder behind, and an output that cannot be written is said before hours of training.
     output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
+    check_output_dir(output)
     methods, trained = [], None
     for d in run_dirs:
         m, env = _agent_method(Path(d))
@@ -197,6 +207,7 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
     except ValueError as e:
         raise ConfigError(str(e)) from None
     samples = {"mlp": supervised_samples, "cnn": supervised_cnn_samples or supervised_samples}
+    make_output_dir(output)
     methods += [_estimator_method(e, p, output, samples, pd_config, progress) for e in estimators]
     screens, noise_key, screens_text = _screens(p, n_screens, seed)
 

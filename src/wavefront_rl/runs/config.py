@@ -3,14 +3,15 @@
 A configuration has these parts::
 
     seeds = [0, 1]            # trained together, vmapped in one compiled program
-    agent = "ppo"             # "ppo" (default), "td3", "sac" or "naf" (docs/agents.md)
+    agent = "ppo"             # a name of wavefront_rl.agents.AGENTS (default "ppo"; docs/agents.md)
     [env]                     # any field of wavefront_rl.env.params.EnvParams
     snr = 100.0
     [ppo]                     # PPO: any field of wavefront_rl.agents.ppo.PPOConfig
     total_timesteps = 10_000_000
     [offpolicy]               # TD3 / SAC / NAF: any field of wavefront_rl.agents.offpolicy.OffPolicyConfig
 
-Only the agent's own section is used: a file's ``[ppo]`` section is ignored by a ``td3`` run
+Each agent names its section (:attr:`wavefront_rl.agents.Agent.section`). Only the agent's own
+section is used: a file's ``[ppo]`` section is ignored by a ``td3`` run
 (the shipped configurations describe the environment, and PPO's hyperparameters, for PPO), and
 the other way round; an *override* of the other agent's section is an error.
 
@@ -30,18 +31,15 @@ from typing import Any
 
 import tomli_w
 
-from ..agents.offpolicy import OffPolicyConfig
-from ..agents.ppo import PPOConfig
+from .. import agents
 from ..env.params import EnvParams
 
 ENV_FIELDS = EnvParams.field_names()
-PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
-#: ``algorithm`` is named by the run's ``agent``, not set in the section.
-OFFPOLICY_FIELDS = tuple(f.name for f in dataclasses.fields(OffPolicyConfig) if f.name != "algorithm")
 #: The agents a run can train, and the section of their hyperparameters.
-AGENTS = {"ppo": "ppo", "td3": "offpolicy", "sac": "offpolicy", "naf": "offpolicy"}
-SECTION_FIELDS = {"env": ENV_FIELDS, "ppo": PPO_FIELDS, "offpolicy": OFFPOLICY_FIELDS}
-SECTION_CLASSES = {"ppo": PPOConfig, "offpolicy": OffPolicyConfig}
+AGENTS = {name: agent.section for name, agent in agents.AGENTS.items()}
+#: The agent whose hyperparameters each section holds (the first agent naming it).
+_SECTION_AGENT = {a.section: a for a in reversed(list(agents.AGENTS.values()))}
+SECTION_FIELDS = {"env": ENV_FIELDS, **{sec: a.config_fields for sec, a in _SECTION_AGENT.items()}}
 
 
 def _float_fields(cls) -> frozenset[str]:
@@ -55,11 +53,16 @@ def _float_fields(cls) -> frozenset[str]:
     return frozenset(out)
 
 
-FLOAT_FIELDS = {"env": _float_fields(EnvParams), "ppo": _float_fields(PPOConfig),
-                "offpolicy": _float_fields(OffPolicyConfig)}
+def _tuple_fields(cls) -> tuple[str, ...]:
+    """Fields annotated as tuples (of integers: TOML lists)."""
+    return tuple(name for name, hint in typing.get_type_hints(cls).items()
+                 if typing.get_origin(hint) is tuple)
+
+
+FLOAT_FIELDS = {"env": _float_fields(EnvParams),
+                **{sec: _float_fields(a.config_class) for sec, a in _SECTION_AGENT.items()}}
 #: Fields holding tuples of integers (TOML lists).
-TUPLE_FIELDS = {"ppo": ("hidden_sizes",),
-                "offpolicy": ("critic_hidden_sizes", "actor_hidden_sizes")}
+TUPLE_FIELDS = {sec: _tuple_fields(a.config_class) for sec, a in _SECTION_AGENT.items()}
 
 
 class ConfigError(ValueError):
@@ -70,34 +73,31 @@ class ConfigError(ValueError):
 class RunConfig:
     """A fully resolved run: seeds, environment, agent and its hyperparameters.
 
-    ``ppo`` holds PPO's hyperparameters (its defaults for an off-policy run, unused);
-    ``offpolicy`` those of a ``"td3"`` / ``"sac"`` run (``None`` for PPO). :attr:`algo` is the
-    one the run trains with.
+    ``agent`` names an agent of :data:`wavefront_rl.agents.AGENTS`; ``algo`` holds its
+    hyperparameters (its ``Config``; default: the agent's defaults).
     """
 
     seeds: tuple[int, ...]
     env: EnvParams
-    ppo: PPOConfig = PPOConfig()
-    agent: str = "ppo"
-    offpolicy: OffPolicyConfig | None = None
+    agent: str = agents.DEFAULT_AGENT
+    algo: Any = None
 
-    @property
-    def algo(self):
-        """The agent's hyperparameters: ``ppo`` or ``offpolicy``."""
-        return self.ppo if self.agent == "ppo" else self.offpolicy
+    def __post_init__(self):
+        if self.algo is None:
+            object.__setattr__(self, "algo", agents.get(self.agent).make_config())
 
     def to_dict(self) -> dict[str, Any]:
         # TOML has no null: an absent optional value is written as the string "none"
         env = {k: ("none" if v is None else v) for k, v in dataclasses.asdict(self.env).items()}
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
-        section = AGENTS[self.agent]
+        agent = agents.get(self.agent)
         algo = {k: (list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self.algo).items()
-                if v is not None and k != "algorithm"}
-        if self.agent == "ppo":  # written as before agents were added: same fingerprints
-            return {"seeds": list(self.seeds), "env": env, "ppo": algo}
-        return {"seeds": list(self.seeds), "agent": self.agent, "env": env, section: algo}
+                if v is not None and k not in agent.implied_fields}
+        if self.agent == agents.DEFAULT_AGENT:  # written as before agents were added: same fingerprints
+            return {"seeds": list(self.seeds), "env": env, agent.section: algo}
+        return {"seeds": list(self.seeds), "agent": self.agent, "env": env, agent.section: algo}
 
     def to_toml(self) -> str:
         header = ("# Fully resolved wavefront-rl run configuration (absent optional keys are None;\n"
@@ -130,14 +130,14 @@ def read_config_file(name_or_path: str) -> dict[str, Any]:
         raise ConfigError(f"config {name_or_path!r} is not valid TOML: {e}") from None
 
 
-def parse_override(item: str, agent: str = "ppo") -> tuple[str, str, Any]:
+def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, str, Any]:
     """``"snr=30"`` -> ``("env", "snr", 30)``; raises :class:`ConfigError` naming the problem.
 
     A bare key is looked up in ``[env]``, then in the section of ``agent``'s hyperparameters."""
     if "=" not in item:
         raise ConfigError(f"override {item!r} must look like key=value")
     key, raw = (s.strip() for s in item.split("=", 1))
-    own = AGENTS.get(agent, "ppo")
+    own = AGENTS.get(agent, AGENTS[agents.DEFAULT_AGENT])
     section = None
     if "." in key:
         section, key = key.split(".", 1)
@@ -173,11 +173,11 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
             total_steps: int | None = None, agent: str | None = None) -> RunConfig:
     """Build and validate a :class:`RunConfig` from a raw dictionary and command-line changes
     (``agent``: the agent to train, overriding the file's ``agent`` key)."""
-    unknown = sorted(set(raw) - {"seeds", "agent", "env", "ppo", "offpolicy"})
+    unknown = sorted(set(raw) - {"seeds", "agent", "env", *agents.sections()})
     if unknown:
-        raise ConfigError(f"unknown config key(s) {unknown}; allowed: seeds, agent, [env], [ppo], "
-                          "[offpolicy]")
-    agent = raw.get("agent", "ppo") if agent is None else agent
+        raise ConfigError(f"unknown config key(s) {unknown}; allowed: seeds, agent, [env], "
+                          + ", ".join(f"[{s}]" for s in agents.sections()))
+    agent = raw.get("agent", agents.DEFAULT_AGENT) if agent is None else agent
     if agent not in AGENTS:
         raise ConfigError(f"agent must be one of {', '.join(AGENTS)}, got {agent!r}")
     own = AGENTS[agent]
@@ -217,9 +217,6 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         # or psd_exponent later cannot silently change it, and config.toml shows it.
         if env_params.action_scale_nm is None:
             env_params = env_params.replace(action_scale_nm=env_params.resolved_action_scale_nm)
-        if agent == "ppo":
-            return RunConfig(tuple(seeds), env_params, PPOConfig(**algo))
-        return RunConfig(tuple(seeds), env_params, agent=agent,
-                         offpolicy=OffPolicyConfig(algorithm=agent, **algo))
+        return RunConfig(tuple(seeds), env_params, agent, agents.get(agent).make_config(**algo))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..agents import offpolicy, ppo
+from .. import agents
 from ..env import core
 from ..env.benchmark import (benchmark_keys, benchmark_screens, classify_wrapping, run_episode, summary_stats,
                              wrapping_summary)
@@ -27,24 +27,29 @@ from .config import ConfigError
 
 
 class Policy:
-    """A trained deterministic policy (the actor's mean action) and the parameters it was trained on."""
+    """A trained deterministic policy and the parameters it was trained on.
+
+    ``agent``: the agent's name (:data:`wavefront_rl.agents.AGENTS`); ``agent_config`` its
+    hyperparameters (default: the agent's defaults).
+    """
 
     def __init__(self, params, env_params: EnvParams, seed: int | None = None,
-                 agent: str = "ppo", agent_config=None):
+                 agent: str = agents.DEFAULT_AGENT, agent_config=None):
+        spec = agents.get(agent)
+        agent_config = spec.make_config() if agent_config is None else agent_config
         self.params = params
         self.env_params = env_params
         self.seed = seed
         self.agent = agent
-        #: ``act_fn(params, obs) -> action in [-1, 1]``: the agent's deterministic action, a
-        #: pure (hashable) function to jit or trace.
-        self.act_fn = (ppo.deterministic_action if agent == "ppo"
-                       else offpolicy.policy_function(agent_config))
+        #: ``act_fn(params, obs) -> command``: the agent's deterministic policy, a pure
+        #: (hashable) function to jit or trace, the one its training benchmarked; the
+        #: environment clips its command to ``[-1, 1]``, and so do :meth:`__call__` and
+        #: :meth:`act_batch`.
+        self.act_fn = spec.policy_function(agent_config)
         self._act = jax.jit(self.act_fn)
         # For one observation at a time a numpy forward pass avoids JAX's dispatch cost (the
-        # latency a testbed sees); it is PPO's tanh MLP, in float32 (other agents: jitted).
-        actor = params["actor"]
-        self._layers = ([(np.asarray(actor[f"Dense_{i}"]["kernel"]), np.asarray(actor[f"Dense_{i}"]["bias"]))
-                         for i in range(len(actor))] if agent == "ppo" else None)
+        # latency a testbed sees), where the agent has one (PPO's tanh MLP); else jitted.
+        self._host_act = spec.host_policy(params, agent_config)
 
     @property
     def action_scale_nm(self) -> float:
@@ -68,17 +73,21 @@ class Policy:
     def __call__(self, in_focus, diversity, previous_command) -> np.ndarray:
         """Next DM command in action units ``[-1, 1]^n_actuators``."""
         x = self.observation(in_focus, diversity, previous_command)
-        if self._layers is None:
-            return np.asarray(self._act(self.params, jnp.asarray(x[None], jnp.float32)))[0]
-        for i, (w, b) in enumerate(self._layers):
-            x = x @ w + b
-            if i < len(self._layers) - 1:
-                x = np.tanh(x)
-        return np.clip(x, -1.0, 1.0)
+        if self._host_act is None:
+            out = np.asarray(self._act(self.params, jnp.asarray(x[None], jnp.float32)))[0]
+        else:
+            out = self._host_act(x)
+        return np.clip(out, -1.0, 1.0)
 
     def act_batch(self, obs) -> np.ndarray:
-        """Commands for a batch of observation vectors ``(n, obs_size)``."""
-        return np.asarray(self._act(self.params, jnp.asarray(obs, jnp.float32)))
+        """Commands in ``[-1, 1]`` for a batch of observation vectors ``(n, obs_size)``."""
+        obs = np.asarray(obs, np.float32)
+        size = self.env_params.observation_size
+        if obs.ndim != 2 or obs.shape[1] != size:
+            raise ValueError(f"obs must have shape (n, {size}) (two {self.env_params.detector_pixels}"
+                             f"x{self.env_params.detector_pixels} images and {self.env_params.n_actuators} "
+                             f"commands per row), got {obs.shape}")
+        return np.clip(np.asarray(self._act(self.params, jnp.asarray(obs))), -1.0, 1.0)
 
     def command_nm(self, in_focus, diversity, previous_command) -> np.ndarray:
         """Next DM command as Zernike coefficients in nm RMS (Noll 2 ..)."""
@@ -88,15 +97,16 @@ class Policy:
 def load_policies(run_dir) -> list[Policy]:
     """Every seed's policy of a run directory's latest checkpoint, from one read of it.
 
-    Only the policy parameters are read (:func:`~wavefront_rl.experiments.run.load_policy_params`):
+    Only the policy parameters are read (:func:`~wavefront_rl.runs.checkpoint.load_policy_params`):
     no train state, environments or compilation are built.
     """
-    from .run import load_policy_params, load_run_config
+    from .checkpoint import load_policy_params
+    from .rundir import load_run_config
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
     params = load_policy_params(run_dir, cfg)
-    return [Policy(jax.tree.map(lambda x: x[i], params), cfg.env, seed, cfg.agent, cfg.offpolicy)
+    return [Policy(jax.tree.map(lambda x: x[i], params), cfg.env, seed, cfg.agent, cfg.algo)
             for i, seed in enumerate(cfg.seeds)]
 
 

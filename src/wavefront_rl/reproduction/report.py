@@ -1,7 +1,7 @@
 """The reproduction report: the paper's claims of section 5 against the results on disk.
 
 ``build_report(RESULTS_DIR, OUTPUT_MD)`` (``wavefront-rl report``) reads the run directories
-and the sweep analyses of ``RESULTS_DIR`` (:mod:`wavefront_rl.experiments.figures` holds every
+and the sweep analyses of ``RESULTS_DIR`` (:mod:`wavefront_rl.reproduction.figures` holds every
 reader), draws the figures of sections 5.1-5.6 and writes a Markdown file with
 
 * a table of claims (:data:`CLAIMS`): the paper's claim and number, ours (with the seeds and
@@ -14,7 +14,7 @@ reader), draws the figures of sections 5.1-5.6 and writes a Markdown file with
 
 Learning-curve numbers come from ``metrics.csv``: the value at a step is the mean over seeds of
 ``bench_strehl_mean`` at each seed's row with the largest ``timesteps`` <= that step
-(:meth:`~wavefront_rl.experiments.figures.RunData.at`); "final" is the value at the last row
+(:meth:`~wavefront_rl.reproduction.figures.RunData.at`); "final" is the value at the last row
 of a complete run.
 """
 
@@ -28,8 +28,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import figures as fg
-from .config import ConfigError
-from .figures import PAPER_STEPS, TABLE_OK_SR, RunData, Unreadable, msteps
+from ..runs.config import ConfigError
+from .catalogue import PAPER_STEPS, TABLE_OK_SR
+from .figures import RunData, Unreadable, msteps
 
 #: Seeds of the paper's reference learning curve (section 5.1).
 PAPER_REFERENCE_SEEDS = 5
@@ -290,9 +291,9 @@ def _small_aberrations(res: Results):
 
 def _min_ok_length(row: dict) -> tuple[Optional[int], bool, str]:
     """``(smallest OK length, decided, status)`` of a table row
-    (:func:`~wavefront_rl.experiments.sweeps.table_boundary`: a longer episode taken to do no
+    (:func:`~wavefront_rl.reproduction.catalogue.table_boundary`: a longer episode taken to do no
     worse, as the paper's untested cells are)."""
-    from .sweeps import table_boundary
+    from .catalogue import table_boundary
 
     verdicts = {n: v for n, (_, v) in row["cells"].items() if v in ("OK", "X")}
     ours, status = table_boundary(verdicts, fg.TABLE_LENGTHS)
@@ -300,7 +301,7 @@ def _min_ok_length(row: dict) -> tuple[Optional[int], bool, str]:
 
 
 def _pv_rule(res: Results):
-    from .sweeps import PV_TABLE_RMS_NM
+    from .catalogue import PV_TABLE_RMS_NM
 
     data = res.analysis("pv_table", "pv_wrappings")
     rows = [r for r in fg.pv_table(data, res.root, PV_TABLE_RMS_NM) if r["rms_nm"] <= 167.0]
@@ -614,7 +615,7 @@ CLAIMS: list[Claim] = [
 
 
 def _labels(sweep: str, relabel: Optional[dict] = None, skip=()) -> list:
-    from .sweeps import SWEEPS
+    from .catalogue import SWEEPS
 
     relabel = relabel or {}
     return [(r.name, relabel.get(r.name, r.label or r.name)) for r in SWEEPS[sweep].runs
@@ -629,7 +630,7 @@ def _figures_5_1(res, d):
 
 
 def _figures_5_2(res, d):
-    from .sweeps import PV_TABLE_RMS_NM
+    from .catalogue import PV_TABLE_RMS_NM
 
     curves = _labels("episode_length", {"reference": "4 steps/episode (reference)"},
                      skip=("small_aberrations",))
@@ -670,7 +671,7 @@ def _longer_caption(data: Optional[dict]) -> str:
 
 
 def _figures_5_3(res, d):
-    from .sweeps import SWEEPS
+    from .catalogue import SWEEPS
 
     runs = [(r.name, r.label) for r in SWEEPS["n_modes"].runs]
     modes = [(n, {"reference": "21 modes"}.get(n, lab)) for n, lab in runs
@@ -808,7 +809,7 @@ def _status(v: str) -> str:
 
 
 def _other_runs(res: Results) -> list:
-    from .sweeps import SWEEPS
+    from .catalogue import SWEEPS
 
     known = {r.name for s in SWEEPS.values() for r in s.runs}
     out = []

@@ -1,6 +1,6 @@
 """A sweep's analyses: the evaluations its figures need beyond the learning curves.
 
-:func:`run_analyses` runs the analyses a :class:`~wavefront_rl.experiments.sweeps.Sweep` names
+:func:`run_analyses` runs the analyses a :class:`~wavefront_rl.runs.sweep.Sweep` names
 (``Sweep.analyses``) and writes each to ``OUTPUT/sweeps/<sweep>/<analysis>.json``. Every
 analysis is also a public function returning the same JSON-ready dictionary:
 
@@ -35,7 +35,7 @@ Statistics ``{"mean", "median", "p25", "p75"}`` are those of
 (SR) are noise-free end-of-episode values under the run's ``strehl_definition`` (the benchmark's
 score). RMS in nm (coefficient space), phases in rad, peak-to-valley in waves (PV / 2 pi).
 
-Agents are evaluated as :func:`~wavefront_rl.experiments.policy.evaluate_policy` does (same
+Agents are evaluated as :func:`~wavefront_rl.runs.policy.evaluate_policy` does (same
 screens ``core.sample_screen(split(PRNGKey(seed))[0], ...)``, same noise key
 ``split(PRNGKey(seed))[1]``, the trained action scale and Strehl definition kept), except that
 the numbers that change between evaluations (RMS, SNR, action scale...) are passed to one
@@ -58,7 +58,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..agents import ppo
 from ..env import core
 from ..env.benchmark import (BENCHMARK_SEED, BENCHMARK_SIZE, benchmark_keys, benchmark_screens,
                              classify_wrapping, episode_noise_keys, run_episode, summary_stats,
@@ -67,15 +66,14 @@ from ..env.params import EnvParams
 from ..optics.instrument import (images_peak_units, normalize_channels, pupil_phase,
                                  strehl_exact, strehl_from_images)
 from ..optics.noise import peak_photons
-from . import sweeps
-from .config import ConfigError
-from .early_stop import read_decision
+from ..runs.config import ConfigError
+from ..runs.early_stop import read_decision
+from ..runs.sweep import SweepRun
+from . import catalogue
 
 #: The analyses a sweep may name, in the order :func:`run_analyses` runs them.
 ANALYSES = ("longer_episodes", "pv_wrappings", "rms_generalisation", "pixel_snr",
             "snr_generalisation", "uncontrolled_limit")
-#: A ``pv_table`` cell is "OK" when its final mean benchmark SR exceeds this (paper, table of 5.2).
-OK_STREHL = 0.95
 #: Pupil samples across the diameter for the peak-to-valley (finer than the environment's 36,
 #: so that the extreme values near the pupil edge are sampled closely).
 PV_N_PUPIL = 64
@@ -94,14 +92,14 @@ SNR_RUNS = ("snr", ("reference", "snr_10", "snr_drawn"))
 # ------------------------------------------------------------------------------------------------
 
 
-def _sweep_run(sweep_name: str, run_name: str) -> sweeps.SweepRun:
-    for r in sweeps.SWEEPS[sweep_name].runs:
+def _sweep_run(sweep_name: str, run_name: str) -> SweepRun:
+    for r in catalogue.SWEEPS[sweep_name].runs:
         if r.name == run_name:
             return r
     raise KeyError(f"sweep {sweep_name!r} has no run {run_name!r}")
 
 
-def run_availability(output, run: sweeps.SweepRun, require_complete: bool = True) -> dict:
+def run_availability(output, run: SweepRun, require_complete: bool = True) -> dict:
     """Whether ``OUTPUT/run.name`` holds a usable training of the sweep run ``run``.
 
     Returns ``{"run", "available", "reason", "complete", "updates", "timesteps", "seeds",
@@ -110,7 +108,7 @@ def run_availability(output, run: sweeps.SweepRun, require_complete: bool = True
     (``require_complete``) no ``summary.json`` with ``"complete": true``. ``summary`` is the
     parsed ``summary.json`` or ``None``.
     """
-    from .run import load_run_config
+    from ..runs.rundir import load_run_config
 
     run_dir = Path(output) / run.name
     info = {"run": run.name, "available": False, "reason": None, "complete": False,
@@ -170,7 +168,7 @@ def _stats(x) -> dict:
 _EPISODES: dict = {}
 
 
-def _episode_fn(p: EnvParams, act_fn=ppo.deterministic_action):
+def _episode_fn(p: EnvParams, act_fn):
     """A jitted ``f(agent_params, numbers, screens, noise_key) -> end-of-episode infos`` for every
     record with ``p``'s structure and episode length (its other numbers traced), acting with
     ``act_fn(agent_params, obs)``."""
@@ -198,11 +196,11 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
     Parameters
     ----------
     policy : Policy
-        From :func:`~wavefront_rl.experiments.policy.load_policies`.
+        From :func:`~wavefront_rl.runs.policy.load_policies`.
     env_params : EnvParams
         Test conditions; the policy's trained action scale (nm per action unit) and Strehl
         definition are kept whatever they say, as in
-        :func:`~wavefront_rl.experiments.policy.evaluate_policy`.
+        :func:`~wavefront_rl.runs.policy.evaluate_policy`.
     n_screens : int
     seed : int
         Screens ``core.sample_screen(split(PRNGKey(seed))[0], ...)`` at ``env_params.rms_nm``,
@@ -233,7 +231,7 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
 def _evaluate_runs(output, sweep_name: str, run_names, conditions, n_screens: int, seed: int,
                    require_complete: bool, out: dict) -> dict:
     """Evaluate every seed of each available run under each ``(label, change(env) -> env)``."""
-    from .policy import load_policies
+    from ..runs.policy import load_policies
 
     runs = {}
     for name in run_names:
@@ -336,11 +334,11 @@ def longer_episodes(output, n_steps: Optional[int] = None, n_screens: int = 1000
         corrected modulo whole waves and is not, or reaches half a wave, and their SR).
         Also ``n_steps``, ``n_screens``, ``seed``.
     """
-    from .policy import load_policies
+    from ..runs.policy import load_policies
 
-    if sweep_name not in sweeps.SWEEPS:
-        raise ConfigError(f"unknown sweep {sweep_name!r}; sweeps: {', '.join(sweeps.SWEEPS)}")
-    runs = sweeps.SWEEPS[sweep_name].runs
+    if sweep_name not in catalogue.SWEEPS:
+        raise ConfigError(f"unknown sweep {sweep_name!r}; sweeps: {', '.join(catalogue.SWEEPS)}")
+    runs = catalogue.SWEEPS[sweep_name].runs
     if n_steps is None:
         n_steps = max(int(r.resolve().env.episode_length) for r in runs) + 1
     if not (isinstance(n_steps, int) and n_steps >= 1):
@@ -458,7 +456,7 @@ def _pv_cell(output, rms: float, length: int, require_complete: bool) -> tuple[d
     across = summary.get("final_benchmark_strehl_across_seeds") if avail["available"] else None
     if across and across.get("mean") is not None:
         sr = float(across["mean"])
-        cell.update(final_strehl_mean=sr, verdict="OK" if sr > OK_STREHL else "X",
+        cell.update(final_strehl_mean=sr, verdict=catalogue.sr_verdict(sr),
                     complete=avail["complete"], updates=avail["updates"],
                     timesteps=avail["timesteps"])
     elif avail["available"]:
@@ -466,7 +464,7 @@ def _pv_cell(output, rms: float, length: int, require_complete: bool) -> tuple[d
     return cell, avail
 
 
-def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
+def pv_wrappings(rms_values_nm: Iterable[float] = catalogue.PV_TABLE_RMS_NM,
                  n_screens: int = 1_000_000, seed: int = 0, params: EnvParams = EnvParams(),
                  n_pupil: int = PV_N_PUPIL, batch_size: int = 20_000, output=None,
                  require_complete: bool = True) -> dict:
@@ -476,7 +474,7 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
     ----------
     rms_values_nm : iterable of float
         RMS of the screens (nm, coefficient space, first ``n_actuators`` modes, before the
-        tip/tilt cap), default :data:`~wavefront_rl.experiments.sweeps.PV_TABLE_RMS_NM`.
+        tip/tilt cap), default :data:`~wavefront_rl.reproduction.catalogue.PV_TABLE_RMS_NM`.
     n_screens : int
         Screens per RMS (paper: 10^6).
     seed : int
@@ -507,7 +505,7 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
         ``run``, ``final_strehl_mean``, ``verdict`` ``"OK"`` (> 0.95) / ``"X"`` / ``null``
         untested; a cell stopped once its verdict was clear has that verdict, its averaged SR
         at the stop as ``final_strehl_mean`` and ``stopped_early_at_steps``), ``min_episode_length_our_rule`` (the shortest OK length once
-        the row's cells decide it, :func:`~wavefront_rl.experiments.sweeps.table_boundary`:
+        the row's cells decide it, :func:`~wavefront_rl.reproduction.catalogue.table_boundary`:
         a longer episode taken to do no worse; ``null`` until then or if no length is OK),
         ``boundary_status`` (``"found"``, ``"none"``, ``"not monotone"``, ``"open"``) and
         ``rules_agree`` (``null`` when ours is ``null``). Also ``n_screens``,
@@ -525,7 +523,7 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
                   n_modes=params.n_modes, n_actuators=params.n_actuators,
                   psd_exponent=params.psd_exponent,
                   tiptilt_cap_lambda_over_d=params.tiptilt_cap_lambda_over_d,
-                  ok_threshold=OK_STREHL, units={"rms_nm": "nm", "pv_waves": "waves (PV / 2 pi)"})
+                  ok_threshold=catalogue.TABLE_OK_SR, units={"rms_nm": "nm", "pv_waves": "waves (PV / 2 pi)"})
     out["per_rms"] = []
     # the DM plays no part here; fixing its scale lets rms_nm be 0
     base = params.replace(action_scale_nm=params.resolved_action_scale_nm)
@@ -539,15 +537,15 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
                             "p99.99": float(np.percentile(pv, 99.99)), "max": float(pv.max())},
                "wrappings_of_max_pv": max_wraps,
                "min_episode_length_paper_rule": max_wraps + 1}
-        if output is not None and any(math.isclose(rms, r) for r in sweeps.PV_TABLE_RMS_NM):
+        if output is not None and any(math.isclose(rms, r) for r in catalogue.PV_TABLE_RMS_NM):
             rec["cells"] = []
-            for n in sweeps.PV_TABLE_LENGTHS:
+            for n in catalogue.PV_TABLE_LENGTHS:
                 cell, avail = _pv_cell(output, rms, n, require_complete)
                 rec["cells"].append(cell)
                 if not avail["available"]:
                     out["missing_runs"].append(avail["run"])
                     out["missing_reasons"][avail["run"]] = avail["reason"]
-            ours, status = sweeps.table_boundary(
+            ours, status = catalogue.table_boundary(
                 {c["episode_length"]: c["verdict"] for c in rec["cells"] if c["verdict"]})
             rec["min_episode_length_our_rule"] = ours if status != "open" else None
             rec["boundary_status"] = status
@@ -563,7 +561,7 @@ def pv_wrappings(rms_values_nm: Iterable[float] = sweeps.PV_TABLE_RMS_NM,
 
 
 def rms_generalisation(output, n_screens: int = 1000, seed: int = 0,
-                       rms_values_nm: Iterable[float] = sweeps.RMS_TEST_NM,
+                       rms_values_nm: Iterable[float] = catalogue.RMS_TEST_NM,
                        require_complete: bool = True) -> dict:
     """Agents trained at one RMS tested at several (paper, section 5.4).
 
@@ -578,7 +576,7 @@ def rms_generalisation(output, n_screens: int = 1000, seed: int = 0,
     seed : int
         Seed of the test screens and noise (:func:`end_of_episode`).
     rms_values_nm : iterable of float
-        Test RMS, nm (default :data:`~wavefront_rl.experiments.sweeps.RMS_TEST_NM`,
+        Test RMS, nm (default :data:`~wavefront_rl.reproduction.catalogue.RMS_TEST_NM`,
         lambda/8 .. lambda/3 at 500 nm).
     require_complete : bool
         Evaluate only complete runs (``False``: whatever checkpoint exists, the quick profile).
@@ -605,7 +603,7 @@ def rms_generalisation(output, n_screens: int = 1000, seed: int = 0,
     def at_rms(r):
         return (lambda env: env.replace(rms_nm=r))
 
-    conditions = [({"rms_nm": r, "rms_waves": r / sweeps.LAMBDA_NM}, at_rms(r))
+    conditions = [({"rms_nm": r, "rms_waves": r / catalogue.LAMBDA_NM}, at_rms(r))
                   for r in rms_values]
     out["runs"] = _evaluate_runs(output, RMS_RUNS[0], RMS_RUNS[1], conditions, int(n_screens),
                                  int(seed), require_complete, out)
@@ -744,7 +742,7 @@ def _crossover(snrs, ref_mean, other_mean):
     return float(math.exp(x0 + t * (x1 - x0)))
 
 
-def snr_generalisation(output, snrs: Iterable[float] = sweeps.SNR_TEST, n_episodes: int = 200,
+def snr_generalisation(output, snrs: Iterable[float] = catalogue.SNR_TEST, n_episodes: int = 200,
                        seed: int = 0, require_complete: bool = True) -> dict:
     """Agents trained at SNR 100, 10 and drawn per episode tested over a range of SNRs (5.5).
 
@@ -754,7 +752,7 @@ def snr_generalisation(output, snrs: Iterable[float] = sweeps.SNR_TEST, n_episod
         Sweep output directory holding the runs ``reference`` (SNR 100), ``snr_10`` and
         ``snr_drawn`` (SNR log-uniform in 10-1000 per episode).
     snrs : iterable of float
-        Test SNRs (default :data:`~wavefront_rl.experiments.sweeps.SNR_TEST`); each test uses
+        Test SNRs (default :data:`~wavefront_rl.reproduction.catalogue.SNR_TEST`); each test uses
         ``env_params.replace(snr=s, snr_max=None)`` (every episode at ``s``).
     n_episodes : int
         Test episodes (one per fresh screen, the same screens for every agent, seed and SNR;
@@ -919,7 +917,7 @@ def compute_analysis(name: str, output, quick: bool = False, sweep_name: Optiona
         return longer_episodes(output, LONGER_EPISODE_STEPS[sweep_name], sizes["longer_screens"],
                                require_complete=complete, sweep_name=sweep_name)
     if name == "pv_wrappings":
-        return pv_wrappings(sweeps.PV_TABLE_RMS_NM, n_screens=sizes["pv_screens"],
+        return pv_wrappings(catalogue.PV_TABLE_RMS_NM, n_screens=sizes["pv_screens"],
                             output=output, require_complete=complete)
     if name == "rms_generalisation":
         return rms_generalisation(output, n_screens=sizes["rms_screens"],
@@ -940,7 +938,7 @@ def run_analyses(sweep, output, quick: bool = False) -> dict[str, Path]:
     Parameters
     ----------
     sweep : Sweep
-        :class:`~wavefront_rl.experiments.sweeps.Sweep` (its ``name`` and ``analyses``).
+        :class:`~wavefront_rl.runs.sweep.Sweep` (its ``name`` and ``analyses``).
     output : path
         The sweep's output directory (its runs are ``OUTPUT/<run>/``).
     quick : bool

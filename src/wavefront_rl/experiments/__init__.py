@@ -1,1 +1,0 @@
-"""Runs on disk: configurations, training runs, checkpoints, trained policies and evaluation."""
