@@ -179,6 +179,7 @@ def _report(args) -> int:
 
 def _train(args) -> int:
     from .runs import rundir, trainer
+    from .runs.memory import check_run_memory
 
     if args.stop_at_steps is not None and args.stop_at_steps < 1:
         raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
@@ -205,6 +206,7 @@ def _train(args) -> int:
         if cfg.agent != agents.DEFAULT_AGENT:
             name = f"{name}-{cfg.agent}"
         out = args.output or Path("runs") / name
+        check_run_memory(cfg)  # before the run directory exists
         rundir.prepare_run_dir(out, cfg)
         summary = trainer.train_run(cfg, out, checkpoint_every=args.checkpoint_every, progress=not args.no_progress,
                                 tensorboard=args.tensorboard, stop_at_timesteps=args.stop_at_steps)
@@ -319,6 +321,7 @@ def main(argv=None) -> int:
     from .runs.programs import ProgramsFailed
     from .runs.rundir import TrainingDiverged
     from .runs.sweep import SweepInterrupted
+    from .runs.trainer import StoppedNow
 
     try:
         code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
@@ -334,10 +337,17 @@ def main(argv=None) -> int:
         # raising a second BrokenPipeError (the recipe of the Python signal documentation).
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except StoppedNow:
+        # Ctrl-C / SIGTERM twice: the training stopped at once, its last completed update saved,
+        # while the update in flight still runs in XLA on a worker thread. Interpreter shutdown
+        # would tear JAX down under that thread (an abort), so leave now, as the user asked.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     except (SweepInterrupted, KeyboardInterrupt):
-        # A sweep whose training was interrupted (it said how to resume), Ctrl-C twice (the
-        # training stopped at once, its last update saved) or Ctrl-C outside a training: the
-        # shell's convention for an interrupted command, so that `&&` does not go on.
+        # A sweep whose training was interrupted (it said how to resume) or Ctrl-C outside a
+        # training: the shell's convention for an interrupted command, so that `&&` does not
+        # go on.
         return 130
 
 

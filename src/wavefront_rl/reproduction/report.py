@@ -29,6 +29,7 @@ import numpy as np
 
 from . import figures as fg
 from ..runs.config import ConfigError
+from ..runs.rundir import run_damage
 from .catalogue import PAPER_STEPS, TABLE_OK_SR
 from .figures import RunData, Unreadable, msteps
 
@@ -42,6 +43,11 @@ class NotRunYet(Exception):
     def __init__(self, reason: str, value: str = "-"):
         super().__init__(reason)
         self.reason, self.value = reason, value
+
+
+class DamagedRun(Exception):
+    """A run whose files contradict each other (:func:`~wavefront_rl.runs.rundir.run_damage`):
+    the claims resting on it are not judged."""
 
 
 class Results:
@@ -58,6 +64,10 @@ class Results:
         return self._runs[name]
 
     def need(self, name: str) -> RunData:
+        # a run whose files contradict each other is named as damaged, never scored
+        damage = run_damage(self.root / name) if (self.root / name / "config.toml").is_file() else None
+        if damage is not None:
+            raise DamagedRun(f"{name} is damaged: {damage}")
         run = self.run(name)
         if run is None:
             raise NotRunYet(f"{name} not trained yet")
@@ -139,6 +149,8 @@ class Claim:
             return self.compute(res)
         except NotRunYet as e:
             return e.value, f"not run yet ({e.reason})"
+        except DamagedRun as e:
+            return "-", f"not run yet (damaged run: {e})"
         except Unreadable as e:
             return "-", f"not run yet (analysis unreadable: {e})"
 
