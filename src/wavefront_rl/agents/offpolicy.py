@@ -48,7 +48,7 @@ Typical use::
     cfg = offpolicy.OffPolicyConfig(algorithm="td3")
     env = EnvParams()
     state = offpolicy.init([0, 1, 2], env, cfg,
-                           evaluate=benchmark_evaluator(offpolicy.policy_function(cfg, env), env))
+                           evaluate=benchmark_evaluator(offpolicy.policy_function(cfg), env))
     state, history = offpolicy.train(state)
 """
 

@@ -60,16 +60,20 @@ import numpy as np
 
 from ..env import core
 from ..env.benchmark import (BENCHMARK_SEED, BENCHMARK_SIZE, benchmark_keys, benchmark_screens,
-                             classify_wrapping, episode_noise_keys, run_episode, summary_stats,
+                             classify_wrapping, episode_noise_keys, run_episode,
                              wrapping_summary)
 from ..env.params import EnvParams
 from ..optics.instrument import (images_peak_units, normalize_channels, pupil_phase,
                                  strehl_exact, strehl_from_images)
 from ..optics.noise import peak_photons
 from ..runs.config import ConfigError
+from ..runs.policy import evaluation_params
+from ..runs.rundir import float_stats as _stats
+from ..runs.rundir import read_summary
 from ..runs.early_stop import read_decision
 from ..runs.sweep import SweepRun
 from . import catalogue
+from .figures import log_crossover
 
 #: The analyses a sweep may name, in the order :func:`run_analyses` runs them.
 ANALYSES = ("longer_episodes", "pv_wrappings", "rms_generalisation", "pixel_snr",
@@ -125,16 +129,11 @@ def run_availability(output, run: SweepRun, require_complete: bool = True) -> di
     if cfg.env != run.resolve().env:
         info["reason"] = "holds another configuration than the sweep's (different [env])"
         return info
-    summary_path = run_dir / "summary.json"
-    if summary_path.is_file():
-        try:
-            summary = json.loads(summary_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            summary = None
-        if isinstance(summary, dict):
-            info["summary"] = summary
-            info["complete"] = summary.get("complete") is True
-            info["updates"], info["timesteps"] = summary.get("updates"), summary.get("timesteps")
+    summary = read_summary(run_dir)
+    if summary is not None:
+        info["summary"] = summary
+        info["complete"] = summary.get("complete") is True
+        info["updates"], info["timesteps"] = summary.get("updates"), summary.get("timesteps")
     has_checkpoint = (run_dir / "checkpoint.msgpack").is_file() and (run_dir / "checkpoint.json").is_file()
     if not (has_checkpoint or (run_dir / "policy.msgpack").is_file()):  # committed results: the policy alone
         info["reason"] = "no checkpoint or policy.msgpack"
@@ -155,10 +154,6 @@ def _mark_missing(out: dict, avail: dict) -> None:
     out["status"] = "missing runs"
     out["missing_runs"].append(avail["run"])
     out["missing_reasons"][avail["run"]] = avail["reason"]
-
-
-def _stats(x) -> dict:
-    return {k: float(v) for k, v in summary_stats(np.asarray(x, np.float64).ravel()).items()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -216,11 +211,7 @@ def end_of_episode(policy, env_params: EnvParams, n_screens: int, seed: int = 0)
         the residual after each step is wrapped, or reaches half a wave
         (:func:`~wavefront_rl.env.benchmark.classify_wrapping`).
     """
-    p = env_params.replace(action_scale_nm=policy.action_scale_nm,
-                           strehl_definition=policy.env_params.strehl_definition)
-    if (p.n_actuators != policy.env_params.n_actuators
-            or p.observation_size != policy.env_params.observation_size):
-        raise ConfigError("evaluation parameters must keep the trained n_actuators and detector size")
+    p = evaluation_params(env_params, policy.env_params)
     k_screen, noise_key = jax.random.split(jax.random.PRNGKey(seed))
     screens = core.sample_screen(k_screen, p, (n_screens,))
     numbers = {k: v for k, v in p.numbers().items() if k != "episode_length"}
@@ -433,7 +424,7 @@ def pv_waves(params: EnvParams, n_screens: int, seed: int = 0, batch_size: int =
 
 
 def _pv_cell(output, rms: float, length: int, require_complete: bool) -> tuple[dict, dict]:
-    name = f"pv_rms{rms:g}_length{length}"
+    name = catalogue.pv_cell_name(rms, length)
     cell = {"episode_length": length, "run": name, "final_strehl_mean": None, "verdict": None}
     try:
         run = _sweep_run("pv_table", name)
@@ -733,13 +724,7 @@ def _crossover(snrs, ref_mean, other_mean):
     order = np.argsort(snrs)
     s = np.asarray(snrs, np.float64)[order]
     d = (np.asarray(ref_mean) - np.asarray(other_mean))[order]
-    behind = np.nonzero(d <= 0)[0]
-    if behind.size == 0 or behind[-1] == len(s) - 1:
-        return None
-    i = int(behind[-1])
-    x0, x1 = math.log(s[i]), math.log(s[i + 1])
-    t = float(d[i] / (d[i] - d[i + 1])) if d[i] != d[i + 1] else 0.0
-    return float(math.exp(x0 + t * (x1 - x0)))
+    return log_crossover([float(x) for x in s], [float(x) for x in d])
 
 
 def snr_generalisation(output, snrs: Iterable[float] = catalogue.SNR_TEST, n_episodes: int = 200,

@@ -38,8 +38,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..runs.rundir import load_json
-from .catalogue import PAPER_STEPS, TABLE_OK_SR, sr_verdict
+from ..runs.rundir import load_json, read_summary
+from .catalogue import PAPER_STEPS, TABLE_OK_SR, pv_cell_name, sr_verdict
 from .catalogue import PV_TABLE_LENGTHS as TABLE_LENGTHS
 
 
@@ -152,7 +152,7 @@ def _read_run(path: Path, name: str) -> Optional[RunData]:
     values = np.full((len(steps), len(seeds)), np.nan)
     for r in rows:
         values[index[int(r["timesteps"])], col[int(r["seed"])]] = float(r["bench_strehl_mean"])
-    summary = load_json(path / "summary.json") or {}
+    summary = read_summary(path) or {}
     total = int(summary.get("total_timesteps") or config.get("ppo", {}).get("total_timesteps")
                 or PAPER_STEPS)
     complete = bool(summary.get("complete")) or int(steps[-1]) >= total
@@ -215,7 +215,7 @@ def _num(key) -> Optional[float]:
     return None
 
 
-def _stats(v) -> Optional[dict]:
+def _stats_record(v) -> Optional[dict]:
     """``{"mean", "median", "p25", "p75"}`` (those present) of a statistics record."""
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         return {"mean": float(v)}
@@ -223,7 +223,7 @@ def _stats(v) -> Optional[dict]:
         return None
     for inner in ("strehl", "sr", "stats", "max_pixel_snr", "limit"):
         if isinstance(v.get(inner), dict):
-            s = _stats(v[inner])
+            s = _stats_record(v[inner])
             if s:
                 return s
     names = {"mean": ("mean", "sr_mean", "strehl_mean", "avg"),
@@ -249,7 +249,7 @@ def _points(obj, xkeys) -> list:
                 p = _points(obj[c], xkeys)
                 if p:
                     return p
-        out = [(_num(k), _stats(v)) for k, v in obj.items() if _num(k) is not None]
+        out = [(_num(k), _stats_record(v)) for k, v in obj.items() if _num(k) is not None]
         out = [(x, s) for x, s in out if s]
         if out:
             return sorted(out, key=lambda t: t[0])
@@ -261,8 +261,8 @@ def _points(obj, xkeys) -> list:
                 for i, x in enumerate(xs):
                     rec = {k: obj[k][i] for k in ("mean", "median", "p25", "p75")
                            if isinstance(obj.get(k), list) and i < len(obj[k])}
-                    if _num(x) is not None and _stats(rec):
-                        out.append((_num(x), _stats(rec)))
+                    if _num(x) is not None and _stats_record(rec):
+                        out.append((_num(x), _stats_record(rec)))
                 return sorted(out, key=lambda t: t[0])
         return []
     if isinstance(obj, list):
@@ -273,7 +273,7 @@ def _points(obj, xkeys) -> list:
             x = next((_num(item[k]) for k in xkeys if k in item and _num(item[k]) is not None), None)
             if x is None and any(k in item and item[k] is None for k in xkeys):
                 x = math.inf  # snr: null means noise-free
-            s = _stats(item)
+            s = _stats_record(item)
             if x is not None and s:
                 out.append((x, s))
         return sorted(out, key=lambda t: t[0])
@@ -319,14 +319,10 @@ def snr_generalisation_series(data: dict) -> dict:
     return out
 
 
-def _interpolated_crossover(a: list, b: list) -> Optional[float]:
-    """The SNR above which ``a`` leads ``b`` (mean SR) at every tested SNR, interpolated in log
-    SNR (as ``analyses.snr_generalisation``); ``None`` if ``a`` leads everywhere or not at
-    the highest SNR."""
-    da = {x: s["mean"] for x, s in a if "mean" in s and math.isfinite(x) and x > 0}
-    db = {x: s["mean"] for x, s in b if "mean" in s and math.isfinite(x) and x > 0}
-    xs = sorted(set(da) & set(db))
-    diff = [da[x] - db[x] for x in xs]
+def log_crossover(xs: list, diff: list) -> Optional[float]:
+    """The ``x`` above which ``diff`` (one method's mean SR minus another's, at increasing
+    ``xs``) stays positive, interpolated linearly in ``log x`` between the last ``x`` where it
+    is not and the next; ``None`` if it is positive everywhere or not at the last ``x``."""
     behind = [i for i, d in enumerate(diff) if d <= 0]
     if not behind or behind[-1] == len(xs) - 1:
         return None
@@ -334,6 +330,15 @@ def _interpolated_crossover(a: list, b: list) -> Optional[float]:
     la, lb = math.log(xs[i]), math.log(xs[i + 1])
     t = diff[i] / (diff[i] - diff[i + 1]) if diff[i] != diff[i + 1] else 0.0
     return float(math.exp(la + t * (lb - la)))
+
+
+def _interpolated_crossover(a: list, b: list) -> Optional[float]:
+    """The SNR above which ``a`` leads ``b`` (mean SR) at every tested SNR, interpolated in log
+    SNR (:func:`log_crossover`, as ``analyses.snr_generalisation``)."""
+    da = {x: s["mean"] for x, s in a if "mean" in s and math.isfinite(x) and x > 0}
+    db = {x: s["mean"] for x, s in b if "mean" in s and math.isfinite(x) and x > 0}
+    xs = sorted(set(da) & set(db))
+    return log_crossover(xs, [da[x] - db[x] for x in xs])
 
 
 def crossover_snr(data: dict, high: str = "reference", low: str = "snr_10") -> Optional[float]:
@@ -360,7 +365,7 @@ def pixel_snr_stats(data: dict, image: str = "in_focus") -> list:
         out = []
         for rec in per:
             if isinstance(rec, dict) and _num(rec.get("snr")) is not None:
-                s = _stats(rec.get(f"max_pixel_snr_{image}")) or _stats(rec.get("max_pixel_snr"))
+                s = _stats_record(rec.get(f"max_pixel_snr_{image}")) or _stats_record(rec.get("max_pixel_snr"))
                 if s:
                     out.append((_num(rec["snr"]), s))
         if out:
@@ -438,9 +443,9 @@ def pixel_snr_examples(data: dict) -> dict:
 def limit_stats(data: dict) -> dict:
     """``{"median", "mean", "p25", "p75"}`` (those present) of the uncontrolled-modes limit SR."""
     for key in ("limit", "limit_strehl", "strehl", "sr", "stats"):
-        if isinstance(data.get(key), dict) and _stats(data[key]):
-            return _stats(data[key])
-    s = _stats(data)
+        if isinstance(data.get(key), dict) and _stats_record(data[key]):
+            return _stats_record(data[key])
+    s = _stats_record(data)
     if not s:
         raise Unreadable("uncontrolled_limit.json: no median/mean of the limit SR found")
     return s
@@ -549,7 +554,7 @@ def pv_table(pv_json=None, results_dir=None, rms_values=(), lengths=TABLE_LENGTH
         for rms, row in rows.items():
             row.setdefault("stopped_early", {})
             for n in lengths:
-                run = read_run(results_dir, f"pv_rms{rms:g}_length{n}")
+                run = read_run(results_dir, pv_cell_name(rms, n))
                 if run is None:
                     continue
                 sr = run.final()
@@ -856,7 +861,7 @@ def pv_table_grid(pv_json, path, results_dir=None, rms_values=()) -> Optional[Pa
     for s in ax.spines.values():
         s.set_visible(False)
     handles = [Patch(facecolor=colours["OK"], label=f"OK: final SR > {TABLE_OK_SR}"),
-               Patch(facecolor=colours["X"], alpha=0.55, label="X: final SR <= 0.95"),
+               Patch(facecolor=colours["X"], alpha=0.55, label=f"X: final SR <= {TABLE_OK_SR}"),
                Patch(facecolor=colours["running"], label="still training"),
                Patch(facecolor=colours[None], label="not run (N/T)"),
                Patch(facecolor="white", edgecolor=colours["OK"], hatch="///",

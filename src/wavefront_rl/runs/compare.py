@@ -34,6 +34,7 @@ from ..env.params import EnvParams
 from ..estimators import LinearPhaseDiversity, PhaseDiversity, PhaseDiversityConfig, oracle_policy_for
 from ..estimators.crb import cramer_rao_bound
 from .config import ConfigError
+from .policy import evaluation_params, load_policies
 from .rundir import check_output_dir, make_output_dir, read_summary
 
 ESTIMATORS = ("pd", "linear", "supervised", "supervised_cnn", "oracle")
@@ -63,7 +64,6 @@ def _stateless(act):
 
 
 def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
-    from .policy import load_policies
 
     policies = load_policies(run_dir)
     trained = policies[0].env_params
@@ -200,8 +200,7 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
     try:
         p = base.replace(**(env_changes or {}))
         if trained is not None:
-            p = p.replace(action_scale_nm=trained.resolved_action_scale_nm,
-                          strehl_definition=trained.strehl_definition)
+            p = evaluation_params(p, trained)
         else:
             p = p.replace(action_scale_nm=p.resolved_action_scale_nm)
     except ValueError as e:

@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from .rundir import atomic_write, load_json, read_metrics
+from .rundir import atomic_write, load_json, read_metrics, read_summary
 
 #: File recording a run's early verdict (JSON, see :func:`write_decision`).
 DECISION_FILE = "early_stop.json"
@@ -174,7 +174,7 @@ def run_verdict(run_dir, threshold: float) -> Optional[str]:
     (``summary.json``) exceeds ``threshold`` (also for a run trained on past an early verdict
     with ``--no-early-stop``), else its recorded early verdict; ``None`` while it is neither
     (not trained, training, or unreadable)."""
-    summary = load_json(Path(run_dir) / "summary.json")
+    summary = read_summary(run_dir)
     decision = read_decision(run_dir)
     if decision is not None and (summary or {}).get("complete") is not True:
         return decision["verdict"]

@@ -118,6 +118,18 @@ def load_policy(run_dir, seed_index: int = 0) -> Policy:
     return policies[seed_index]
 
 
+def evaluation_params(env_params: EnvParams, trained: EnvParams) -> EnvParams:
+    """``env_params`` with what an agent was trained with kept: its DM action scale (paper,
+    section 5.4: the trained gain, whatever RMS is evaluated) and its Strehl definition;
+    :class:`ConfigError` if they change what the policy's networks take or give (the number of
+    actuators, the detector size)."""
+    p = env_params.replace(action_scale_nm=trained.resolved_action_scale_nm,
+                           strehl_definition=trained.strehl_definition)
+    if p.n_actuators != trained.n_actuators or p.observation_size != trained.observation_size:
+        raise ConfigError("evaluation parameters must keep the trained n_actuators and detector size")
+    return p
+
+
 @functools.partial(jax.jit, static_argnums=(0, 2))
 def _episode(act_fn, params, env_params: EnvParams, screens, noise_key):
     return run_episode(lambda obs: act_fn(params, obs), env_params, screens, noise_key)
@@ -133,11 +145,7 @@ def run_policy_episode(policy: Policy, env_params: EnvParams | None = None, n_sc
     episode ran with, the screens ``(n, n_modes)`` in nm, and
     :func:`~wavefront_rl.env.benchmark.run_episode`'s infos (``infos`` stacked over steps).
     """
-    p = env_params or policy.env_params
-    p = p.replace(action_scale_nm=policy.action_scale_nm,
-                  strehl_definition=policy.env_params.strehl_definition)
-    if p.n_actuators != policy.env_params.n_actuators or p.observation_size != policy.env_params.observation_size:
-        raise ConfigError("evaluation parameters must keep the trained n_actuators and detector size")
+    p = evaluation_params(env_params or policy.env_params, policy.env_params)
     if n_screens is None:
         screens = benchmark_screens(p)
         noise_key = benchmark_keys()[1]
