@@ -36,7 +36,8 @@ from flax import struct
 from ..optics.aberrations import sample_aberrations
 from ..optics.instrument import (images_peak_units, normalize_channels, phase_wrapping, strehl_on_axis,
                                  strehl_peak)
-from ..optics.noise import noisy_images
+from ..optics.mismatch import bench_dm_command, bench_images, bench_strehl, with_detector_offset
+from ..optics.noise import noisy_images, peak_photons
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
 #: Declared image bounds, in units of each channel's normalisation peak.
@@ -89,9 +90,19 @@ def perfect_action(aberration_nm, params: EnvParams):
     return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
 
 
+def applied_dm_shape_nm(action, params: EnvParams):
+    """The mirror's actual shape (nm, all ``n_modes``) for ``action``: :func:`dm_shape_nm`,
+    through the bench's gain and cross-talk errors when it has them (``params.mismatch``)."""
+    optics = params.bench_optics
+    if optics is not None:
+        action = bench_dm_command(optics, action)
+    return dm_shape_nm(action, params)
+
+
 def residual_nm(aberration_nm, action, params: EnvParams):
-    """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to [-1, 1])."""
-    return aberration_nm + dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
+    """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to
+    [-1, 1]), ``d`` the mirror's actual shape (:func:`applied_dm_shape_nm`)."""
+    return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
 
 
 def residual_rms_nm(aberration_nm, action, params: EnvParams):
@@ -125,36 +136,67 @@ def observe(key, aberration_nm, action, params: EnvParams, snr=None):
       to the declared bounds, so at most ``IMAGE_HIGH`` = 3);
     * ``strehl_on_axis``, ``strehl_peak``: the noise-free value under each definition.
     """
-    clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     if snr is None:
         snr = params.snr
     elif params.snr is not None:
         snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
+    if params.mismatch is not None:
+        return _observe_bench(key, aberration_nm, action, params, snr)
+    clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
     img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
-    batch = img.shape[:-3]
-    obs = jnp.concatenate([img.reshape(batch + (-1,)), action.astype(jnp.float32)], axis=-1)
+    obs = _observation(img, action)
     # The measured Strehl is read back from the observation rather than taken from ``noisy``
     # directly: a second consumer of ``noisy`` makes XLA's CPU fusion recompute the whole noise
     # model (hash, Poisson search) for it and split out its exp/sqrt/log terms, which measured
     # 1.5-2x slower for the whole step. Channel 0 is never rescaled, so these are in in-focus
     # peak units. Row-major pixels: the optical axis (M/2, M/2) is index M/2 * M + M/2.
+    return obs, _strehls(obs, strehl_on_axis(clean), strehl_peak(clean), params)
+
+
+def _observation(images, action):
+    """The observation vector: the images ``(..., 2, M, M)`` flattened, then the command."""
+    batch = images.shape[:-3]
+    return jnp.concatenate([images.reshape(batch + (-1,)), action.astype(jnp.float32)], axis=-1)
+
+
+def _strehls(obs, on_axis, peak, params: EnvParams) -> dict:
+    """The Strehl ratios of :func:`observe` from the observation and the noise-free values."""
     m = params.detector_pixels
     if params.strehl_definition == "on_axis":
         strehl_measured = obs[..., (m // 2) * m + m // 2]
     else:
         in_focus = jnp.arange(obs.shape[-1]) < params.image_size
         strehl_measured = jnp.max(jnp.where(in_focus, obs, -jnp.inf), axis=-1)
-    on_axis, peak = strehl_on_axis(clean), strehl_peak(clean)
-    strehls = {
+    return {
         "strehl": on_axis if params.strehl_definition == "on_axis" else peak,
         "strehl_measured": strehl_measured,
         "strehl_on_axis": on_axis,
         "strehl_peak": peak,
     }
-    return obs, strehls
+
+
+def _observe_bench(key, aberration_nm, action, params: EnvParams, snr):
+    """:func:`observe` on a bench that is not the model (``params.mismatch``, see
+    :mod:`wavefront_rl.optics.mismatch`). The images are the bench's, in the model's units;
+    ``strehl_measured`` is read from them exactly as on the model (what a bench can compute:
+    its calibration errs with the mismatch); ``strehl_on_axis`` is the bench's true Strehl and
+    ``strehl_peak`` the brightest noise-free pixel over that of the bench's flat wavefront."""
+    optics = params.bench_optics
+    wavefront = aberration_nm + applied_dm_shape_nm(action, params)
+    optical = bench_images(optics, wavefront)
+    clean = with_detector_offset(optics, optical)
+    if snr is not None and optics.mismatch.dark_e > 0:  # dark electrons, in peak units
+        clean = clean + jnp.float32(optics.mismatch.dark_e) / peak_photons(snr, params.read_noise_e)
+    noisy = noisy_images(key, clean, snr, params.read_noise_e)
+    img = normalize_channels(params.instrument, noisy)
+    scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
+    img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
+    obs = _observation(img, action)
+    peak = jnp.max(optical[..., 0, :, :], axis=(-2, -1)) / jnp.float32(optics.flat_peak)
+    return obs, _strehls(obs, bench_strehl(optics, wavefront), peak, params)
 
 
 def reward_from_strehl(strehl):

@@ -29,6 +29,7 @@ import numpy as np
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
+from ..optics.mismatch import BenchOptics, Mismatch, as_mismatch, make_bench_optics
 
 REWARD_STREHL = ("measured", "noise_free")
 
@@ -108,6 +109,14 @@ class EnvParams:
         (reference run: 0.814 benchmark SR at 10 M steps read as peak, 0.094 read on axis;
         the same training with ``"on_axis"`` reached 0.92-0.93 at 2 M steps). Kept for
         comparison and for runs written before this parameter existed (see ``docs/physics.md``).
+    mismatch : Mismatch or None
+        ``None`` (default): the images are made by the nominal model itself. A
+        :class:`~wavefront_rl.optics.mismatch.Mismatch` (or a dict of its fields, a TOML table
+        ``[env.mismatch]``): the images are made by a *bench* that differs from the model in
+        the named ways (diversity error, sampling, pupil, bandwidth, DM errors, NCPA, detector),
+        ``info["strehl"]`` is the bench's true Strehl, and ``info["strehl_measured"]`` is read
+        from its images in the model's units, as a real bench would (docs/model_mismatch.md).
+        Structural: each mismatch is its own compiled program.
     """
 
     n_modes: int = 21
@@ -128,9 +137,11 @@ class EnvParams:
     normalization: str = "common"
     reward_strehl: str = "measured"
     strehl_definition: str = "on_axis"
+    mismatch: Optional[Mismatch] = None
 
     def __post_init__(self):
         to_python_scalars(self)
+        object.__setattr__(self, "mismatch", as_mismatch(self.mismatch))
         validate(self)
 
     # -- numeric fields as traced values -------------------------------------------------------
@@ -193,6 +204,17 @@ class EnvParams:
             diversity_pv_waves=float(self.diversity_pv_waves),
             normalization=self.normalization,
         )
+
+    @property
+    def bench_optics(self) -> Optional[BenchOptics]:
+        """The cached optics of the bench (``None`` when the bench is the model)."""
+        if self.mismatch is None:
+            return None
+        return make_bench_optics(self.instrument, self.mismatch, self.n_actuators)
+
+    def nominal(self) -> "EnvParams":
+        """The model that this record's bench differs from (itself when it has no mismatch)."""
+        return self if self.mismatch is None else self.replace(mismatch=None)
 
     @property
     def mode_bounds_nm(self):

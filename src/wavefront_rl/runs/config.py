@@ -89,6 +89,11 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         # TOML has no null: an absent optional value is written as the string "none"
         env = {k: ("none" if v is None else v) for k, v in dataclasses.asdict(self.env).items()}
+        if self.env.mismatch is None:  # the bench is the model: written as before it existed
+            del env["mismatch"]
+        else:
+            env["mismatch"] = {k: (list(v) if isinstance(v, tuple) else v)
+                               for k, v in env["mismatch"].items() if v is not None}
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
         agent = agents.get(self.agent)
@@ -139,6 +144,8 @@ def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, s
     key, raw = (s.strip() for s in item.split("=", 1))
     own = AGENTS.get(agent, AGENTS[agents.DEFAULT_AGENT])
     section = None
+    if key.startswith(("mismatch.", "env.mismatch.")):  # a field of the bench's errors
+        return "env", "mismatch." + key.split("mismatch.", 1)[1], _toml_value(raw)
     if "." in key:
         section, key = key.split(".", 1)
         if section not in SECTION_FIELDS:
@@ -160,13 +167,17 @@ def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, s
         close = difflib.get_close_matches(key, ENV_FIELDS + SECTION_FIELDS[own], n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ConfigError(f"unknown parameter {key!r}{hint}")
+    return section, key, _toml_value(raw)
+
+
+def _toml_value(raw: str):
+    """An override's value read as TOML (``none``: ``None``; a bare word: that string)."""
     if raw.lower() == "none":
-        return section, key, None
+        return None
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw  # a bare word: a string such as normalization=per_image
-    return section, key, value
+        return raw  # a bare word: a string such as normalization=per_image
 
 
 def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
@@ -189,7 +200,12 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
             raise ConfigError(f"unknown [{section}] parameter(s) {bad}")
     for item in overrides:
         section, key, value = parse_override(item, agent)
-        (env if section == "env" else algo)[key] = value
+        if key.startswith("mismatch."):
+            mismatch = env.get("mismatch")
+            env["mismatch"] = {**(mismatch if isinstance(mismatch, dict) else {}),
+                               key.split(".", 1)[1]: value}
+        else:
+            (env if section == "env" else algo)[key] = value
     # TOML has no null: "none" (any case) in either section means an absent optional value
     env, algo = ({k: (None if isinstance(v, str) and v.lower() == "none" else v) for k, v in d.items()}
                  for d in (env, algo))
