@@ -938,7 +938,8 @@ def _host_learn(params, opt_state, buffer, transitions, key, lrs, cfg: OffPolicy
 
 def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf"),
                     total_steps: Optional[int] = None, seed: int = 0,
-                    callback: Optional[Callable[[int, dict], Optional[bool]]] = None):
+                    callback: Optional[Callable[[int, dict], Optional[bool]]] = None,
+                    initial_params: Optional[dict] = None):
     """Train on any Gymnasium environment with this package's observation layout (the two
     images then the previous command) and ``Box(-1, 1, (n_actions,))`` actions, one frame at a
     time: a testbed behind a Gymnasium wrapper, or ``gym.make("wavefront_rl/PhaseDiversity-v0")``.
@@ -952,6 +953,11 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     ``callback(steps, info)`` after each learning iteration (``info``: the iteration's losses
     and the mean reward of its transitions); return ``False`` to stop. Returns the parameters
     (``deterministic_action(params, obs, cfg)`` is the trained policy).
+
+    ``initial_params``: start from these parameters of one member (a pre-trained agent, e.g. one
+    seed of a run trained on the model, to fine-tune it on a bench), with fresh optimisers and
+    an empty buffer; they must hold everything :func:`init_params` makes (the critic too: a
+    checkpoint's parameters, or a policy file written before policy files kept the actor only).
     """
     total = cfg.total_timesteps if total_steps is None else total_steps
     require(is_int(total) and total >= 1, "total_steps", "an integer >= 1", total)
@@ -960,6 +966,13 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     key = jax.random.PRNGKey(seed)
     k_net, key = jax.random.split(key)
     params = init_params(k_net, obs_size, n_act, cfg)
+    if initial_params is not None:
+        template = jax.tree.map(np.shape, params)
+        given = jax.tree.map(np.shape, initial_params)
+        if given != template:
+            raise ValueError("init_params must have the structure and shapes of this agent's "
+                             f"parameters for obs_size={obs_size}, n_actions={n_act}")
+        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), initial_params)
     opt_state = _init_optimizers(params)
     buffer = replay.init(cfg.buffer_size, _transition_example(obs_size, n_act))
     obs, _ = env.reset(seed=seed)

@@ -45,6 +45,7 @@ import dataclasses
 import functools
 from typing import Optional
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -353,7 +354,8 @@ def make_bench_optics(inst: Instrument, mismatch: Mismatch, n_actuators: int) ->
         dm_matrix=None if (g := dm_matrix(n_actuators, m)) is None else g.astype(np.float32),
         detector_offset=offset.astype(np.float32), intensity_to_peak=inst.intensity_to_peak,
         flat_peak=1.0, ncpa_nm=ncpa)
-    flat = np.asarray(bench_images(optics, np.zeros(inst.n_modes, np.float32)))
+    with jax.ensure_compile_time_eval():  # a constant, also when first built inside a trace
+        flat = np.asarray(bench_images(optics, np.zeros(inst.n_modes, np.float32)))
     return dataclasses.replace(optics, flat_peak=float(flat[0].max()))
 
 

@@ -1,0 +1,182 @@
+"""The bench is not the model: who wins where (issue 26, the project's own study).
+
+Every contender acts on a *bench* (:class:`~wavefront_rl.optics.mismatch.Mismatch`) and is
+scored with the bench's true Strehl ratio (noise-free, on its own optical axis, over its band),
+on the same screens and noise:
+
+* ``pd``: maximum-likelihood phase diversity with the nominal model
+  (:class:`~wavefront_rl.estimators.PhaseDiversity`);
+* ``ppo``, ``naf``: agents trained on the nominal model, zero-shot;
+* ``naf_finetuned``: the NAF agent fine-tuned on the bench through the Gymnasium interface a
+  testbed uses (:func:`~wavefront_rl.agents.offpolicy.train_gymnasium`), from the bench's
+  images and the Strehl estimate read from its in-focus image only (``strehl_measured``: the
+  optical-axis pixel over the *model's* unaberrated peak, what a bench can compute; its
+  calibration errs with the bench, most under an axis offset or a pupil change);
+* ``naf_scratch``: the same training from scratch on the bench, same frame budget;
+* ``oracle``: the perfect correction of the controllable modes for the *model's* mirror.
+
+Pure functions over an output folder; :mod:`scripts` and ``wavefront-rl`` call them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import jax
+import numpy as np
+
+from ..env.benchmark import benchmark_keys, benchmark_screens
+from ..env.params import EnvParams
+from ..optics.mismatch import Mismatch
+
+#: Each perturbation of the issue: the Mismatch field(s) it sets, and the magnitudes studied.
+PERTURBATIONS: dict[str, tuple[str, tuple]] = {
+    "defocus_error": ("defocus_error", (0.02, 0.05, 0.1, 0.2)),
+    "sampling": ("pixels_per_lambda_over_d", (1.9, 2.1, 2.2)),
+    "axis_offset": ("axis_offset_px", ((0.1, 0.0), (0.25, 0.0), (0.5, 0.0))),
+    "obscuration": ("obscuration", (0.1, 0.2, 0.3)),
+    "transmission": ("transmission_rms", (0.05, 0.1, 0.2)),
+    "bandwidth": ("bandwidth", (0.05, 0.1, 0.2)),
+    "dm_gain": ("dm_gain_rms", (0.05, 0.1, 0.2)),
+    "ncpa": ("ncpa_rms_nm", (5.0, 10.0, 30.0)),
+    "background": ("background", (0.0005, 0.002, 0.01)),
+}
+
+#: The realistic bench: every error at a moderate magnitude (a few per cent, a tenth of a pixel,
+#: a small obscuration with spiders, 10 nm of NCPA, a faint background and a few hot pixels).
+REALISTIC = Mismatch(defocus_error=0.05, pixels_per_lambda_over_d=2.05, axis_offset_px=(0.1, -0.05),
+                     obscuration=0.15, spiders=4, spider_width=0.01, transmission_rms=0.05,
+                     bandwidth=0.05, n_wavelengths=3, dm_gain_rms=0.05, dm_crosstalk_rms=0.02,
+                     ncpa_rms_nm=10.0, background=0.0005, dark_e=1.0, hot_pixel_fraction=0.005,
+                     seed=0)
+
+#: Fine-tuning budgets of the issue, bench frames.
+FRAME_BUDGETS = (1_000, 10_000, 35_500, 100_000)
+
+
+def bench(nominal: EnvParams, perturbation: str, magnitude) -> EnvParams:
+    """``nominal`` on the bench with one perturbation of :data:`PERTURBATIONS` at ``magnitude``
+    (``"realistic"``: :data:`REALISTIC`)."""
+    if perturbation == "realistic":
+        return nominal.replace(mismatch=REALISTIC)
+    field = PERTURBATIONS[perturbation][0]
+    return nominal.replace(mismatch=Mismatch(**{field: magnitude}))
+
+
+def _scores(infos: dict) -> dict:
+    sr = np.asarray(infos["strehl"][-1], np.float64)
+    res = np.asarray(infos["residual_rms_nm"][-1], np.float64)
+    return {"strehl_mean": float(sr.mean()), "strehl_median": float(np.median(sr)),
+            "strehl_p25": float(np.percentile(sr, 25)), "residual_nm_mean": float(res.mean()),
+            "strehl_per_step": [float(x) for x in np.asarray(infos["strehl"]).mean(axis=1)]}
+
+
+def evaluate(act, params_list, bench_env: EnvParams, screens, noise_key) -> dict:
+    """Scores of ``act(params, obs)`` for each entry of ``params_list`` on ``bench_env``
+    (benchmark screens and noise), pooled over the entries."""
+    from ..env.benchmark import run_episode
+
+    episode = jax.jit(lambda prm, s, k: run_episode(lambda obs: act(prm, obs), bench_env, s, k))
+    infos = [jax.device_get(episode(prm, screens, noise_key)[1]) for prm in params_list]
+    pooled = {k: np.concatenate([np.asarray(i[k]) for i in infos], axis=-1)
+              for k in ("strehl", "residual_rms_nm")}
+    out = _scores(pooled)
+    out["per_entry_strehl_mean"] = [float(np.asarray(i["strehl"][-1]).mean()) for i in infos]
+    return out
+
+
+def contenders(results: Path, pd_starts: int):
+    """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
+    PPO reference and NAF agents (``results/reference``, ``results/agents/naf``) and
+    phase diversity on the nominal model."""
+    from ..estimators import PhaseDiversity, PhaseDiversityConfig
+    from ..runs.policy import load_policies
+
+    out = {}
+    for name, run in (("ppo", results / "reference"), ("naf", results / "agents" / "naf")):
+        policies = load_policies(run)
+        out[name] = (policies[0].act_fn, [p.params for p in policies], policies[0].env_params)
+    nominal = out["ppo"][2]
+    pd = PhaseDiversity(nominal, PhaseDiversityConfig(n_starts=pd_starts))
+    act = pd.policy()
+    out["pd"] = (lambda prm, obs: act(obs), [None], nominal)
+    return out
+
+
+def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Optional[int] = None,
+              perturbations=None, progress: bool = True) -> dict:
+    """Every zero-shot contender on every bench of :data:`PERTURBATIONS` (and the realistic
+    one), written to ``output/zero_shot.json``. ``n_screens``: the first screens of the
+    benchmark only (all 100 by default)."""
+    from ..runs.policy import evaluation_params
+
+    found = contenders(Path(results), pd_starts)
+    nominal = found["ppo"][2]
+    screens = benchmark_screens(nominal)[:n_screens]
+    noise_key = benchmark_keys()[1]
+    cases = [("nominal", None)] + [(p, m) for p in (perturbations or PERTURBATIONS)
+                                   for m in (PERTURBATIONS[p][1] if p != "realistic" else [None])]
+    if perturbations is None:
+        cases.append(("realistic", None))
+    out = {"n_screens": int(screens.shape[0]), "pd_starts": pd_starts, "cases": []}
+    path = Path(output) / "zero_shot.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for perturbation, magnitude in cases:
+        for name, (act, params_list, trained) in found.items():
+            env = trained if perturbation == "nominal" else bench(trained, perturbation, magnitude)
+            env = evaluation_params(env, trained)
+            t = time.perf_counter()
+            r = evaluate(act, params_list, env, screens, noise_key)
+            r.update(perturbation=perturbation, magnitude=magnitude, contender=name,
+                     wall_s=time.perf_counter() - t)
+            out["cases"].append(r)
+            if progress:
+                print(f"{perturbation} {magnitude}: {name} SR {r['strehl_mean']:.4f} "
+                      f"({r['residual_nm_mean']:.1f} nm, {r['wall_s']:.0f} s)", flush=True)
+            path.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
+              pretrained: bool = True, member: int = 0, overrides: Optional[dict] = None):
+    """The NAF agent (``results/agents/naf``, seed number ``member``) fine-tuned on
+    ``bench_env`` for ``frames`` bench frames through the Gymnasium environment, or trained
+    from scratch there (``pretrained=False``). Returns ``(params, cfg, seconds)``.
+
+    The agent learns only from the bench's observations and the reward it reads from them
+    (``strehl_measured``), never from the true Strehl or coefficients. ``overrides``: changes to
+    the run's off-policy configuration for the fine-tuning (default: see :func:`tuning_config`).
+    """
+    import flax.serialization
+    import gymnasium as gym
+
+    from ..agents import offpolicy
+    from ..runs.rundir import load_run_config
+
+    run = Path(results) / "agents" / "naf"
+    cfg = load_run_config(run)
+    algo = tuning_config(cfg.algo, frames, overrides)
+    raw = flax.serialization.msgpack_restore((run / "policy.msgpack").read_bytes())
+    initial = jax.tree.map(lambda x: np.asarray(x)[member], raw["params"]) if pretrained else None
+    env_kwargs = {f: getattr(bench_env, f) for f in EnvParams.field_names()}
+    env = gym.make("wavefront_rl/PhaseDiversity-v0", **env_kwargs)
+    t = time.perf_counter()
+    params = offpolicy.train_gymnasium(env, algo, total_steps=frames, seed=seed,
+                                       initial_params=initial)
+    return params, algo, time.perf_counter() - t
+
+
+def tuning_config(algo, frames: int, overrides: Optional[dict] = None):
+    """The off-policy configuration of a fine-tuning of ``frames`` bench frames: learning
+    starts after 500 frames (or a tenth of the budget), exploration of 0.03 action units
+    (the pre-trained policy is already near the optimum: little exploration costs little
+    Strehl), 8 environments' worth of frames per learning iteration; ``overrides`` last."""
+    changes = {"learning_starts": min(500, max(frames // 10, algo.minibatch_size)), "exploration_std": 0.03,
+               "exploration_std_min": None, "exploration_std_final": None,
+               "num_envs": 8, "total_timesteps": max(frames, 8 * algo.steps_per_update),
+               "buffer_size": max(frames, 1000), "lr_schedule": "linear"}
+    changes.update(overrides or {})
+    return algo.replace(**changes)
