@@ -92,11 +92,13 @@ def test_no_import_cycle():
     assert _cycle(_graph()) is None
 
 
-def test_the_library_never_imports_the_reproduction_layer():
-    """Only the paper's layer itself and the command line (which serves both) import it."""
-    offenders = {name: sorted(m for m in deps if m.startswith("wavefront_rl.reproduction"))
+@pytest.mark.parametrize("layer", ["wavefront_rl.reproduction", "wavefront_rl.studies"])
+def test_the_library_never_imports_the_layers_on_top(layer):
+    """Only the layer itself and the command line (which serves all) import the paper's
+    reproduction or the project's studies."""
+    offenders = {name: sorted(m for m in deps if m.startswith(layer))
                  for name, deps in _graph().items()
-                 if not name.startswith("wavefront_rl.reproduction") and name != "wavefront_rl.cli"}
+                 if not name.startswith(layer) and name != "wavefront_rl.cli"}
     assert {k: v for k, v in offenders.items() if v} == {}
 
 

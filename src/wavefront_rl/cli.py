@@ -125,17 +125,30 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _sweep(args) -> int:
+def _named_sweeps() -> dict:
+    """``{name: (Sweep, analyse)}``: the paper's sweeps and the project's own studies."""
     from .reproduction import catalogue
+    from .reproduction.analyses import run_analyses
+    from .studies import model_mismatch
+
+    named = {name: (s, run_analyses) for name, s in catalogue.SWEEPS.items()}
+    named[model_mismatch.SWEEP.name] = (model_mismatch.SWEEP, model_mismatch.analyse)
+    return named
+
+
+def _sweep(args) -> int:
     from .runs import sweep as sweeps
 
     if args.list or not args.name:
         if not args.list:
             raise ConfigError("name a sweep (wavefront-rl sweep --list shows them)")
-        for s in catalogue.SWEEPS.values():
+        for s, _ in _named_sweeps().values():
             print(sweeps.describe(s) + "\n")
         return 0
-    sweep = catalogue.get_sweep(args.name)
+    named = _named_sweeps()
+    if args.name not in named:
+        raise ConfigError(f"unknown sweep {args.name!r}; sweeps: {', '.join(named)}")
+    sweep, analyse = named[args.name]
     if args.address is not None and args.executor != "ray":
         raise ConfigError(f"--address {args.address} is for the ray executor; add --executor ray")
     for name, v in (("--total-steps", args.total_steps), ("--stop-at-steps", args.stop_at_steps)):
@@ -154,11 +167,9 @@ def _sweep(args) -> int:
                   f"{p.run_dir}{extra}")
         print(f"{len(programs)} program(s) to train")
         return 0
-    from .reproduction.analyses import run_analyses
-
     planned = sweeps.run_sweep(sweep, output, args.seeds, args.total_steps, args.quick,
                                args.executor, args.address, progress=not args.no_progress,
-                               analyse=None if args.no_analyses else run_analyses,
+                               analyse=None if args.no_analyses else analyse,
                                stop_at_steps=args.stop_at_steps,
                                early_stop=not args.no_early_stop, all_runs=args.all_runs)
     for p in planned:

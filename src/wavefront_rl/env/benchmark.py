@@ -113,6 +113,30 @@ def run_episode(act, params: EnvParams, screens, noise_key, horizon: int | None 
     return info0, infos
 
 
+@functools.lru_cache(maxsize=64)
+def _vmapped_env(params: EnvParams):
+    reset = jax.jit(jax.vmap(lambda k, c: core.reset_to(k, c, params)))
+    step = jax.jit(jax.vmap(lambda k, st, a: core.step(k, st, a, params)))
+    return reset, step
+
+
+def run_episode_stepwise(act, params: EnvParams, screens, noise_key):
+    """:func:`run_episode` with the policy and the environment compiled apart, the steps looped
+    on the host: the same keys, so the same noise and results. For a policy that is costly to
+    compile (phase diversity's fit) evaluated on many environments (benches), which then
+    compile only the environment. ``act`` takes and returns host or device arrays (jit it)."""
+    params_len = int(params.episode_length)
+    keys = episode_noise_keys(noise_key, screens.shape[0], params_len)
+    reset, step = _vmapped_env(params)
+    obs, state, info0 = reset(keys[0], jnp.asarray(screens, jnp.float32))
+    infos = []
+    for i in range(params_len):
+        action = jnp.asarray(act(obs), jnp.float32)
+        obs, state, _, _, _, info = step(keys[i + 1], state, action)
+        infos.append({**info, "action": action})
+    return info0, {k: jnp.stack([x[k] for x in infos]) for k in infos[0]}
+
+
 def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
     """What an episode's commands did, mode group by mode group (pure JAX; any batch shape).
 

@@ -15,11 +15,12 @@ modes (nm) and runs in closed loop through :func:`closed_loop.closed_loop_policy
 from .closed_loop import closed_loop_policy, images_from_observation
 from .crb import cramer_rao_bound, fisher_information
 from .linear import LinearPhaseDiversity
+from .myopic import MyopicConfig, MyopicPhaseDiversity, fit_myopic
 from .oracle import oracle_actions, oracle_policy_for
 from .phase_diversity import PhaseDiversity, PhaseDiversityConfig, fit_phase_diversity
 from .supervised import SupervisedConfig, SupervisedEstimator, train_supervised
 
 __all__ = ["closed_loop_policy", "images_from_observation", "cramer_rao_bound", "fisher_information",
-           "LinearPhaseDiversity", "oracle_actions", "oracle_policy_for", "PhaseDiversity",
+           "LinearPhaseDiversity", "MyopicConfig", "MyopicPhaseDiversity", "fit_myopic", "oracle_actions", "oracle_policy_for", "PhaseDiversity",
            "PhaseDiversityConfig", "fit_phase_diversity", "SupervisedConfig", "SupervisedEstimator",
            "train_supervised"]

@@ -142,7 +142,11 @@ def negative_log_likelihood(x_nm, images_peak, params: EnvParams, likelihood: st
     Divided by the peak photon count ``N`` so that its scale does not depend on the SNR; the
     constant terms are dropped. ``params.snr=None`` (noise-free) uses least squares in peak units.
     """
-    model = model_images(x_nm, params)
+    return nll_of_model(model_images(x_nm, params), images_peak, params, likelihood)
+
+
+def nll_of_model(model, images_peak, params: EnvParams, likelihood: str = "poisson"):
+    """The NLL of :func:`negative_log_likelihood` for model images ``(2, M, M)`` (peak units)."""
     if params.snr is None:
         return 0.5 * jnp.sum((model - images_peak) ** 2)
     n = jnp.float32(peak_photons(float(params.snr), float(params.read_noise_e)))
@@ -176,6 +180,13 @@ def _fit_one(x0_nm, images_peak, params: EnvParams, config: PhaseDiversityConfig
     def f(u):
         return negative_log_likelihood(u * _UNIT_NM, images_peak, params, config.likelihood)
 
+    u, value = minimize(f, x0_nm / _UNIT_NM, config, iterations)
+    return u * _UNIT_NM, value
+
+
+def minimize(f, u0, config: PhaseDiversityConfig, iterations: int):
+    """``iterations`` of optax's L-BFGS on ``f`` from ``u0`` (variables of order 1), a converged
+    fit frozen: ``(u, f(u))``."""
     if config.linesearch == "zoom":
         ls = optax.scale_by_zoom_linesearch(max_linesearch_steps=config.linesearch_steps)
     else:
@@ -183,7 +194,6 @@ def _fit_one(x0_nm, images_peak, params: EnvParams, config: PhaseDiversityConfig
                                                     store_grad=True)
     solver = optax.lbfgs(memory_size=config.memory_size, linesearch=ls)
     value_and_grad = optax.value_and_grad_from_state(f)
-    u0 = x0_nm / _UNIT_NM
 
     def body(carry, _):
         u, state, done = carry
@@ -198,7 +208,7 @@ def _fit_one(x0_nm, images_peak, params: EnvParams, config: PhaseDiversityConfig
 
     init = (u0, solver.init(u0), jnp.asarray(False))
     (u, _, _), _ = jax.lax.scan(body, init, None, length=iterations)
-    return u * _UNIT_NM, f(u)
+    return u, f(u)
 
 
 def fit_phase_diversity(images_peak, params: EnvParams, config: PhaseDiversityConfig = PhaseDiversityConfig()):

@@ -39,7 +39,7 @@ from typing import Optional
 import numpy as np
 
 from ..runs.rundir import load_json, read_summary
-from .catalogue import PAPER_STEPS, TABLE_OK_SR, pv_cell_name, sr_verdict
+from .catalogue import LAMBDA_NM, PAPER_STEPS, TABLE_OK_SR, pv_cell_name, sr_verdict
 from .catalogue import PV_TABLE_LENGTHS as TABLE_LENGTHS
 
 
@@ -692,7 +692,7 @@ def sr_vs_rms(rms_json, path, results_dir=None) -> Optional[Path]:
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
     secondary = ax.secondary_xaxis("top")
-    ticks = [500 / k for k in (8, 6, 5, 4, 3)]
+    ticks = [LAMBDA_NM / k for k in (8, 6, 5, 4, 3)]
     secondary.set_xticks(ticks, [f"λ/{k}" for k in (8, 6, 5, 4, 3)])
     ax.set_title("Generalisation to other aberration levels (error bars: 25-75 % of screens)", fontsize=10)
     ax.legend(loc="lower left", fontsize=8)

@@ -31,13 +31,14 @@ import numpy as np
 from ..env import core
 from ..env.benchmark import benchmark_keys, benchmark_screens, run_episode, summary_stats
 from ..env.params import EnvParams
-from ..estimators import LinearPhaseDiversity, PhaseDiversity, PhaseDiversityConfig, oracle_policy_for
+from ..estimators import (LinearPhaseDiversity, MyopicConfig, MyopicPhaseDiversity, PhaseDiversity,
+                          PhaseDiversityConfig, oracle_policy_for)
 from ..estimators.crb import cramer_rao_bound
 from .config import ConfigError
 from .policy import evaluation_params, load_policies
 from .rundir import check_output_dir, make_output_dir, read_summary
 
-ESTIMATORS = ("pd", "linear", "supervised", "supervised_cnn", "oracle")
+ESTIMATORS = ("pd", "pd_myopic", "linear", "supervised", "supervised_cnn", "oracle")
 #: Columns of ``comparison.csv`` (SR: noise-free end-of-episode Strehl under the run's definition).
 COLUMNS = ("method", "snr", "n_screens", "sr_mean", "sr_median", "sr_p25", "sr_p75", "frac_sr_above_0.9",
            "frac_sr_above_0.99", "frac_sr_above_0.999", "residual_nm_mean", "residual_nm_median", "ms_per_correction_single",
@@ -78,9 +79,14 @@ def _agent_method(run_dir: Path) -> tuple[Method, EnvParams]:
 
 def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples: dict,
                       pd_config: PhaseDiversityConfig, progress: bool) -> Method:
+    # the model-based estimators assume the nominal model, whatever bench they act on
     if name == "pd":
         return Method("phase diversity (ML, %d starts)" % pd_config.n_starts,
-                      lambda q, s: _stateless(PhaseDiversity(q, pd_config).policy()), 0)
+                      lambda q, s: _stateless(PhaseDiversity(q.nominal(), pd_config).policy(q)), 0)
+    if name == "pd_myopic":
+        return Method("myopic phase diversity (%d starts)" % pd_config.n_starts,
+                      lambda q, s: _stateless(MyopicPhaseDiversity(
+                          q.nominal(), MyopicConfig(pd_config)).policy(q)), 0)
     if name == "linear":
         return Method("linear phase diversity", lambda q, s: _stateless(LinearPhaseDiversity(q).policy()), 0)
     if name == "oracle":

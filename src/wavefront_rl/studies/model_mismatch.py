@@ -31,18 +31,19 @@ import numpy as np
 from ..env.benchmark import benchmark_keys, benchmark_screens
 from ..env.params import EnvParams
 from ..optics.mismatch import Mismatch
+from ..runs.sweep import Sweep
 
 #: Each perturbation of the issue: the Mismatch field(s) it sets, and the magnitudes studied.
 PERTURBATIONS: dict[str, tuple[str, tuple]] = {
-    "defocus_error": ("defocus_error", (0.02, 0.05, 0.1, 0.2)),
-    "sampling": ("pixels_per_lambda_over_d", (1.9, 2.1, 2.2)),
-    "axis_offset": ("axis_offset_px", ((0.1, 0.0), (0.25, 0.0), (0.5, 0.0))),
-    "obscuration": ("obscuration", (0.1, 0.2, 0.3)),
-    "transmission": ("transmission_rms", (0.05, 0.1, 0.2)),
-    "bandwidth": ("bandwidth", (0.05, 0.1, 0.2)),
-    "dm_gain": ("dm_gain_rms", (0.05, 0.1, 0.2)),
-    "ncpa": ("ncpa_rms_nm", (5.0, 10.0, 30.0)),
-    "background": ("background", (0.0005, 0.002, 0.01)),
+    "defocus_error": ("defocus_error", (0.05, 0.1, 0.2)),
+    "sampling": ("pixels_per_lambda_over_d", (2.1, 2.2)),
+    "axis_offset": ("axis_offset_px", ((0.25, 0.0), (0.5, 0.0))),
+    "obscuration": ("obscuration", (0.15, 0.3)),
+    "transmission": ("transmission_rms", (0.1, 0.2)),
+    "bandwidth": ("bandwidth", (0.1, 0.2)),
+    "dm_gain": ("dm_gain_rms", (0.1, 0.2)),
+    "ncpa": ("ncpa_rms_nm", (10.0, 30.0)),
+    "background": ("background", (0.002, 0.01)),
 }
 
 #: The realistic bench: every error at a moderate magnitude (a few per cent, a tenth of a pixel,
@@ -76,11 +77,14 @@ def _scores(infos: dict) -> dict:
 
 def evaluate(act, params_list, bench_env: EnvParams, screens, noise_key) -> dict:
     """Scores of ``act(params, obs)`` for each entry of ``params_list`` on ``bench_env``
-    (benchmark screens and noise), pooled over the entries."""
-    from ..env.benchmark import run_episode
+    (benchmark screens and noise), pooled over the entries. The policy and the bench are
+    compiled apart (:func:`~wavefront_rl.env.benchmark.run_episode_stepwise`), so that a
+    policy is compiled once for every bench."""
+    from ..env.benchmark import run_episode_stepwise
 
-    episode = jax.jit(lambda prm, s, k: run_episode(lambda obs: act(prm, obs), bench_env, s, k))
-    infos = [jax.device_get(episode(prm, screens, noise_key)[1]) for prm in params_list]
+    jitted = _jitted(act)
+    infos = [jax.device_get(run_episode_stepwise(lambda obs: jitted(prm, obs), bench_env,
+                                                 screens, noise_key)[1]) for prm in params_list]
     pooled = {k: np.concatenate([np.asarray(i[k]) for i in infos], axis=-1)
               for k in ("strehl", "residual_rms_nm")}
     out = _scores(pooled)
@@ -88,32 +92,50 @@ def evaluate(act, params_list, bench_env: EnvParams, screens, noise_key) -> dict
     return out
 
 
-def contenders(results: Path, pd_starts: int):
+_JITTED: dict = {}
+
+
+def _jitted(act):
+    if act not in _JITTED:
+        _JITTED[act] = jax.jit(act)
+    return _JITTED[act]
+
+
+def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool = False):
     """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
     PPO reference and NAF agents (``results/reference``, ``results/agents/naf``) and
-    phase diversity on the nominal model."""
-    from ..estimators import PhaseDiversity, PhaseDiversityConfig
+    phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
+    with ``myopic`` also myopic phase diversity."""
+    from ..estimators import MyopicConfig, MyopicPhaseDiversity, PhaseDiversity, PhaseDiversityConfig
     from ..runs.policy import load_policies
 
     out = {}
     for name, run in (("ppo", results / "reference"), ("naf", results / "agents" / "naf")):
         policies = load_policies(run)
-        out[name] = (policies[0].act_fn, [p.params for p in policies], policies[0].env_params)
+        out[name] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
+                     policies[0].env_params)
     nominal = out["ppo"][2]
-    pd = PhaseDiversity(nominal, PhaseDiversityConfig(n_starts=pd_starts))
-    act = pd.policy()
-    out["pd"] = (lambda prm, obs: act(obs), [None], nominal)
+    config = PhaseDiversityConfig(n_starts=pd_starts)
+    out["pd"] = (_stateless(PhaseDiversity(nominal, config).policy()), [None], nominal)
+    if myopic:
+        act = MyopicPhaseDiversity(nominal, MyopicConfig(config)).policy()
+        out["pd_myopic"] = (_stateless(act), [None], nominal)
     return out
 
 
+def _stateless(act):
+    return lambda params, obs: act(obs)
+
+
 def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Optional[int] = None,
-              perturbations=None, progress: bool = True) -> dict:
+              perturbations=None, progress: bool = True, myopic: bool = False,
+              name: str = "zero_shot") -> dict:
     """Every zero-shot contender on every bench of :data:`PERTURBATIONS` (and the realistic
-    one), written to ``output/zero_shot.json``. ``n_screens``: the first screens of the
-    benchmark only (all 100 by default)."""
+    one), written to ``output/NAME.json``. ``n_screens``: the first screens of the
+    benchmark only (all 100 by default); ``myopic``: myopic phase diversity as well."""
     from ..runs.policy import evaluation_params
 
-    found = contenders(Path(results), pd_starts)
+    found = contenders(Path(results), pd_starts, myopic=myopic)
     nominal = found["ppo"][2]
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
@@ -122,7 +144,7 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
     if perturbations is None:
         cases.append(("realistic", None))
     out = {"n_screens": int(screens.shape[0]), "pd_starts": pd_starts, "cases": []}
-    path = Path(output) / "zero_shot.json"
+    path = Path(output) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     for perturbation, magnitude in cases:
         for name, (act, params_list, trained) in found.items():
@@ -173,10 +195,74 @@ def tuning_config(algo, frames: int, overrides: Optional[dict] = None):
     """The off-policy configuration of a fine-tuning of ``frames`` bench frames: learning
     starts after 500 frames (or a tenth of the budget), exploration of 0.03 action units
     (the pre-trained policy is already near the optimum: little exploration costs little
-    Strehl), 8 environments' worth of frames per learning iteration; ``overrides`` last."""
+    Strehl), 16 frames per learning iteration; ``overrides`` last."""
     changes = {"learning_starts": min(500, max(frames // 10, algo.minibatch_size)), "exploration_std": 0.03,
                "exploration_std_min": None, "exploration_std_final": None,
-               "num_envs": 8, "total_timesteps": max(frames, 8 * algo.steps_per_update),
+               "num_envs": 16, "total_timesteps": max(frames, 16 * algo.steps_per_update),
                "buffer_size": max(frames, 1000), "lr_schedule": "linear"}
     changes.update(overrides or {})
     return algo.replace(**changes)
+
+
+def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Optional[int] = None,
+                   seed: int = 0, scratch: bool = True, progress: bool = True) -> dict:
+    """The NAF agent fine-tuned on each bench ``(perturbation, magnitude)`` with each frame
+    budget, and (``scratch``) trained from scratch with the same budget; written to
+    ``output/finetune.json``, case by case (a case already there is not trained again)."""
+    from ..agents import offpolicy
+    from ..runs.rundir import load_run_config
+
+    nominal = load_run_config(Path(results) / "agents" / "naf").env
+    screens = benchmark_screens(nominal)[:n_screens]
+    noise_key = benchmark_keys()[1]
+    path = Path(output) / "finetune.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = json.loads(path.read_text()) if path.is_file() else {"cases": []}
+    out["n_screens"] = int(screens.shape[0])
+    done = {(c["perturbation"], json.dumps(c["magnitude"]), c["frames"], c["start"], c["seed"])
+            for c in out["cases"]}
+    for name, magnitude in benches:
+        env = bench(nominal, name, magnitude)
+        for frames in budgets:
+            for pretrained in ((True, False) if scratch else (True,)):
+                start = "pretrained" if pretrained else "scratch"
+                if (name, json.dumps(magnitude), frames, start, seed) in done:
+                    continue
+                params, algo, seconds = fine_tune(results, env, frames, seed, pretrained)
+                r = evaluate(offpolicy.policy_function(algo), [params], env, screens, noise_key)
+                r.update(perturbation=name, magnitude=magnitude, frames=frames, seed=seed,
+                         start=start, train_s=seconds)
+                out["cases"].append(r)
+                path.write_text(json.dumps(out, indent=1))
+                if progress:
+                    print(f"{name} {magnitude} {start} {frames} frames: SR {r['strehl_mean']:.4f} "
+                          f"({seconds:.0f} s)", flush=True)
+    return out
+
+
+#: The benches the agent is fine-tuned on: the diversity error and the obscuration at which
+#: nominal phase diversity falls below 0.99 (docs/model_mismatch.md), and the realistic bench.
+FINETUNE_BENCHES = (("defocus_error", 0.1), ("obscuration", 0.3), ("realistic", None))
+
+SWEEP = Sweep(
+    "model_mismatch", "beyond the paper",
+    "The bench is not the model: phase diversity with the nominal model, the PPO and NAF agents "
+    "trained on it (zero-shot), and the NAF agent fine-tuned on the bench or trained there from "
+    "scratch with 1,000 to 35,500 bench frames, every contender scored with the bench's true "
+    "Strehl on the benchmark screens (docs/model_mismatch.md). Trains nothing of its own: the "
+    "agents are the committed results/reference and results/agents/naf.",
+    (), analyses=("zero_shot", "finetune"))
+
+
+def analyse(sweep: Sweep, output, quick: bool) -> None:
+    """The study's analyses into ``OUTPUT/sweeps/model_mismatch/`` (``quick``: 4 screens, one
+    phase-diversity start, one bench per perturbation kind, 300 frames)."""
+    output = Path(output)
+    results = output if (output / "agents" / "naf").is_dir() else Path("results")
+    where = output / "sweeps" / sweep.name
+    if quick:
+        zero_shot(results, where, pd_starts=1, n_screens=4, perturbations=("defocus_error",))
+        finetune_study(results, where, FINETUNE_BENCHES[:1], (300,), n_screens=4)
+        return
+    zero_shot(results, where, pd_starts=4, n_screens=50)
+    finetune_study(results, where, FINETUNE_BENCHES, FRAME_BUDGETS[:3], n_screens=50)

@@ -1,0 +1,53 @@
+"""The model-mismatch study (docs/model_mismatch.md): zero-shot contenders on every bench, then
+the NAF agent fine-tuned on chosen benches with bench-frame budgets, against training from
+scratch with the same budgets.
+
+    python scripts/model_mismatch_study.py zero_shot --screens 50 --pd-starts 4
+    python scripts/model_mismatch_study.py finetune --bench defocus_error=0.1 --frames 1000,10000,35500
+
+Results are written to results/model_mismatch/ (JSON, appended as each case finishes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import time
+from pathlib import Path
+
+import jax
+
+from wavefront_rl.studies import model_mismatch as mm
+
+RESULTS = Path("results")
+OUT = RESULTS / "sweeps" / "model_mismatch"
+
+
+def _bench_arg(text: str):
+    name, _, value = text.partition("=")
+    return name, (ast.literal_eval(value) if value else None)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("stage", choices=("zero_shot", "finetune"))
+    ap.add_argument("--screens", type=int, default=50)
+    ap.add_argument("--pd-starts", type=int, default=4)
+    ap.add_argument("--bench", action="append", default=[], help="NAME=MAGNITUDE (finetune)")
+    ap.add_argument("--frames", default="1000,10000,35500")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scratch", action="store_true", help="also train from scratch on the bench")
+    args = ap.parse_args()
+    t = time.perf_counter()
+    if args.stage == "zero_shot":
+        mm.zero_shot(RESULTS, OUT, pd_starts=args.pd_starts, n_screens=args.screens)
+    else:
+        mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
+                          [int(f) for f in args.frames.split(",")], args.screens, args.seed,
+                          args.scratch)
+    print(f"done in {time.perf_counter() - t:.0f} s")
+
+
+if __name__ == "__main__":
+    jax.config.update("jax_platforms", "cpu")
+    main()
