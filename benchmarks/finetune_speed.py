@@ -1,6 +1,6 @@
 """Fine-tuning speed through the Gymnasium path a testbed uses (issue 26, goal 3).
 
-Fine-tunes the committed NAF agent (results/agents/naf, seed 0) on a bench
+Fine-tunes the committed NAF agent (results/agents/naf_1M, seed 0) on a bench
 (``defocus_error=0.1``) with :func:`wavefront_rl.studies.model_mismatch.fine_tune`, twice: a
 short warm-up run (compilation included) and a timed run of ``--frames`` frames, and prints the
 wall time per 10,000 frames and the frame rate the learner sustains, against a 100 Hz and a
@@ -29,7 +29,7 @@ def main():
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--results", type=Path, default=Path("results"))
     args = ap.parse_args()
-    env = mm.bench(load_run_config(args.results / "agents" / "naf").env, "defocus_error", 0.1)
+    env = mm.bench(load_run_config(args.results / mm.AGENT_RUNS["naf"]).env, "defocus_error", 0.1)
     t = time.perf_counter()
     mm.fine_tune(args.results, env, 2000)
     warm = time.perf_counter() - t

@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
                                        "on the same screens and noise")
     c.add_argument("run_dirs", type=Path, nargs="*", metavar="RUN_DIR", help="trained runs to include")
     c.add_argument("--estimators", default="pd,linear,oracle",
-                   help="comma-separated subset of pd,linear,supervised,supervised_cnn,oracle "
+                   help="comma-separated subset of pd,pd_myopic,linear,supervised,supervised_cnn,oracle "
                         "(default pd,linear,oracle; 'none' for agents only)")
     c.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
     c.add_argument("--seed", type=int, default=0, help="seed of the fresh screens and their noise")

@@ -46,13 +46,19 @@ PERTURBATIONS: dict[str, tuple[str, tuple]] = {
     "background": ("background", (0.002, 0.01)),
 }
 
-#: The realistic bench: every error at a moderate magnitude (a few per cent, a tenth of a pixel,
-#: a small obscuration with spiders, 10 nm of NCPA, a faint background and a few hot pixels).
+#: The realistic bench: every error at a moderate magnitude (a few per cent of diversity,
+#: sampling and DM gain, a tenth of a pixel of axis offset, a small obscuration with spiders,
+#: 5 % of bandwidth, 10 nm of NCPA, a background of 2e-4 of the peak per pixel, one electron
+#: of dark current and about one hot pixel per image at 5 % of the peak).
 REALISTIC = Mismatch(defocus_error=0.05, pixels_per_lambda_over_d=2.05, axis_offset_px=(0.1, -0.05),
                      obscuration=0.15, spiders=4, spider_width=0.01, transmission_rms=0.05,
                      bandwidth=0.05, n_wavelengths=3, dm_gain_rms=0.05, dm_crosstalk_rms=0.02,
-                     ncpa_rms_nm=10.0, background=0.0005, dark_e=1.0, hot_pixel_fraction=0.005,
-                     seed=0)
+                     ncpa_rms_nm=10.0, background=0.0002, dark_e=1.0, hot_pixel_fraction=0.005,
+                     hot_pixel_level=0.05, seed=0)
+
+#: The committed runs of the agents trained on the nominal model (under the results folder):
+#: the paper's PPO reference and the NAF agent trained for 1 M steps (0.9904 on the benchmark).
+AGENT_RUNS = {"ppo": "reference", "naf": "agents/naf_1M"}
 
 #: Fine-tuning budgets of the issue, bench frames.
 FRAME_BUDGETS = (1_000, 10_000, 35_500, 100_000)
@@ -103,15 +109,15 @@ def _jitted(act):
 
 def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool = False):
     """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
-    PPO reference and NAF agents (``results/reference``, ``results/agents/naf``) and
+    PPO reference and NAF agents (:data:`AGENT_RUNS`) and
     phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
     with ``myopic`` also myopic phase diversity."""
     from ..estimators import MyopicConfig, MyopicPhaseDiversity, PhaseDiversity, PhaseDiversityConfig
     from ..runs.policy import load_policies
 
     out = {}
-    for name, run in (("ppo", results / "reference"), ("naf", results / "agents" / "naf")):
-        policies = load_policies(run)
+    for name, run in AGENT_RUNS.items():
+        policies = load_policies(results / run)
         out[name] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
                      policies[0].env_params)
     nominal = out["ppo"][2]
@@ -129,10 +135,11 @@ def _stateless(act):
 
 def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Optional[int] = None,
               perturbations=None, progress: bool = True, myopic: bool = False,
-              name: str = "zero_shot") -> dict:
+              name: str = "zero_shot", only=None) -> dict:
     """Every zero-shot contender on every bench of :data:`PERTURBATIONS` (and the realistic
     one), written to ``output/NAME.json``. ``n_screens``: the first screens of the
-    benchmark only (all 100 by default); ``myopic``: myopic phase diversity as well."""
+    benchmark only (all 100 by default); ``myopic``: myopic phase diversity as well; ``only``:
+    evaluate only these contenders, keeping the others' cases of an existing file."""
     from ..runs.policy import evaluation_params
 
     found = contenders(Path(results), pd_starts, myopic=myopic)
@@ -146,6 +153,11 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
     out = {"n_screens": int(screens.shape[0]), "pd_starts": pd_starts, "cases": []}
     path = Path(output) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
+    if only is not None:
+        found = {k: v for k, v in found.items() if k in only}
+        if path.is_file():
+            out["cases"] = [c for c in json.loads(path.read_text())["cases"]
+                            if c["contender"] not in only]
     for perturbation, magnitude in cases:
         for name, (act, params_list, trained) in found.items():
             env = trained if perturbation == "nominal" else bench(trained, perturbation, magnitude)
@@ -164,7 +176,7 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
 
 def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
               pretrained: bool = True, member: int = 0, overrides: Optional[dict] = None):
-    """The NAF agent (``results/agents/naf``, seed number ``member``) fine-tuned on
+    """The NAF agent (:data:`AGENT_RUNS`, seed number ``member``) fine-tuned on
     ``bench_env`` for ``frames`` bench frames through the Gymnasium environment, or trained
     from scratch there (``pretrained=False``). Returns ``(params, cfg, seconds)``.
 
@@ -178,7 +190,7 @@ def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
     from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
-    run = Path(results) / "agents" / "naf"
+    run = Path(results) / AGENT_RUNS["naf"]
     cfg = load_run_config(run)
     algo = tuning_config(cfg.algo, frames, overrides)
     raw = flax.serialization.msgpack_restore((run / "policy.msgpack").read_bytes())
@@ -212,7 +224,7 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
     from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
-    nominal = load_run_config(Path(results) / "agents" / "naf").env
+    nominal = load_run_config(Path(results) / AGENT_RUNS["naf"]).env
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
     path = Path(output) / "finetune.json"
@@ -258,7 +270,7 @@ def analyse(sweep: Sweep, output, quick: bool) -> None:
     """The study's analyses into ``OUTPUT/sweeps/model_mismatch/`` (``quick``: 4 screens, one
     phase-diversity start, one bench per perturbation kind, 300 frames)."""
     output = Path(output)
-    results = output if (output / "agents" / "naf").is_dir() else Path("results")
+    results = output if (output / AGENT_RUNS["naf"]).is_dir() else Path("results")
     where = output / "sweeps" / sweep.name
     if quick:
         zero_shot(results, where, pd_starts=1, n_screens=4, perturbations=("defocus_error",))

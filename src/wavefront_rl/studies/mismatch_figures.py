@@ -1,0 +1,172 @@
+"""Figures and tables of the model-mismatch study, read from its JSON files only.
+
+``zero_shot.json`` and ``finetune.json`` (:mod:`wavefront_rl.studies.model_mismatch`) become
+``mismatch_zero_shot.png`` (SR against magnitude, one panel per perturbation, one line per
+contender), ``mismatch_finetune.png`` (SR against bench frames, fine-tuned against from
+scratch, one panel per bench) and Markdown tables.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Optional
+
+#: How each contender is named in the figures and tables.
+LABELS = {"pd": "phase diversity (nominal model)", "pd_myopic": "myopic phase diversity",
+          "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)"}
+
+
+def _load(path) -> Optional[dict]:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _magnitude_value(m) -> float:
+    """A magnitude as one number: the x of a ``(dx, dy)`` offset, the value itself otherwise."""
+    return float(m[0]) if isinstance(m, (list, tuple)) else float(m)
+
+
+def zero_shot_series(data: dict) -> dict:
+    """``{perturbation: {contender: [(magnitude, SR mean, residual nm)]}}``, the nominal case
+    (magnitude 0, or the model's sampling 2 for ``sampling``) first in each."""
+    nominal = {c["contender"]: c for c in data["cases"] if c["perturbation"] == "nominal"}
+    out: dict = {}
+    for c in data["cases"]:
+        if c["perturbation"] in ("nominal", "realistic"):
+            continue
+        series = out.setdefault(c["perturbation"], {})
+        if c["contender"] not in series and c["contender"] in nominal:
+            n = nominal[c["contender"]]
+            series[c["contender"]] = [(nominal_magnitude(c["perturbation"]), n["strehl_mean"],
+                                       n["residual_nm_mean"])]
+        series.setdefault(c["contender"], []).append(
+            (_magnitude_value(c["magnitude"]), c["strehl_mean"], c["residual_nm_mean"]))
+    return out
+
+
+def nominal_magnitude(perturbation: str) -> float:
+    """The magnitude at which a perturbation is none (the model's sampling for ``sampling``)."""
+    return 2.0 if perturbation == "sampling" else 0.0
+
+
+def below(points: list, nominal: float, threshold: float = 0.99) -> Optional[float]:
+    """The magnitude nearest ``nominal`` at which the SR is below ``threshold`` (``None``:
+    never, over the magnitudes studied)."""
+    for m, sr, _ in sorted(points, key=lambda p: abs(p[0] - nominal)):
+        if sr < threshold:
+            return m
+    return None
+
+
+def zero_shot_table(data: dict) -> str:
+    """Markdown: SR (residual nm) of every contender on every bench."""
+    contenders = list(dict.fromkeys(c["contender"] for c in data["cases"]))
+    lines = ["| bench | magnitude | " + " | ".join(LABELS.get(c, c) for c in contenders) + " |",
+             "|---|---|" + "---|" * len(contenders)]
+    rows: dict = {}
+    for c in data["cases"]:
+        rows.setdefault((c["perturbation"], json.dumps(c["magnitude"])), {})[c["contender"]] = c
+    for (pert, mag), by in rows.items():
+        cells = [f"{by[c]['strehl_mean']:.4f} ({by[c]['residual_nm_mean']:.1f} nm)" if c in by
+                 else "-" for c in contenders]
+        lines.append(f"| {pert} | {json.loads(mag) if mag != 'null' else '-'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def finetune_table(data: dict) -> str:
+    """Markdown: SR after fine-tuning and from scratch, per bench and frame budget."""
+    lines = ["| bench | frames | fine-tuned SR | from scratch SR | fine-tuning wall time (s) |",
+             "|---|---|---|---|---|"]
+    rows: dict = {}
+    for c in data["cases"]:
+        rows.setdefault((c["perturbation"], json.dumps(c["magnitude"]), c["frames"]), {})[c["start"]] = c
+    for (pert, mag, frames), by in sorted(rows.items()):
+        sr = {k: f"{by[k]['strehl_mean']:.4f}" if k in by else "-" for k in ("pretrained", "scratch")}
+        wall = f"{by['pretrained']['train_s']:.0f}" if "pretrained" in by else "-"
+        magnitude = json.loads(mag) if mag != "null" else ""
+        lines.append(f"| {pert} {magnitude} | {frames:,} | {sr['pretrained']} | {sr['scratch']} | {wall} |")
+    return "\n".join(lines)
+
+
+def plot_zero_shot(data: dict, path) -> Path:
+    """SR against magnitude, one panel per perturbation, the 0.99 line dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = zero_shot_series(data)
+    n = len(series)
+    cols = 3
+    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(12, 3.2 * math.ceil(n / cols)),
+                             dpi=110, squeeze=False)
+    for ax, (pert, by) in zip(axes.flat, series.items()):
+        for name, pts in by.items():
+            pts = sorted(pts)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=LABELS.get(name, name))
+        ax.axhline(0.99, color="red", ls="--", lw=1)
+        ax.set_title(pert, fontsize=10)
+        ax.set_ylabel("bench true SR")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"Zero-shot on a bench that is not the model ({data['n_screens']} benchmark screens)")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
+    """SR against bench frames (log x), fine-tuned and from scratch, one panel per bench; the
+    zero-shot NAF agent and nominal phase diversity as horizontal lines where known."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    benches = list(dict.fromkeys((c["perturbation"], json.dumps(c["magnitude"])) for c in data["cases"]))
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.4), dpi=110, squeeze=False)
+    for ax, (pert, mag) in zip(axes.flat, benches):
+        for start, style in (("pretrained", "o-"), ("scratch", "s--")):
+            pts = sorted((c["frames"], c["strehl_mean"]) for c in data["cases"]
+                         if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag
+                         and c["start"] == start)
+            if pts:
+                ax.plot(*zip(*pts), style, label=f"NAF {start}")
+        for c in (zero or {}).get("cases", []):
+            if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag and c["contender"] in ("pd", "naf"):
+                ax.axhline(c["strehl_mean"], ls=":", color="k" if c["contender"] == "pd" else "grey",
+                           label=f"{LABELS[c['contender']]}: {c['strehl_mean']:.3f}")
+        ax.axhline(0.99, color="red", ls="--", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel("bench frames")
+        ax.set_ylabel("bench true SR")
+        ax.set_ylim(max(0.0, ax.get_ylim()[0]), 1.0)
+        ax.set_title(f"{pert} {json.loads(mag) if mag != 'null' else ''}", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_figures(folder, figures_dir) -> list[Path]:
+    """Every figure the study's JSON files in ``folder`` allow, into ``figures_dir``."""
+    folder, figures_dir = Path(folder), Path(figures_dir)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    zero, fine = _load(folder / "zero_shot.json"), _load(folder / "finetune.json")
+    out = []
+    if zero:
+        out.append(plot_zero_shot(zero, figures_dir / "mismatch_zero_shot.png"))
+    if fine:
+        out.append(plot_finetune(fine, zero, figures_dir / "mismatch_finetune.png"))
+    return out

@@ -1,0 +1,45 @@
+"""The model-mismatch study end to end in its quick profile (studies/model_mismatch.py): every
+contender scored on the same screens of a bench, the NAF agent fine-tuned through Gymnasium."""
+
+import json
+
+import pytest
+
+from wavefront_rl.agents.offpolicy import OffPolicyConfig
+from wavefront_rl.cli import main
+from wavefront_rl.studies import mismatch_figures, model_mismatch
+
+
+@pytest.mark.slow  # phase diversity and two agents on two benches, a 300-frame fine-tuning: ~60 s
+def test_quick_study_scores_every_contender_and_fine_tunes(tmp_path):
+    assert main(["sweep", "model_mismatch", "--quick", "--output", str(tmp_path / "out"),
+                 "--no-progress"]) == 0
+    folder = tmp_path / "out" / "sweeps" / "model_mismatch"
+    zero = json.loads((folder / "zero_shot.json").read_text())
+    contenders = {c["contender"] for c in zero["cases"]}
+    assert contenders == {"pd", "ppo", "naf"}
+    nominal = {c["contender"]: c["strehl_mean"] for c in zero["cases"] if c["perturbation"] == "nominal"}
+    assert nominal["pd"] > 0.99  # the model is the bench: phase diversity at its best
+    worst = {c["contender"]: c["strehl_mean"] for c in zero["cases"]
+             if c["perturbation"] == "defocus_error" and c["magnitude"] == 0.2}
+    assert worst["pd"] < nominal["pd"] - 0.02  # a 20 % diversity error costs it
+    fine = json.loads((folder / "finetune.json").read_text())
+    assert {c["start"] for c in fine["cases"]} == {"pretrained", "scratch"}
+    for c in fine["cases"]:
+        assert 0.0 <= c["strehl_mean"] <= 1.0 and c["frames"] == 300
+    table = mismatch_figures.zero_shot_table(zero)
+    assert "defocus_error" in table and "phase diversity" in table
+    paths = mismatch_figures.write_figures(folder, tmp_path / "figures")
+    assert [p.name for p in paths] == ["mismatch_zero_shot.png", "mismatch_finetune.png"]
+
+
+def test_benches_are_named_and_checked():
+    from wavefront_rl.env.params import EnvParams
+
+    b = model_mismatch.bench(EnvParams(), "obscuration", 0.3)
+    assert b.mismatch.obscuration == 0.3 and b.nominal() == EnvParams()
+    assert model_mismatch.bench(EnvParams(), "realistic", None).mismatch == model_mismatch.REALISTIC
+    with pytest.raises(KeyError):
+        model_mismatch.bench(EnvParams(), "no_such_error", 1.0)
+    cfg = model_mismatch.tuning_config(OffPolicyConfig(algorithm="naf"), 1000)
+    assert cfg.learning_starts >= cfg.minibatch_size and cfg.exploration_std == 0.03
