@@ -37,6 +37,7 @@ def main():
     ap.add_argument("--frames", default="1000,10000,35500")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scratch", action="store_true", help="also train from scratch on the bench")
+    ap.add_argument("--name", default="finetune", help="JSON file name of the results (finetune)")
     args = ap.parse_args()
     t = time.perf_counter()
     if args.stage == "zero_shot":
@@ -44,7 +45,7 @@ def main():
     else:
         mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
                           [int(f) for f in args.frames.split(",")], args.screens, args.seed,
-                          args.scratch)
+                          args.scratch, name=args.name)
     print(f"done in {time.perf_counter() - t:.0f} s")
 
 

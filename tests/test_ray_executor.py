@@ -8,6 +8,7 @@ import pytest
 
 from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
 from wavefront_rl.runs.executors import run_programs
+from wavefront_rl.runs.programs import ProgramsFailed
 
 # the test extra installs Ray (CI runs this module); the guard is for machines without it
 ray = pytest.importorskip("ray")
@@ -69,7 +70,7 @@ def test_failed_program_is_reported_after_the_others(local_ray, tmp_path):
     blocker.write_text("not a directory")
     good, bad = tmp_path / "good_run", blocker / "broken_run"
     programs = [[(tiny_config(), bad)], [(tiny_config(), good)]]
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(ProgramsFailed) as info:  # a failure of the runs, not of the config
         run_programs(programs, executor="ray")
     message = str(info.value)
     assert "1 of 2 program(s) failed" in message

@@ -19,15 +19,21 @@ QUICK = ["--config", "quick", "--set", "ppo.num_envs=64", "--set", "ppo.num_step
          "--set", "ppo.minibatch_size=400", "--total-steps", "16000"]
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class _Process:
     """``wavefront-rl train`` in a subprocess, its stderr read line by line with timestamps."""
 
     def __init__(self, args, tmp_path):
         env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "empty_cache"),
                    JAX_PLATFORMS="cpu")
+        # SIGINT back to its default in the child: a pytest-xdist worker ignores it, and a
+        # process that inherits an ignored SIGINT rightly leaves it ignored
         self.proc = subprocess.Popen([sys.executable, "-m", "wavefront_rl.cli", "train", *args],
                                      stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     env=env)
+                                     env=env, preexec_fn=_default_sigint)
         self.lines: list[tuple[float, str]] = []
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()

@@ -217,17 +217,18 @@ def tuning_config(algo, frames: int, overrides: Optional[dict] = None):
 
 
 def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Optional[int] = None,
-                   seed: int = 0, scratch: bool = True, progress: bool = True) -> dict:
+                   seed: int = 0, scratch: bool = True, progress: bool = True,
+                   name: str = "finetune") -> dict:
     """The NAF agent fine-tuned on each bench ``(perturbation, magnitude)`` with each frame
     budget, and (``scratch``) trained from scratch with the same budget; written to
-    ``output/finetune.json``, case by case (a case already there is not trained again)."""
+    ``output/NAME.json``, case by case (a case already there is not trained again)."""
     from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
     nominal = load_run_config(Path(results) / AGENT_RUNS["naf"]).env
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
-    path = Path(output) / "finetune.json"
+    path = Path(output) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     out = json.loads(path.read_text()) if path.is_file() else {"cases": []}
     out["n_screens"] = int(screens.shape[0])
