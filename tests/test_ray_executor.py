@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
+from wavefront_rl.runs.config import read_config_file, resolve
 from wavefront_rl.runs.executors import run_programs
 from wavefront_rl.runs.programs import ProgramsFailed
 
