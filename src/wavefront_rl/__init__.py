@@ -1,6 +1,8 @@
 """wavefront-rl: focal-plane wavefront correction with model-free reinforcement learning in JAX.
 
-Importing the package registers the Gymnasium environment ``"wavefront_rl/PhaseDiversity-v0"``.
+Importing the package registers the Gymnasium environments ``"wavefront_rl/PhaseDiversity-v0"``
+(the simulator) and ``"wavefront_rl/Bench-v0"`` (a bench server, :mod:`wavefront_rl.bench`; its
+module, and ZeroMQ, are imported only when such an environment is made).
 """
 
 import gymnasium as _gym
@@ -23,5 +25,14 @@ if "wavefront_rl/PhaseDiversity-v0" not in _gym.registry:
         entry_point="wavefront_rl.env.gym_env:PhaseDiversityEnv",
         vector_entry_point="wavefront_rl.env.gym_env:PhaseDiversityVectorEnv",
         max_episode_steps=None,
+        disable_env_checker=False,
+    )
+
+if "wavefront_rl/Bench-v0" not in _gym.registry:
+    _gym.register(
+        id="wavefront_rl/Bench-v0",
+        entry_point="wavefront_rl.bench.gym_env:BenchEnv",
+        max_episode_steps=None,
+        nondeterministic=True,  # a bench's frames are not reproducible from a seed
         disable_env_checker=False,
     )

@@ -1,4 +1,5 @@
-"""Command line: ``wavefront-rl train``, ``evaluate``, ``compare``, ``sweep`` and ``report``.
+"""Command line: ``wavefront-rl train``, ``evaluate``, ``compare``, ``sweep``, ``report``,
+``bench serve`` and ``correct``.
 
 Examples::
 
@@ -12,6 +13,8 @@ Examples::
     wavefront-rl sweep --list
     wavefront-rl sweep snr --quick                       # smoke test of the paper's section 5.5
     wavefront-rl sweep episode_length                    # train what results/ lacks, resume the rest
+    wavefront-rl bench serve --config quick --address tcp://*:5555     # a simulated testbed
+    wavefront-rl correct runs/quick --bench tcp://127.0.0.1:5555 --frames 20 --log frames.h5
 """
 
 from __future__ import annotations
@@ -122,6 +125,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Markdown file to write (default docs/reproduction.md)")
     r.add_argument("--figures", type=Path,
                    help="folder of the PNGs (default figures/reproduction/ next to --output)")
+    b = sub.add_parser("bench", help="a testbed in the loop (docs/testbed.md)")
+    bsub = b.add_subparsers(dest="bench_command", required=True)
+    s = bsub.add_parser("serve", help="serve the simulated bench over ZeroMQ until Ctrl-C / SIGTERM")
+    s.add_argument("--config", help="named config or .toml whose [env] is the simulated bench "
+                                    "(default reference)")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an [env] parameter of the bench, e.g. --set snr=30")
+    s.add_argument("--address", default="tcp://*:5555", help="ZeroMQ endpoint to bind (default tcp://*:5555)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the aberration screen and the noise")
+    s.add_argument("--watchdog-s", type=float, default=2.0,
+                   help="flatten the DM after this many seconds without a request from the "
+                        "controlling client (default 2)")
+    s.add_argument("--frame-rate-hz", type=float, help="pace frames at this rate (default: unpaced)")
+    s.add_argument("--latency-s", type=float, default=0.0, help="DM latency, s (default 0)")
+    s.add_argument("--allow-faults", action="store_true",
+                   help="accept inject_fault requests (dropped, saturated frames, a stuck mode)")
+    k = sub.add_parser("correct", help="close the loop on a bench with a trained policy")
+    k.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    k.add_argument("--bench", required=True, metavar="ADDRESS", help="bench server, e.g. tcp://host:5555")
+    k.add_argument("--frames", type=int, default=20, help="corrections to make (default 20)")
+    k.add_argument("--log", type=Path, help="HDF5 frame log to write (appended to if it exists)")
+    k.add_argument("--seed-index", type=int, default=0, help="which seed's policy of the run (default 0)")
+    k.add_argument("--timeout-s", type=float, default=1.0, help="reply timeout, s (default 1)")
+    k.add_argument("--slew-nm", type=float, help="safety slew limit, nm RMS per step (default none)")
+    k.add_argument("--no-progress", action="store_true")
     return ap
 
 
@@ -308,6 +336,51 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench.server import BenchServer, serve_until_signal
+    from .bench.simulated import SimulatedBench
+
+    cfg = resolve(read_config_file(args.config or "reference"), args.overrides)
+    try:
+        bench = SimulatedBench(cfg.env, args.seed, frame_rate_hz=args.frame_rate_hz,
+                               latency_s=args.latency_s)
+        server = BenchServer(bench, args.address, args.watchdog_s, args.allow_faults)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    serve_until_signal(server)
+    return 0
+
+
+def _correct(args) -> int:
+    from tqdm import tqdm
+
+    from .bench.correct import correct
+    from .runs.policy import load_policy
+
+    policy = load_policy(args.run_dir, args.seed_index)
+    bar = tqdm(total=args.frames, disable=args.no_progress, unit="frame", file=sys.stderr)
+
+    def on_frame(i, info):
+        if i == 0:
+            bar.write(f"flat DM: SR estimate {info['strehl_measured']:.4f}")
+            return
+        bar.set_postfix_str(f"SR {info['strehl_measured']:.4f}")
+        bar.update(1)
+
+    try:
+        r = correct(policy, args.bench, args.frames, args.log, args.timeout_s, slew_nm=args.slew_nm,
+                    on_frame=on_frame)
+    except (ValueError, TimeoutError, RuntimeError) as e:
+        raise ConfigError(str(e)) from None
+    finally:
+        bar.close()
+    print(f"{r['frames']} frames in {r['wall_s']:.2f} s ({r['frames_per_s']:.1f} frames/s): "
+          f"SR estimate {r['strehl_flat']:.4f} flat -> {r['strehl_final']:.4f} "
+          f"(best {r['strehl_best']:.4f}, mean of the last 10 {r['strehl_last10_mean']:.4f})"
+          + (f"; frames logged to {args.log}" if args.log else ""))
+    return 0
+
+
 def _wrapping_line(w: dict) -> str:
     """The tail a mean hides, in one line: end states that are wrapped or reach half a wave."""
     sr = lambda v: "-" if v is None else f"{v:.4f}"
@@ -325,7 +398,8 @@ def main(argv=None) -> int:
 
     try:
         code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
-                "sweep": _sweep, "report": _report}[args.command](args)
+                "sweep": _sweep, "report": _report, "bench": _bench,
+                "correct": _correct}[args.command](args)
         sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
         return code
     except (ConfigError, TrainingDiverged, ProgramsFailed) as e:

@@ -281,6 +281,37 @@ def validate_action(action, params: EnvParams) -> np.ndarray:
     return a
 
 
+def host_observation(in_focus, diversity, previous_command, params: EnvParams) -> np.ndarray:
+    """The observation vector, on the host, from two images and the previous DM command.
+
+    Parameters
+    ----------
+    in_focus, diversity : array, (M, M)
+        The two images in the configured normalisation (in-focus peak units for ``"common"``),
+        ``M = params.detector_pixels``; finite.
+    previous_command : array, (n_actuators,)
+        The previous DM command in action units (clipped to [-1, 1]).
+    params : EnvParams
+
+    Returns
+    -------
+    ndarray, (2 M^2 + n_actuators,) float32
+        The layout of :func:`observe`: both images flattened row-major, then the command.
+        ``ValueError`` naming the argument for a wrong shape or a non-finite value.
+    """
+    m = params.detector_pixels
+    imgs = [np.asarray(in_focus, np.float32), np.asarray(diversity, np.float32)]
+    for name, img in zip(("in_focus", "diversity"), imgs):
+        if img.shape != (m, m):
+            raise ValueError(f"{name} must have shape ({m}, {m}), got {img.shape}")
+        if not np.all(np.isfinite(img)):
+            raise ValueError(f"{name} must be finite")
+    prev = validate_action(previous_command, params)
+    if prev.shape != (params.n_actuators,):
+        raise ValueError(f"previous_command must have shape ({params.n_actuators},), got {prev.shape}")
+    return np.concatenate([imgs[0].ravel(), imgs[1].ravel(), np.clip(prev, -1, 1)])
+
+
 def validate_aberration(aberration_nm, params: EnvParams, batch: tuple[int, ...] = ()) -> np.ndarray:
     """Check a replayed aberration: shape ``batch + (n_modes,)`` nm and finite, else ``ValueError``."""
     c = np.asarray(aberration_nm, dtype=np.float32)

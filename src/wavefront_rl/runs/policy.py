@@ -56,19 +56,9 @@ class Policy:
         return self.env_params.resolved_action_scale_nm
 
     def observation(self, in_focus, diversity, previous_command) -> np.ndarray:
-        """The observation vector from two images and the previous command (validated)."""
-        p = self.env_params
-        m = p.detector_pixels
-        imgs = [np.asarray(in_focus, np.float32), np.asarray(diversity, np.float32)]
-        for name, img in zip(("in_focus", "diversity"), imgs):
-            if img.shape != (m, m):
-                raise ValueError(f"{name} must have shape ({m}, {m}), got {img.shape}")
-            if not np.all(np.isfinite(img)):
-                raise ValueError(f"{name} must be finite")
-        prev = core.validate_action(previous_command, p)
-        if prev.shape != (p.n_actuators,):
-            raise ValueError(f"previous_command must have shape ({p.n_actuators},), got {prev.shape}")
-        return np.concatenate([imgs[0].ravel(), imgs[1].ravel(), np.clip(prev, -1, 1)])
+        """The observation vector from two images and the previous command (validated):
+        :func:`~wavefront_rl.env.core.host_observation`."""
+        return core.host_observation(in_focus, diversity, previous_command, self.env_params)
 
     def __call__(self, in_focus, diversity, previous_command) -> np.ndarray:
         """Next DM command in action units ``[-1, 1]^n_actuators``."""
