@@ -49,3 +49,18 @@ def pytest_collection_modifyitems(config, items):
     this order, so the long tests start early and the many short ones fill in around them: both
     workers finish together instead of one running a long test alone at the end."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+@pytest.fixture(scope="session")
+def bench_server(tmp_path_factory):
+    """One ``wavefront-rl bench serve`` process (the quick config, watchdog 0.5 s, faults
+    allowed) for the bench tests of the session (``tests/bench_support.py``). A test that takes
+    control gives it back (``release``) before it ends."""
+    from bench_support import Server
+
+    server = Server(tmp_path_factory.mktemp("bench"))
+    try:
+        server.wait_up()
+        yield server
+    finally:
+        server.stop()

@@ -81,13 +81,15 @@ class BenchClient:
             self._socket.close(linger=0)
             self._socket = None
 
-    def request(self, kind: str, arrays: dict | None = None, **fields) -> tuple[dict, dict]:
+    def request(self, message_type: str, arrays: dict | None = None, **fields) -> tuple[dict, dict]:
         """Send one request and return the reply's ``(header, arrays)``.
 
         Raises :class:`BenchError` for an error reply and :class:`BenchTimeout` after ``tries``
         timeouts of ``timeout_s`` each (the socket is re-created after each).
         """
-        frames = messages.encode({"type": kind, "client": self.client_id, **fields}, arrays)
+        if self.closed:
+            raise RuntimeError(f"this client of {self.address} is closed; make a new BenchClient")
+        frames = messages.encode({"type": message_type, "client": self.client_id, **fields}, arrays)
         for _ in range(self.tries):
             if self._socket is None:
                 self._socket = self._connect()
@@ -107,6 +109,11 @@ class BenchClient:
             self.reconnections += 1
         raise BenchTimeout(f"no reply from {self.address} within {self.timeout_s:g} s "
                            f"({self.tries} tries); is the bench server running?")
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._context.closed
 
     def close(self) -> None:
         """Close the socket (idempotent); the server keeps the bench for its watchdog time."""
