@@ -67,7 +67,8 @@ class Server:
             c.close()
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text()
 
     def stop(self, sig=signal.SIGTERM, timeout_s: float = 20.0) -> int:

@@ -11,7 +11,10 @@ are truncated after ``episode_length`` steps. The bench is reached through the s
 
 A bench's frames are not reproducible from a seed (photon noise, the hardware), so the
 environment is registered ``nondeterministic=True``; ``reset(seed=...)`` seeds the draws of
-new aberrations (``random_aberrations=True``).
+new aberrations (``random_aberrations=True``). ``reset(options={"aberration_nm": c})``
+introduces a given aberration (nm RMS, Noll 2 ..); ``info["aberration_nm"]`` then holds it.
+``info`` of every frame: ``strehl_measured``, ``frame_index``, ``timestamp_s``, ``exposure_s``,
+``command_nm`` (the command applied, nm) and ``command_limited`` (the safety layer changed it).
 """
 
 from __future__ import annotations
@@ -111,10 +114,13 @@ class BenchEnv(gym.Env):
             key = jax.random.PRNGKey(int(self.np_random.integers(2**31 - 1)))
             aberration = np.asarray(core.sample_screen(key, self.params))
         if aberration is not None:
-            self.bench.client.introduce_aberration(np.asarray(aberration, np.float32))
+            aberration = np.asarray(aberration, np.float32)
+            self.bench.client.introduce_aberration(aberration)
         self._episode += 1
         self._t = 0
         obs, info = self._observe(np.zeros(self.params.n_actuators, np.float32), None)
+        if aberration is not None:
+            info["aberration_nm"] = aberration
         return obs, info
 
     def step(self, action):
