@@ -102,13 +102,17 @@ def test_the_library_never_imports_the_reproduction_layer():
 
 @pytest.mark.parametrize("layer, below", [
     ("wavefront_rl.optics", ("wavefront_rl.env", "wavefront_rl.agents", "wavefront_rl.estimators",
-                             "wavefront_rl.runs")),
-    ("wavefront_rl.env", ("wavefront_rl.agents", "wavefront_rl.estimators", "wavefront_rl.runs")),
-    ("wavefront_rl.agents", ("wavefront_rl.estimators", "wavefront_rl.runs")),
-    ("wavefront_rl.estimators", ("wavefront_rl.runs",)),
+                             "wavefront_rl.runs", "wavefront_rl.bench")),
+    ("wavefront_rl.env", ("wavefront_rl.agents", "wavefront_rl.estimators", "wavefront_rl.runs",
+                          "wavefront_rl.bench")),
+    ("wavefront_rl.agents", ("wavefront_rl.estimators", "wavefront_rl.runs", "wavefront_rl.bench")),
+    ("wavefront_rl.estimators", ("wavefront_rl.runs", "wavefront_rl.bench")),
+    ("wavefront_rl.runs", ("wavefront_rl.bench",)),
+    ("wavefront_rl.bench", ("wavefront_rl.reproduction",)),
 ])
 def test_lower_layers_do_not_climb(layer, below):
-    """optics < env < agents, estimators < runs < reproduction < cli: no import upwards."""
+    """optics < env < agents, estimators < runs, bench < reproduction < cli: no import upwards
+    (bench/, the testbed, sits beside runs/ and may import it)."""
     for name, deps in _graph().items():
         if name == layer or name.startswith(layer + "."):
             up = sorted(m for m in deps if m.startswith(below))
@@ -138,3 +142,14 @@ def test_no_agent_name_branch_outside_agents():
     outside = {n: _agent_name_comparisons(p) for n, p in modules.items()
                if not n.startswith("wavefront_rl.agents")}
     assert {n: lines for n, lines in outside.items() if lines} == {}
+
+
+def test_importing_the_package_imports_no_zeromq():
+    """``wavefront_rl/Bench-v0`` is registered by name: ZeroMQ and h5py load only when a bench
+    environment is made."""
+    import subprocess
+    import sys
+
+    code = "import sys, wavefront_rl; print(sorted(m for m in ('zmq', 'h5py') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -11,12 +11,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
-import wavefront_rl  # noqa: F401  (registers the environments)
 from bench_support import CONFIG, SEED
 from wavefront_rl.bench import layout
 from wavefront_rl.bench.client import BenchClient
 from wavefront_rl.bench.framelog import read_log
-from wavefront_rl.bench.gym_env import BenchEnv
+from wavefront_rl.bench.gym_env import ENV_ID, BenchEnv
 from wavefront_rl.bench.simulated import SimulatedBench
 from wavefront_rl.cli import main
 from wavefront_rl.env import core
@@ -31,7 +30,7 @@ def _cfg(*overrides):
 
 def test_the_bench_env_passes_the_checker_with_the_simulators_spaces(bench_server):
     sim = gym.make("wavefront_rl/PhaseDiversity-v0", **vars(_cfg().env))
-    env = gym.make("wavefront_rl/Bench-v0", address=bench_server.address, episode_length=3)
+    env = gym.make(ENV_ID, address=bench_server.address, episode_length=3)
     try:
         # the render check makes a second environment while this one holds the bench: below
         check_env(env.unwrapped, skip_render_check=True)
@@ -46,7 +45,7 @@ def test_the_bench_env_passes_the_checker_with_the_simulators_spaces(bench_serve
     finally:
         env.close()
         sim.close()
-    with gym.make("wavefront_rl/Bench-v0", address=bench_server.address, render_mode="rgb_array") as env:
+    with gym.make(ENV_ID, address=bench_server.address, render_mode="rgb_array") as env:
         env.reset()
         env_render_passive_checker(env)
         assert env.render().shape == (16 * 8, 33 * 8, 3)
