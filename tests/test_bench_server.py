@@ -170,6 +170,9 @@ def test_slew_limit_and_the_watchdog_seen_by_a_live_client(bench_server, client)
             bench.step(target)
         assert bench.counts["watchdog"] == 1
         np.testing.assert_array_equal(client.state()["command_nm"], target)
+        time.sleep(0.8)  # silent again: an aberration change is sent again after the watchdog
+        bench.introduce_aberration(np.array([10.0, 0.0, 0.0], np.float32))
+        assert bench.counts["watchdog"] == 2 and client.state()["controller"] == client.client_id
 
 
 def _child_takes_control(child, address: str, observer: BenchClient) -> str:

@@ -97,6 +97,8 @@ class BenchEnv(gym.Env):
         low, high = core.observation_bounds(self.params)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.params.n_actuators,), np.float32)
+        layout.command_nm(np.zeros(self.params.n_actuators), self.params)  # compiled now,
+        layout.reward(0.0)  # not while the server's watchdog counts the first step
         self.log = None if log is None else FrameLog(log, self.description,
                                                      self.params.resolved_action_scale_nm,
                                                      strehl_definition)
@@ -115,7 +117,7 @@ class BenchEnv(gym.Env):
             aberration = np.asarray(core.sample_screen(key, self.params))
         if aberration is not None:
             aberration = np.asarray(aberration, np.float32)
-            self.bench.client.introduce_aberration(aberration)
+            self.bench.introduce_aberration(aberration)
         self._episode += 1
         self._t = 0
         obs, info = self._observe(np.zeros(self.params.n_actuators, np.float32), None)

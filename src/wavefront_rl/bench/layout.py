@@ -7,11 +7,17 @@ go through these functions, which only call the environment's own: the observati
 :func:`~wavefront_rl.env.core.observation_bounds`, the Strehl ratio is read from the observed
 in-focus image by :func:`~wavefront_rl.optics.instrument.strehl_from_images` (what
 ``info["strehl_measured"]`` is in the simulator), and the reward is
-:func:`~wavefront_rl.env.core.reward_from_strehl` of it.
+:func:`~wavefront_rl.env.core.reward_from_strehl` of it. The environment's functions are
+jit-compiled once per layout: called eagerly, each would cost 50-200 us of JAX dispatch per
+frame, the better part of a millisecond on a 16 x 16 bench.
 """
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..env import core
@@ -52,10 +58,21 @@ def bench_params(description: dict, action_scale_nm: float | None = None, **fiel
         **fields})
 
 
+@functools.lru_cache(maxsize=16)
+def _compiled(params: EnvParams) -> dict:
+    """The observation bounds and the jit-compiled command of one layout."""
+    n = params.n_actuators
+    command = jax.jit(lambda a: core.dm_shape_nm(jnp.clip(a, -1.0, 1.0), params)[:n])
+    return {"bounds": core.observation_bounds(params), "command": command}
+
+
+_reward = jax.jit(core.reward_from_strehl)
+
+
 def observation(frame: Frame, previous_action, params: EnvParams) -> np.ndarray:
     """The observation vector of a frame and the command it was taken with (action units),
     clipped to the environment's declared bounds, float32 ``(2 M^2 + n_actuators,)``."""
-    low, high = core.observation_bounds(params)
+    low, high = _compiled(params)["bounds"]
     obs = core.host_observation(frame.in_focus, frame.diversity, previous_action, params)
     return np.clip(obs, low, high)
 
@@ -70,13 +87,12 @@ def measured_strehl(obs: np.ndarray, params: EnvParams) -> float:
 
 def reward(strehl: float) -> float:
     """``-(1 - SR)^(2/5)`` of a measured Strehl ratio (clipped to [0, 1]), the simulator's reward."""
-    return float(core.reward_from_strehl(np.float32(strehl)))
+    return float(_reward(np.float32(strehl)))
 
 
 def command_nm(action, params: EnvParams) -> np.ndarray:
     """The DM command (nm RMS, Noll 2 ..) of an action, clipped to [-1, 1] as the simulator does."""
-    a = np.clip(np.asarray(action, np.float32), -1.0, 1.0)
-    return np.asarray(core.dm_shape_nm(a, params), np.float32)[: params.n_actuators]
+    return np.asarray(_compiled(params)["command"](np.asarray(action, np.float32)))
 
 
 def action_of(command, params: EnvParams) -> np.ndarray:

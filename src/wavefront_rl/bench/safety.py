@@ -125,24 +125,39 @@ class SafeBench:
 
     def step(self, command_nm) -> tuple[Frame, np.ndarray, bool]:
         """Apply a command (limited) and take a good frame: ``(frame, applied_nm, limited)``."""
-        c, limited = limit_command(command_nm, self.last_nm, self.stroke_nm, self.slew_nm)
+        sent = []
+
+        def send():  # limited from the DM as it is now (flat after a watchdog)
+            c, limited = limit_command(command_nm, self.last_nm, self.stroke_nm, self.slew_nm)
+            sent[:] = [c, limited]
+            return self.client.step(c)
+
         frame = None
         try:
-            try:
-                frame, c = self.client.step(c)
-            except BenchError as e:
-                if e.code != "watchdog":
-                    raise
-                self.counts["watchdog"] += 1  # the DM is flat and nothing was applied: again
-                self.last_nm = np.zeros_like(self.last_nm)
-                c, limited = limit_command(command_nm, self.last_nm, self.stroke_nm, self.slew_nm)
-                frame, c = self.client.step(c)
+            frame, _ = self._controlled(send)
         except BenchError as e:
             if e.code != "dropped":  # "dropped": applied, but its frame was lost
                 raise
+        c, limited = sent
         self.last_nm = c
         self.counts["limited"] += limited
         return self._good_frame(frame), c, limited
+
+    def introduce_aberration(self, coeffs_nm) -> None:
+        """Set the bench's static aberration (nm RMS, Noll 2 ..; where the bench can)."""
+        self._controlled(lambda: self.client.introduce_aberration(np.asarray(coeffs_nm, np.float32)))
+
+    def _controlled(self, request):
+        """``request()``; after a ``watchdog`` error (the DM was flattened and nothing applied)
+        the slew limit starts again from the flat DM and the request is sent once more."""
+        try:
+            return request()
+        except BenchError as e:
+            if e.code != "watchdog":
+                raise
+        self.counts["watchdog"] += 1
+        self.last_nm = np.zeros_like(self.last_nm)
+        return request()
 
     def grab(self) -> Frame:
         """A good frame with the DM as it is (dropped and saturated ones taken again)."""
@@ -179,7 +194,7 @@ class SafeBench:
 
     def flat(self) -> None:
         """Send the flat (zero) command, whatever the limits."""
-        self.client.apply(np.zeros_like(self.last_nm))
+        self._controlled(lambda: self.client.apply(np.zeros_like(self.last_nm)))
         self.last_nm = np.zeros_like(self.last_nm)
 
     def close(self) -> None:
