@@ -137,3 +137,33 @@ def test_correct_refuses_a_policy_of_another_dm(bench_server, tmp_path, capsys):
     assert code == 2
     assert err[-1] == ("wavefront-rl: error: the bench's n_actuators is 3 but the policy was "
                        "trained with 5")
+
+
+@pytest.mark.slow  # about 12 s: NAF's compilation
+def test_train_through_the_bench_then_load_the_policy(bench_server, tmp_path, capsys):
+    from wavefront_rl import load_policy
+
+    observer = BenchClient(bench_server.address)
+    before = observer.state()["frames"]
+    out = tmp_path / "naf"
+    small = ["--set", "offpolicy.num_envs=8", "--set", "offpolicy.steps_per_update=1",
+             "--set", "offpolicy.learning_starts=8",
+             "--set", "offpolicy.minibatch_size=8", "--set", "offpolicy.buffer_size=64",
+             "--set", "offpolicy.gradient_steps=2", "--set", "episode_length=4"]
+    assert main(["train", "--agent", "naf", "--config", CONFIG, "--bench", bench_server.address,
+                 "--total-steps", "16", "--output", str(out), "--no-progress", *small]) == 0
+    assert "16 frames through" in capsys.readouterr().out
+    state = observer.state()
+    assert state["frames"] - before >= 16 + 4  # 16 steps and a reset frame per episode of 4
+    assert state["controller"] is None and not np.any(state["command_nm"])
+    observer.close()
+    policy = load_policy(out)
+    assert policy.agent == "naf" and policy.env_params.observation_size == 2 * 256 + 3
+    assert policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3)).shape == (3,)
+
+
+def test_train_through_the_bench_refuses_an_on_policy_agent(bench_server, capsys):
+    assert main(["train", "--agent", "ppo", "--bench", bench_server.address]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "wavefront-rl: error: agent 'ppo' cannot train through a bench (frame by frame); "
+        "--agent must be one of td3, sac, naf")

@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--tensorboard", action="store_true",
                    help="also log TensorBoard scalars to OUTPUT/tensorboard (needs tensorboardX)")
+    t.add_argument("--bench", metavar="ADDRESS",
+                   help="train frame by frame through a bench server (an off-policy agent, one "
+                        "seed; docs/testbed.md), e.g. tcp://127.0.0.1:5555")
     e = sub.add_parser("evaluate", help="score a trained run on the benchmark or fresh screens")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
@@ -213,6 +216,8 @@ def _train(args) -> int:
         raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise ConfigError(f"--checkpoint-every must be an integer >= 1, got {args.checkpoint_every}")
+    if args.bench is not None:
+        return _train_bench(args)
     if args.resume is not None:
         given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
                                       ("--seed", args.seed), ("--seeds", args.seeds),
@@ -243,6 +248,33 @@ def _train(args) -> int:
         print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "
               f"(p25 {across['p25']:.4f}, p75 {across['p75']:.4f}) in {summary['wall_s']:.0f} s")
     return 130 if summary["interrupted"] else 0
+
+
+def _train_bench(args) -> int:
+    from .bench.train import gymnasium_trainer, train_on_bench
+
+    given = [name for name, v in (("--resume", args.resume), ("--seeds", args.seeds),
+                                  ("--stop-at-steps", args.stop_at_steps),
+                                  ("--checkpoint-every", args.checkpoint_every),
+                                  ("--tensorboard", args.tensorboard or None)) if v is not None]
+    if given:
+        raise ConfigError(f"--bench trains one seed frame by frame; it takes no {', '.join(given)}")
+    config = args.config or "reference"
+    seeds = None if args.seed is None else [args.seed]
+    cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
+    gymnasium_trainer(cfg.agent)  # refuse an agent that cannot, before connecting
+    out = args.output or Path("runs") / f"{Path(config).stem}-{cfg.agent}-bench"
+
+    def on_update(steps, info):
+        if not args.no_progress:
+            print(f"{steps:,}/{cfg.algo.total_timesteps:,} frames: mean reward "
+                  f"{info['reward_mean']:.4f}", file=sys.stderr, flush=True)
+
+    try:
+        train_on_bench(cfg, args.bench, out, on_update=on_update)
+    except (TimeoutError, RuntimeError) as e:
+        raise ConfigError(str(e)) from None
+    return 0
 
 
 def _writable_file(path: Path) -> None:

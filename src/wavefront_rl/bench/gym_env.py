@@ -55,9 +55,10 @@ class BenchEnv(gym.Env):
         Safety limits, nm RMS (:class:`~wavefront_rl.bench.safety.SafetyLimits`).
     frame_retries : int
         Retakes of a dropped or saturated frame.
-    random_aberrations : bool
+    random_aberrations : bool or None
         Introduce a fresh aberration at every reset, drawn as the simulator draws its screens
-        (``rms_nm``, ``psd_exponent``; the bench must support it).
+        (``rms_nm``, ``psd_exponent``; the bench must support it). ``None``: when the bench
+        supports it.
     rms_nm, psd_exponent : float
         The aberration law of ``random_aberrations`` (nm RMS, PSD exponent).
     log : str or Path, optional
@@ -73,7 +74,7 @@ class BenchEnv(gym.Env):
                  action_scale_nm: float | None = None, strehl_definition: str = "on_axis",
                  timeout_s: float = 1.0, tries: int = 3, stroke_nm: float | None = None,
                  slew_nm: float | None = None, frame_retries: int = 2,
-                 random_aberrations: bool = False, rms_nm: float = 125.0, psd_exponent: float = 1.0,
+                 random_aberrations: bool | None = False, rms_nm: float = 125.0, psd_exponent: float = 1.0,
                  log=None, client_id: str | None = None, render_mode: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -86,6 +87,8 @@ class BenchEnv(gym.Env):
                                               episode_length=episode_length,
                                               strehl_definition=strehl_definition,
                                               rms_nm=rms_nm, psd_exponent=psd_exponent)
+            if random_aberrations is None:
+                random_aberrations = self.description["supports_aberration"]
             if random_aberrations and not self.description["supports_aberration"]:
                 raise ValueError("random_aberrations needs a bench that supports introduce_aberration "
                                  "(its description says supports_aberration false)")

@@ -26,7 +26,8 @@ from ..optics.instrument import strehl_from_images
 from .protocol import Frame, validate_description
 
 
-def bench_params(description: dict, action_scale_nm: float | None = None, **fields) -> EnvParams:
+def bench_params(description: dict, action_scale_nm: float | None = None,
+                 base: EnvParams | None = None, **fields) -> EnvParams:
     """The :class:`EnvParams` of a bench's layout (the detector, the DM and the optics).
 
     Parameters
@@ -36,6 +37,8 @@ def bench_params(description: dict, action_scale_nm: float | None = None, **fiel
     action_scale_nm : float, optional
         nm of DM command per action unit (default: the bench's stroke limit, so that actions in
         [-1, 1] cover the DM's range; a trained policy passes its own).
+    base : EnvParams, optional
+        Where the fields the bench does not fix come from (default ``EnvParams()``).
     **fields
         Other :class:`EnvParams` fields (``episode_length``, ``strehl_definition``, ``rms_nm``,
         ...); ``ValueError`` for an out-of-range one.
@@ -48,7 +51,7 @@ def bench_params(description: dict, action_scale_nm: float | None = None, **fiel
     """
     d = validate_description(description)
     n_act = d["n_actuators"]
-    return EnvParams(**{
+    return (EnvParams() if base is None else base).replace(**{
         "n_modes": max(n_act, d["n_aberration_modes"]), "n_actuators": n_act,
         "detector_pixels": d["detector_pixels"],
         "pixels_per_lambda_over_d": d["pixels_per_lambda_over_d"],
