@@ -27,9 +27,10 @@ with SafeBench(BenchClient(address)) as bench, bench.on_signals():
 """
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
 def children():
-    """Two client processes, started at once so that their imports overlap the other tests."""
+    """Two client processes, started with the module's first test so that their imports
+    overlap the other tests."""
     procs = [spawn_python(CHILD), spawn_python(CHILD)]
     yield procs
     for p in procs:
