@@ -167,3 +167,25 @@ def test_train_through_the_bench_refuses_an_on_policy_agent(bench_server, capsys
     assert capsys.readouterr().err.strip() == (
         "wavefront-rl: error: agent 'ppo' cannot train through a bench (frame by frame); "
         "--agent must be one of td3, sac, naf")
+
+
+def test_command_line_errors_are_one_line(tmp_path, capsys):
+    from bench_support import free_port
+
+    cases = [
+        (["bench", "serve", "--config", CONFIG, "--watchdog-s", "0"],
+         "watchdog_s must be a number > 0 (s), got 0.0"),
+        (["bench", "serve", "--config", CONFIG, "--address", "nowhere"],
+         "address must be a ZeroMQ endpoint this machine can bind (e.g. tcp://*:5555), got 'nowhere'"),
+        (["bench", "serve", "--config", CONFIG, "--frame-rate-hz", "-1"],
+         "frame_rate_hz must be None or a number > 0 (Hz), got -1.0"),
+    ]
+    cfg = _cfg()
+    _policy_run(tmp_path / "run", cfg, np.zeros(3))
+    idle = f"tcp://127.0.0.1:{free_port()}"
+    cases.append((["correct", str(tmp_path / "run"), "--bench", idle, "--timeout-s", "0.2", "--no-progress"],
+                  f"no reply from {idle} within 0.2 s (3 tries); is the bench server running?"))
+    for argv, message in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("wavefront-rl: error: " + message), err

@@ -166,8 +166,8 @@ def test_slew_limit_and_the_watchdog_seen_by_a_live_client(bench_server, client)
         assert client.state()["last_flatten"] == "watchdog"
         _, applied, _ = bench.step(target)
         assert bench.counts["watchdog"] == 1 and np.array_equal(applied, [15.0, 0.0, -15.0])
-        for _ in range(6):  # 1.2 s of requests 0.2 s apart
-            time.sleep(0.2)
+        for _ in range(24):  # 1.2 s of requests 0.05 s apart (room for a loaded machine)
+            time.sleep(0.05)
             bench.step(target)
         assert bench.counts["watchdog"] == 1
         np.testing.assert_array_equal(client.state()["command_nm"], target)

@@ -64,7 +64,10 @@ class BenchClient:
         self.tries = int(tries)
         self.client_id = client_id or uuid.uuid4().hex[:12]
         self.reconnections = 0
-        self._context = zmq.Context()
+        # the process-wide context: never terminated by the garbage collector, which could
+        # run a context's term() before an unclosed socket's close() and wait forever
+        self._context = zmq.Context.instance()
+        self._closed = False
         self._socket = None
         self._description = None
 
@@ -113,13 +116,12 @@ class BenchClient:
     @property
     def closed(self) -> bool:
         """Whether :meth:`close` was called."""
-        return self._context.closed
+        return self._closed
 
     def close(self) -> None:
         """Close the socket (idempotent); the server keeps the bench for its watchdog time."""
         self._drop_socket()
-        if not self._context.closed:
-            self._context.term()
+        self._closed = True
 
     # -- requests -------------------------------------------------------------------------------
 

@@ -92,9 +92,14 @@ class BenchEnv(gym.Env):
             if random_aberrations and not self.description["supports_aberration"]:
                 raise ValueError("random_aberrations needs a bench that supports introduce_aberration "
                                  "(its description says supports_aberration false)")
+            self.log = None if log is None else FrameLog(log, self.description,
+                                                         self.params.resolved_action_scale_nm,
+                                                         strehl_definition)
             self.bench = SafeBench(self.client, limits)
         except BaseException:
             self.client.close()
+            if getattr(self, "log", None) is not None:
+                self.log.close()
             raise
         self.random_aberrations = random_aberrations
         low, high = core.observation_bounds(self.params)
@@ -102,9 +107,6 @@ class BenchEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.params.n_actuators,), np.float32)
         layout.command_nm(np.zeros(self.params.n_actuators), self.params)  # compiled now,
         layout.reward(0.0)  # not while the server's watchdog counts the first step
-        self.log = None if log is None else FrameLog(log, self.description,
-                                                     self.params.resolved_action_scale_nm,
-                                                     strehl_definition)
         self._episode = -1 if self.log is None else self.log.episode
         self._t = None
         self._last_obs = None

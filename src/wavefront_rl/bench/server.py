@@ -79,6 +79,7 @@ class BenchServer:
             self._socket.bind(address)
         except zmq.ZMQError as e:
             self._socket.close()
+            self._context.term()
             raise ValueError(f"address must be a ZeroMQ endpoint this machine can bind "
                              f"(e.g. tcp://*:5555), got {address!r}: {e}") from None
         self.address = self._socket.getsockopt_string(zmq.LAST_ENDPOINT)
