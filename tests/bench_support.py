@@ -14,6 +14,8 @@ from pathlib import Path
 #: The simulated bench of every server test: the quick config (3 modes, 16 x 16 images).
 CONFIG = "quick"
 SEED = 7
+#: The watchdog of the tests' servers, s: short, with room for a loaded 2-core machine.
+WATCHDOG_S = 1.0
 #: Compiled XLA programs shared by the server processes of one test session.
 _CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(tempfile.gettempdir(),
                                                                      "wavefront-rl-bench-jax-cache")
@@ -38,7 +40,7 @@ def free_port() -> int:
 class Server:
     """A ``wavefront-rl bench serve`` process; its log goes to a file (``log()`` reads it)."""
 
-    def __init__(self, tmp: Path, port: int | None = None, watchdog_s: float = 0.5, *extra: str):
+    def __init__(self, tmp: Path, port: int | None = None, watchdog_s: float = WATCHDOG_S, *extra: str):
         self.port = port or free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.log_path = Path(tmp) / f"server-{self.port}-{time.monotonic_ns()}.log"

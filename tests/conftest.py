@@ -53,7 +53,7 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def bench_server(tmp_path_factory):
-    """One ``wavefront-rl bench serve`` process (the quick config, watchdog 0.5 s, faults
+    """One ``wavefront-rl bench serve`` process (the quick config, watchdog 1 s, faults
     allowed) for the bench tests of the session (``tests/bench_support.py``). A test that takes
     control gives it back (``release``) before it ends."""
     from bench_support import Server

@@ -139,7 +139,7 @@ def test_correct_refuses_a_policy_of_another_dm(bench_server, tmp_path, capsys):
                        "trained with 5")
 
 
-@pytest.mark.slow  # about 12 s: NAF's compilation
+@pytest.mark.slow  # 12-30 s on 2 busy cores: NAF's compilation
 def test_train_through_the_bench_then_load_the_policy(bench_server, tmp_path, capsys):
     from wavefront_rl import load_policy
 
@@ -149,7 +149,9 @@ def test_train_through_the_bench_then_load_the_policy(bench_server, tmp_path, ca
     small = ["--set", "offpolicy.num_envs=8", "--set", "offpolicy.steps_per_update=1",
              "--set", "offpolicy.learning_starts=8",
              "--set", "offpolicy.minibatch_size=8", "--set", "offpolicy.buffer_size=64",
-             "--set", "offpolicy.gradient_steps=2", "--set", "episode_length=4"]
+             "--set", "offpolicy.gradient_steps=2", "--set", "episode_length=4",
+             "--set", "offpolicy.n_critics=1",  # small networks: a quarter less to compile
+             "--set", "offpolicy.critic_hidden_sizes=[32]", "--set", "offpolicy.actor_hidden_sizes=[32]"]
     assert main(["train", "--agent", "naf", "--config", CONFIG, "--bench", bench_server.address,
                  "--total-steps", "16", "--output", str(out), "--no-progress", *small]) == 0
     assert "16 frames through" in capsys.readouterr().out

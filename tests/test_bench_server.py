@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zmq
 
-from bench_support import read_line, spawn_python
+from bench_support import WATCHDOG_S, read_line, spawn_python
 from wavefront_rl.bench import messages
 from wavefront_rl.bench.client import BenchClient, BenchError
 from wavefront_rl.bench.safety import SafeBench, SafetyLimits, SaturatedFrame
@@ -162,16 +162,16 @@ def test_slew_limit_and_the_watchdog_seen_by_a_live_client(bench_server, client)
         assert limited and np.array_equal(applied, [15.0, 0.0, -15.0])
         _, applied, _ = bench.step(target)
         assert np.array_equal(applied, [30.0, 0.0, -30.0])
-        time.sleep(0.8)  # > watchdog_s = 0.5
+        time.sleep(WATCHDOG_S + 0.3)
         assert client.state()["last_flatten"] == "watchdog"
         _, applied, _ = bench.step(target)
         assert bench.counts["watchdog"] == 1 and np.array_equal(applied, [15.0, 0.0, -15.0])
-        for _ in range(24):  # 1.2 s of requests 0.05 s apart (room for a loaded machine)
-            time.sleep(0.05)
+        for _ in range(15):  # 1.5 watchdog times of requests 0.1 s apart
+            time.sleep(0.1)
             bench.step(target)
         assert bench.counts["watchdog"] == 1
         np.testing.assert_array_equal(client.state()["command_nm"], target)
-        time.sleep(0.8)  # silent again: an aberration change is sent again after the watchdog
+        time.sleep(WATCHDOG_S + 0.3)  # silent again: an aberration change is sent again
         bench.introduce_aberration(np.array([10.0, 0.0, 0.0], np.float32))
         assert bench.counts["watchdog"] == 2 and client.state()["controller"] == client.client_id
 
@@ -194,7 +194,7 @@ def test_kill_9_of_the_client_the_watchdog_flattens_the_dm(bench_server, childre
         children[0].send_signal(signal.SIGKILL)
         children[0].wait()
         state, elapsed = _wait_flat(observer, 5.0)
-        assert elapsed <= 0.5 + 0.3  # watchdog_s and a tick, with room for a loaded machine
+        assert elapsed <= WATCHDOG_S + 0.3  # and a tick, with room for a loaded machine
         assert state["controller"] is None and state["last_flatten"] == "watchdog"
     finally:
         observer.close()

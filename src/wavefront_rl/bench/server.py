@@ -96,6 +96,8 @@ class BenchServer:
         self.log(f"serving {self.description['name']} bench on {self.address} "
                  f"(watchdog {self.watchdog_s:g} s)")
         while not self._stop:
+            # a request already waiting counts as the client's sign of life, however long this
+            # process was kept from reading it; the watchdog looks at the silence between them
             if self._socket.poll(tick_ms):
                 frames = self._socket.recv_multipart(copy=True)
                 self._socket.send_multipart(self.handle(frames))
@@ -122,7 +124,6 @@ class BenchServer:
             if kind not in self._handlers:
                 raise MessageError("bad_request", f"message type must be one of "
                                                   f"{', '.join(self._handlers)}, got {kind!r}")
-            self.check_watchdog()
             if kind in CONTROL_TYPES:
                 self._take_control(header, kind)
             fields, out = self._handlers[kind](header, arrays)
