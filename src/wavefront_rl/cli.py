@@ -1,4 +1,5 @@
-"""Command line: ``wavefront-rl train``, ``evaluate``, ``compare``, ``sweep`` and ``report``.
+"""Command line: ``wavefront-rl train``, ``evaluate``, ``compare``, ``sweep``, ``report``,
+``bench serve`` and ``correct``.
 
 Examples::
 
@@ -12,6 +13,8 @@ Examples::
     wavefront-rl sweep --list
     wavefront-rl sweep snr --quick                       # smoke test of the paper's section 5.5
     wavefront-rl sweep episode_length                    # train what results/ lacks, resume the rest
+    wavefront-rl bench serve --config quick --address tcp://*:5555     # a simulated testbed
+    wavefront-rl correct runs/quick --bench tcp://127.0.0.1:5555 --frames 20 --log frames.h5
 """
 
 from __future__ import annotations
@@ -60,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--tensorboard", action="store_true",
                    help="also log TensorBoard scalars to OUTPUT/tensorboard (needs tensorboardX)")
+    t.add_argument("--bench", metavar="ADDRESS",
+                   help="train frame by frame through a bench server (an off-policy agent, one "
+                        "seed; docs/testbed.md), e.g. tcp://127.0.0.1:5555")
     e = sub.add_parser("evaluate", help="score a trained run on the benchmark or fresh screens")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
@@ -122,6 +128,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Markdown file to write (default docs/reproduction.md)")
     r.add_argument("--figures", type=Path,
                    help="folder of the PNGs (default figures/reproduction/ next to --output)")
+    b = sub.add_parser("bench", help="a testbed in the loop (docs/testbed.md)")
+    bsub = b.add_subparsers(dest="bench_command", required=True)
+    s = bsub.add_parser("serve", help="serve the simulated bench over ZeroMQ until Ctrl-C / SIGTERM")
+    s.add_argument("--config", help="named config or .toml whose [env] is the simulated bench "
+                                    "(default reference)")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an [env] parameter of the bench, e.g. --set snr=30")
+    s.add_argument("--address", default="tcp://*:5555", help="ZeroMQ endpoint to bind (default tcp://*:5555)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the aberration screen and the noise")
+    s.add_argument("--watchdog-s", type=float, default=2.0,
+                   help="flatten the DM after this many seconds without a request from the "
+                        "controlling client (default 2)")
+    s.add_argument("--frame-rate-hz", type=float, help="pace frames at this rate (default: unpaced)")
+    s.add_argument("--latency-s", type=float, default=0.0, help="DM latency, s (default 0)")
+    s.add_argument("--allow-faults", action="store_true",
+                   help="accept inject_fault requests (dropped, saturated frames, a stuck mode)")
+    k = sub.add_parser("correct", help="close the loop on a bench with a trained policy")
+    k.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    k.add_argument("--bench", required=True, metavar="ADDRESS", help="bench server, e.g. tcp://host:5555")
+    k.add_argument("--frames", type=int, default=20, help="corrections to make (default 20)")
+    k.add_argument("--log", type=Path, help="HDF5 frame log to write (appended to if it exists)")
+    k.add_argument("--seed-index", type=int, default=0, help="which seed's policy of the run (default 0)")
+    k.add_argument("--timeout-s", type=float, default=1.0, help="reply timeout, s (default 1)")
+    k.add_argument("--slew-nm", type=float, help="safety slew limit, nm RMS per step (default none)")
+    k.add_argument("--no-progress", action="store_true")
     return ap
 
 
@@ -196,6 +227,8 @@ def _train(args) -> int:
         raise ConfigError(f"--stop-at-steps must be an integer >= 1, got {args.stop_at_steps}")
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise ConfigError(f"--checkpoint-every must be an integer >= 1, got {args.checkpoint_every}")
+    if args.bench is not None:
+        return _train_bench(args)
     if args.resume is not None:
         given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
                                       ("--seed", args.seed), ("--seeds", args.seeds),
@@ -226,6 +259,33 @@ def _train(args) -> int:
         print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "
               f"(p25 {across['p25']:.4f}, p75 {across['p75']:.4f}) in {summary['wall_s']:.0f} s")
     return 130 if summary["interrupted"] else 0
+
+
+def _train_bench(args) -> int:
+    from .bench.train import gymnasium_trainer, train_on_bench
+
+    given = [name for name, v in (("--resume", args.resume), ("--seeds", args.seeds),
+                                  ("--stop-at-steps", args.stop_at_steps),
+                                  ("--checkpoint-every", args.checkpoint_every),
+                                  ("--tensorboard", args.tensorboard or None)) if v is not None]
+    if given:
+        raise ConfigError(f"--bench trains one seed frame by frame; it takes no {', '.join(given)}")
+    config = args.config or "reference"
+    seeds = None if args.seed is None else [args.seed]
+    cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
+    gymnasium_trainer(cfg.agent)  # refuse an agent that cannot, before connecting
+    out = args.output or Path("runs") / f"{Path(config).stem}-{cfg.agent}-bench"
+
+    def on_update(steps, info):
+        if not args.no_progress:
+            print(f"{steps:,}/{cfg.algo.total_timesteps:,} frames: mean reward "
+                  f"{info['reward_mean']:.4f}", file=sys.stderr, flush=True)
+
+    try:
+        train_on_bench(cfg, args.bench, out, on_update=on_update)
+    except (TimeoutError, RuntimeError) as e:
+        raise ConfigError(str(e)) from None
+    return 0
 
 
 def _writable_file(path: Path) -> None:
@@ -319,6 +379,51 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench.server import BenchServer, serve_until_signal
+    from .bench.simulated import SimulatedBench
+
+    cfg = resolve(read_config_file(args.config or "reference"), args.overrides)
+    try:
+        bench = SimulatedBench(cfg.env, args.seed, frame_rate_hz=args.frame_rate_hz,
+                               latency_s=args.latency_s)
+        server = BenchServer(bench, args.address, args.watchdog_s, args.allow_faults)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    serve_until_signal(server)
+    return 0
+
+
+def _correct(args) -> int:
+    from tqdm import tqdm
+
+    from .bench.correct import correct
+    from .runs.policy import load_policy
+
+    policy = load_policy(args.run_dir, args.seed_index)
+    bar = tqdm(total=args.frames, disable=args.no_progress, unit="frame", file=sys.stderr)
+
+    def on_frame(i, info):
+        if i == 0:
+            bar.write(f"flat DM: SR estimate {info['strehl_measured']:.4f}")
+            return
+        bar.set_postfix_str(f"SR {info['strehl_measured']:.4f}")
+        bar.update(1)
+
+    try:
+        r = correct(policy, args.bench, args.frames, args.log, args.timeout_s, slew_nm=args.slew_nm,
+                    on_frame=on_frame)
+    except (ValueError, TimeoutError, RuntimeError) as e:
+        raise ConfigError(str(e)) from None
+    finally:
+        bar.close()
+    print(f"{r['frames']} frames in {r['wall_s']:.2f} s ({r['frames_per_s']:.1f} frames/s): "
+          f"SR estimate {r['strehl_flat']:.4f} flat -> {r['strehl_final']:.4f} "
+          f"(best {r['strehl_best']:.4f}, mean of the last 10 {r['strehl_last10_mean']:.4f})"
+          + (f"; frames logged to {args.log}" if args.log else ""))
+    return 0
+
+
 def _wrapping_line(w: dict) -> str:
     """The tail a mean hides, in one line: end states that are wrapped or reach half a wave."""
     sr = lambda v: "-" if v is None else f"{v:.4f}"
@@ -336,7 +441,8 @@ def main(argv=None) -> int:
 
     try:
         code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
-                "sweep": _sweep, "report": _report}[args.command](args)
+                "sweep": _sweep, "report": _report, "bench": _bench,
+                "correct": _correct}[args.command](args)
         sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
         return code
     except (ConfigError, TrainingDiverged, ProgramsFailed) as e:
