@@ -18,6 +18,10 @@ LABELS = {"pd": "phase diversity (nominal model)", "pd_myopic": "myopic phase di
           "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)"}
 
 
+#: The zero-shot contenders drawn as horizontal lines on the fine-tuning figure.
+ZERO_SHOT_LINES = ("pd", "naf")
+
+
 def _load(path) -> Optional[dict]:
     try:
         return json.loads(Path(path).read_text())
@@ -141,7 +145,7 @@ def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
             if pts:
                 ax.plot(*zip(*pts), style, label=f"NAF {start}")
         for c in (zero or {}).get("cases", []):
-            if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag and c["contender"] in ("pd", "naf"):
+            if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag and c["contender"] in ZERO_SHOT_LINES:
                 ax.axhline(c["strehl_mean"], ls=":", color="k" if c["contender"] == "pd" else "grey",
                            label=f"{LABELS[c['contender']]}: {c['strehl_mean']:.3f}")
         ax.axhline(0.99, color="red", ls="--", lw=1)
