@@ -42,6 +42,11 @@ from .closed_loop import closed_loop_policy, images_from_observation
 
 ARCHITECTURES = ("mlp", "cnn")
 INPUT_TRANSFORMS = ("none", "sqrt")
+#: The states a network trains on (:attr:`SupervisedConfig.training_states`).
+TRAINING_STATES = ("first_step", "scaled", "closed_loop")
+#: ``training_states`` of an ``estimator.json`` written before the field existed: such networks
+#: were all trained on first-step images.
+LEGACY_TRAINING_STATES = "first_step"
 #: Points of :attr:`SupervisedEstimator.history` (at most; fewer when there are fewer batches).
 HISTORY_POINTS = 100
 #: Scan segments of a training with ``progress=True`` (one tqdm tick each).
@@ -74,6 +79,20 @@ class SupervisedConfig:
     input_transform : {"none", "sqrt"}
         ``"sqrt"`` feeds ``sqrt(max(I, 0))`` instead of the intensities ``I``, which compresses
         the dynamic range between the core and the faint wings of the images.
+    training_states : {"closed_loop", "scaled", "first_step"}
+        The pupils whose images the network learns to read; the label is always the true
+        residual (aberration plus DM) on the controllable modes, in action units.
+        ``"closed_loop"`` (default, DAgger on the network's own policy): every batch runs
+        ``ceil(batch_size / episode_length)`` fresh screens through a whole episode of the
+        closed loop with the *current* parameters (no gradient through the rollout) and trains
+        on the ``batch_size`` states of it (a random subset when the division is not exact), so
+        that the network sees the partly corrected pupils it meets in closed loop, in their
+        proportions. ``"scaled"``: each screen is partly corrected by a DM command
+        ``-(1 - u)`` times its controllable part, ``u`` uniform in [0, 1] per sample (clipped to
+        the DM range; the uncontrolled modes keep their value): residuals of every size from 0
+        up to the screen's. ``"first_step"``: the screens with a zero DM command only, the
+        reset state (how every network was trained before this option existed; SR 0.78 on the
+        reference benchmark, ``docs/supervised_closed_loop.md``).
     """
 
     architecture: str = "mlp"
@@ -83,6 +102,7 @@ class SupervisedConfig:
     learning_rate: float = 1e-3
     seed: int = 0
     input_transform: str = "none"
+    training_states: str = "closed_loop"
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):  # as read back from JSON
@@ -104,6 +124,8 @@ class SupervisedConfig:
                 "an integer in [0, 2**31)", self.seed)
         require(self.input_transform in INPUT_TRANSFORMS, "input_transform",
                 f"one of {INPUT_TRANSFORMS}", self.input_transform)
+        require(self.training_states in TRAINING_STATES, "training_states",
+                f"one of {TRAINING_STATES}", self.training_states)
 
     @property
     def n_batches(self) -> int:
@@ -144,23 +166,64 @@ def _init_params(config: SupervisedConfig, env_params: EnvParams, key):
     return _network(config, env_params.n_actuators).init(key, x)["params"]
 
 
+def _observe_images(key, aberration_nm, action, env_params: EnvParams):
+    """Noisy images ``(n, 2, M, M)`` (peak units) of the pupils ``aberration + DM(action)``,
+    ``action`` already clipped: what the closed loop's estimator reads."""
+    obs, _ = core.observe(key, aberration_nm, action, env_params)
+    return images_from_observation(obs, env_params)
+
+
+def _batch_states(config: SupervisedConfig, env_params: EnvParams, key, params):
+    """``(images, target)`` of one batch: ``(batch, 2, M, M)`` and ``(batch, n_actuators)``,
+    the target being the residual on the controllable modes in action units."""
+    n_act, batch = env_params.n_actuators, config.batch_size
+    scale = jnp.float32(env_params.resolved_action_scale_nm)
+    k_screen, k_noise = jax.random.split(key)  # those of first-step training before the option
+    k_other = jax.random.fold_in(key, 1)
+    if config.training_states == "first_step":
+        screens = core.sample_screen(k_screen, env_params, (batch,))
+        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(
+            jax.random.split(k_noise, batch), screens)
+        return images_from_observation(obs, env_params), screens[:, :n_act] / scale
+    if config.training_states == "scaled":
+        screens = core.sample_screen(k_screen, env_params, (batch,))
+        u = jax.random.uniform(k_other, (batch, 1), jnp.float32)
+        action = jnp.clip(-(1.0 - u) * screens[:, :n_act] / scale, -1.0, 1.0)
+        images = _observe_images(k_noise, screens, action, env_params)
+        return images, screens[:, :n_act] / scale + action
+    # "closed_loop": whole episodes of the current network, every state before each action
+    length = int(env_params.episode_length)
+    n_screens = -(-batch // length)
+    screens = core.sample_screen(k_screen, env_params, (n_screens,))
+    params = jax.lax.stop_gradient(params)
+
+    def one_step(action, k):
+        images = _observe_images(k, screens, action, env_params)
+        target = screens[:, :n_act] / scale + action
+        new = jnp.clip(action - _forward(config, n_act, params, images), -1.0, 1.0)
+        return new, (images, target)
+
+    zero = jnp.zeros((n_screens, n_act), jnp.float32)
+    _, (images, target) = jax.lax.scan(one_step, zero, jax.random.split(k_noise, length))
+    images = images.reshape((-1,) + images.shape[2:])
+    target = target.reshape((-1, n_act))
+    if length * n_screens != batch:  # a random subset of the states
+        keep = jax.random.permutation(k_other, length * n_screens)[:batch]
+        images, target = images[keep], target[keep]
+    return images, target
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _train_segment(env_params: EnvParams, config: SupervisedConfig, key, params, opt_state,
                    batch_indices):
     """Gradient steps on batches ``batch_indices``: ``(params, opt_state, losses)``."""
-    n_act, batch = env_params.n_actuators, config.batch_size
-    scale = jnp.float32(env_params.resolved_action_scale_nm)
+    n_act = env_params.n_actuators
     tx = _optimizer(config)
 
     def one_batch(carry, i):
         params, opt_state = carry
         # keyed by the batch index, so that splitting the scan into segments changes nothing
-        k_screen, k_noise = jax.random.split(jax.random.fold_in(key, i))
-        screens = core.sample_screen(k_screen, env_params, (batch,))
-        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(
-            jax.random.split(k_noise, batch), screens)
-        images = images_from_observation(obs, env_params)
-        target = screens[:, :n_act] / scale  # what the DM can correct, in action units
+        images, target = _batch_states(config, env_params, jax.random.fold_in(key, i), params)
 
         def loss_fn(p):
             return optax.squared_error(_forward(config, n_act, p, images), target).mean()
@@ -271,7 +334,9 @@ class SupervisedEstimator:
                 "a directory holding params.msgpack and estimator.json", str(d))
         try:
             meta = json.loads(meta_path.read_text())
-            config = SupervisedConfig(**meta["config"])
+            # written before training_states existed: trained on first-step images
+            config = SupervisedConfig(**{"training_states": LEGACY_TRAINING_STATES,
+                                         **meta["config"]})
             env_params = EnvParams(**meta["env_params"])
             params = flax.serialization.msgpack_restore(params_path.read_bytes())
             n_samples, history = meta["n_samples"], meta["history"]
