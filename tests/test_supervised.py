@@ -1,6 +1,7 @@
 """The supervised-regression baseline: it learns, it runs in closed loop, it round-trips."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -10,16 +11,29 @@ import pytest
 from wavefront_rl.env.benchmark import benchmark_metrics
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.estimators.supervised import (
-    SupervisedConfig, SupervisedEstimator, train_supervised)
+    SupervisedConfig, SupervisedEstimator, _batch_states, train_supervised)
 
 #: The 3-mode problem (tip, tilt, defocus) at 60 nm RMS: it learns in seconds.
 P3 = EnvParams(n_modes=3, n_actuators=3, rms_nm=60.0)
+#: The old supervised network of docs/baselines.md (first-step training, before training_states).
+LEGACY = Path(__file__).resolve().parents[1] / "docs" / "baselines_reference" / "supervised_mlp"
 
 
 @pytest.fixture(scope="module")
 def mlp():
     # 100 batches of 256, about 4 s of CPU: measured SR 0.997 after the episode
+    return train_supervised(P3, SupervisedConfig(n_samples=25_600, batch_size=256,
+                                                 training_states="first_step"))
+
+
+@pytest.fixture(scope="module")
+def closed_loop():
+    # the same samples on the states of its own closed loop: about 6 s of CPU
     return train_supervised(P3, SupervisedConfig(n_samples=25_600, batch_size=256))
+
+
+def _bench(est):
+    return jax.jit(lambda: benchmark_metrics(est.policy(), P3))()
 
 
 def _images(n=5, seed=0):
@@ -27,12 +41,52 @@ def _images(n=5, seed=0):
 
 
 def test_mlp_corrects_in_closed_loop(mlp):
-    m = jax.jit(lambda: benchmark_metrics(mlp.policy(), P3))()
+    m = _bench(mlp)
     before, after = float(m["bench_strehl_per_step"][0]), float(m["bench_strehl_mean"])
     # measured: 0.554 uncorrected, 0.997 after 4 steps (loss 0.294 -> 0.0026)
     assert before < 0.6
     assert after > 0.95
     assert mlp.n_samples == 25_600 and mlp.history[-1] < mlp.history[0] / 20
+
+
+def test_closed_loop_states_beat_first_step_training(mlp, closed_loop):
+    assert closed_loop.config.training_states == "closed_loop"  # the default
+    first, closed = _bench(mlp), _bench(closed_loop)
+    # measured on the benchmark: residual 4.16 nm (SR 0.9972) trained on first-step images,
+    # 0.82 nm (SR 0.9999) on its own closed-loop states; the first step itself is no better
+    assert float(closed["bench_residual_rms_nm"]) < float(first["bench_residual_rms_nm"]) / 2.5
+    assert float(closed["bench_strehl_mean"]) > 0.999 > float(first["bench_strehl_mean"])
+    assert float(closed["bench_strehl_per_step"][1]) < float(first["bench_strehl_per_step"][1])
+
+
+def _rms(x):
+    return np.sqrt(np.sum(np.square(np.asarray(x)), axis=-1))
+
+
+def test_training_states_and_their_labels(mlp):
+    key = jax.random.PRNGKey(3)
+    batch_states = jax.jit(_batch_states, static_argnums=(0, 1))
+    first = SupervisedConfig(batch_size=256, training_states="first_step")
+    scaled = SupervisedConfig(batch_size=256, training_states="scaled")
+    img0, t0 = batch_states(first, P3, key, mlp.params)
+    img1, t1 = batch_states(scaled, P3, key, mlp.params)
+    assert img0.shape == img1.shape == (256, 2, 16, 16) and t0.shape == t1.shape == (256, 3)
+    # same screens, each partly corrected by a factor u in [0, 1]: same directions, smaller
+    ratio = _rms(t1) / _rms(t0)
+    assert np.all(ratio <= 1 + 1e-5) and ratio.min() < 0.1 and ratio.max() > 0.9
+    cos = np.sum(np.asarray(t0) * np.asarray(t1), -1) / (_rms(t0) * _rms(t1) + 1e-12)
+    assert np.all(cos[ratio > 1e-3] > 0.999)
+    # the closed loop of a trained network: 4 steps of 64 screens, residuals falling each step
+    cfg = SupervisedConfig(batch_size=256, training_states="closed_loop")
+    img, t = batch_states(cfg, P3, key, mlp.params)
+    per_step = _rms(np.asarray(t).reshape(4, 64, 3)).mean(axis=1)
+    assert np.all(np.diff(per_step) < 0) and per_step[-1] < per_step[0] / 5
+    # the states are consistent with their labels: the largest residuals make the dimmest cores
+    peak = np.asarray(img)[:, 0].max(axis=(-1, -2))
+    assert np.corrcoef(peak, _rms(t))[0, 1] < -0.5
+    # a batch that is not whole episodes: a random subset of ceil(250 / 4) = 63 episodes
+    img, t = batch_states(SupervisedConfig(batch_size=250), P3, key, mlp.params)
+    assert img.shape == (250, 2, 16, 16) and t.shape == (250, 3)
 
 
 @pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
@@ -51,10 +105,24 @@ def test_save_load_round_trip(mlp, tmp_path):
     mlp.save(tmp_path / "est")
     back = SupervisedEstimator.load(tmp_path / "est")
     assert back.config == mlp.config and back.env_params == mlp.env_params
+    assert back.config.training_states == "first_step"
     assert back.n_samples == mlp.n_samples
     np.testing.assert_array_equal(back.history, mlp.history)
     np.testing.assert_array_equal(back.estimate_residual_nm(_images()),
                                   mlp.estimate_residual_nm(_images()))
+
+
+def test_old_estimators_load_as_first_step_training(tmp_path):
+    # written before training_states existed (docs/baselines_reference): trained on first-step
+    # images, and read back as such, not as the new default
+    meta = json.loads((LEGACY / "estimator.json").read_text())
+    assert "training_states" not in meta["config"]
+    old = SupervisedEstimator.load(LEGACY)
+    assert old.config.training_states == "first_step" and old.n_samples == 10_000_384
+    assert old.estimate_residual_nm(np.zeros((1, 2, 16, 16), np.float32)).shape == (1, 21)
+    old.save(tmp_path / "again")  # saved again, the field is written
+    again = json.loads((tmp_path / "again" / "estimator.json").read_text())
+    assert again["config"]["training_states"] == "first_step"
 
 
 def test_load_rejects_missing_or_mismatched(mlp, tmp_path):
@@ -76,6 +144,7 @@ def test_load_rejects_missing_or_mismatched(mlp, tmp_path):
     ("architecture", "resnet"), ("hidden_sizes", ()), ("hidden_sizes", (64, 0)),
     ("n_samples", 0), ("n_samples", 2.5), ("batch_size", 0), ("learning_rate", -1e-3),
     ("learning_rate", float("nan")), ("seed", -1), ("input_transform", "log"),
+    ("training_states", "dagger"), ("training_states", None),
 ])
 def test_bad_config_raises(field, value):
     with pytest.raises(ValueError, match=f"^{field} must be"):

@@ -1,16 +1,21 @@
 """A supervised-regression baseline: a network trained to read Zernike coefficients off the images.
 
-The network maps the two images of an *uncorrected* pupil (in focus and defocused, in units of
-the unaberrated in-focus peak) to the controllable Zernike coefficients of its aberration. It is
-trained by mean squared error on labelled pairs drawn from the sampler the RL agent trains on
-(:func:`~wavefront_rl.env.core.sample_screen`, then the noisy observation of the reset state at
+The network maps the two images of a pupil (in focus and defocused, in units of the unaberrated
+in-focus peak) to the residual wavefront (aberration plus DM) on the controllable Zernike modes,
+in action units. It is trained by mean squared error on labelled pairs drawn from the sampler the
+RL agent trains on (:func:`~wavefront_rl.env.core.sample_screen`, then the noisy observation at
 the environment's SNR), fresh pairs every batch, generated inside one jit-compiled
-``lax.scan``; no data set is stored. Training covers the *first step only*: sampled screens
-seen with a zero DM command. In closed loop
+``lax.scan``; no data set is stored. In closed loop
 (:func:`~wavefront_rl.estimators.closed_loop.closed_loop_policy`) the estimate of the residual
-is subtracted from the previous command at every step. Later steps show the network a residual
-pupil (aberration plus DM), which is the same kind of input, only smaller than the screens it
-was trained on and with the uncontrolled modes unchanged.
+is subtracted from the previous command at every step.
+
+Which pupils it learns from is :attr:`SupervisedConfig.training_states`. By default
+(``"closed_loop"``) every batch is the states of whole episodes of the network's own closed loop
+with its current parameters (DAgger without a stored data set): the partly corrected pupils
+that it meets after the first step, in the proportions it meets them. Trained on first-step
+images only (``"first_step"``, the screens with a zero DM command, how this baseline was first
+built) the network never sees a small residual and stops at SR 0.78 on the reference benchmark;
+``docs/supervised_closed_loop.md`` has the measurements.
 
 Typical use::
 

@@ -8,8 +8,10 @@ the environment's). Methods:
 * a trained run directory: its agents (every seed, pooled: the statistics are over seeds x screens);
 * ``pd``: maximum-likelihood phase diversity (:class:`~wavefront_rl.estimators.PhaseDiversity`);
 * ``linear``: linearised phase diversity (:class:`~wavefront_rl.estimators.LinearPhaseDiversity`);
-* ``supervised`` / ``supervised_cnn``: a regression network trained here on labelled first-step
-  images (:mod:`wavefront_rl.estimators.supervised`; cached in ``OUTPUT/supervised_<arch>/``);
+* ``supervised`` / ``supervised_cnn``: a regression network trained here on labelled images of
+  the states of its own closed loop (:mod:`wavefront_rl.estimators.supervised`, the default
+  :class:`~wavefront_rl.estimators.supervised.SupervisedConfig`; cached in
+  ``OUTPUT/supervised_<arch>/`` and reused when its configuration is the same);
 * ``oracle``: perfect correction of the controllable modes.
 
 Output (``OUTPUT/``): ``comparison.md`` and ``comparison.csv`` (one row per method),
@@ -21,6 +23,7 @@ SR and residual against SNR for every method, the Cramer-Rao bound drawn in).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -90,19 +93,23 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
 
         arch = "mlp" if name == "supervised" else "cnn"
         n_samples = supervised_samples[arch]
+        config = SupervisedConfig(architecture=arch, n_samples=n_samples)
         cache = output / f"supervised_{arch}"
         est = None
         if cache.is_dir():  # a network cached by an earlier comparison: reused if it fits
             try:
                 est = SupervisedEstimator.load(cache)
-                if est.env_params != p or est.n_samples < n_samples:
+                # the same training (distribution, network, ...) on at least as many samples;
+                # a network of the old first-step training is trained again
+                same = dataclasses.replace(est.config, n_samples=n_samples) == config
+                if est.env_params != p or est.n_samples < n_samples or not same:
                     est = None
             except ValueError:
                 est = None
         if est is None:
-            print(f"training the supervised {arch} on {n_samples:,} samples ...", flush=True)
-            est = train_supervised(p, SupervisedConfig(architecture=arch, n_samples=n_samples),
-                                   progress=progress)
+            print(f"training the supervised {arch} on {n_samples:,} samples "
+                  f"({config.training_states} states) ...", flush=True)
+            est = train_supervised(p, config, progress=progress)
             try:
                 est.save(cache)
             except OSError as e:
