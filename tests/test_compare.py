@@ -47,3 +47,27 @@ def test_compare_bad_input_one_line_errors(tiny_run, tmp_path, capsys):
         assert main(["compare", "--output", str(tmp_path / "x"), *args]) == 2
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_compare_trains_again_a_cached_network_of_the_old_training(tmp_path, monkeypatch):
+    # docs/baselines_reference/supervised_mlp: the reference environment, 10 M samples, trained on
+    # first-step images before training_states existed; compare's default trains on closed-loop
+    # states now, so the cached network is not reused for it
+    import shutil
+    from pathlib import Path
+
+    legacy = Path(__file__).resolve().parents[1] / "docs" / "baselines_reference" / "supervised_mlp"
+    out = tmp_path / "cmp"
+    shutil.copytree(legacy, out / "supervised_mlp")
+
+    class Trained(Exception):
+        pass
+
+    def train(env, config, progress=False):
+        assert config.training_states == "closed_loop" and config.n_samples == 1024
+        raise Trained
+
+    monkeypatch.setattr("wavefront_rl.estimators.supervised.train_supervised", train)
+    with pytest.raises(Trained):
+        main(["compare", "--estimators", "supervised", "--screens", "2", "--no-progress",
+              "--supervised-samples", "1024", "--output", str(out)])
