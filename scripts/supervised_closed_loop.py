@@ -45,6 +45,13 @@ VARIANTS = {
         n_samples=2 * M)),
     "scaled_mlp256_2M": ("scaled, MLP 256-256", dict(
         training_states="scaled", hidden_sizes=(256, 256), n_samples=2 * M)),
+    "mixed_mlp64_2M": ("half closed loop, half scaled", dict(
+        training_states="mixed", n_samples=2 * M)),
+    "closed_loop_mlp64_lr3e-3_2M": ("closed loop, learning rate 3e-3", dict(
+        training_states="closed_loop", learning_rate=3e-3, n_samples=2 * M)),
+    "closed_loop_mlp64_10M": ("closed loop, 10 M (the agent's samples)", dict(
+        training_states="closed_loop", n_samples=10 * M)),
+    "mixed_mlp64_10M": ("mixed, 10 M", dict(training_states="mixed", n_samples=10 * M)),
     "closed_loop_cnn_2M": ("closed loop, CNN", dict(
         training_states="closed_loop", architecture="cnn", n_samples=2 * M)),
 }

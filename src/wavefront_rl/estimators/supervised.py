@@ -48,7 +48,7 @@ from .closed_loop import closed_loop_policy, images_from_observation
 ARCHITECTURES = ("mlp", "cnn")
 INPUT_TRANSFORMS = ("none", "sqrt")
 #: The states a network trains on (:attr:`SupervisedConfig.training_states`).
-TRAINING_STATES = ("first_step", "scaled", "closed_loop")
+TRAINING_STATES = ("first_step", "scaled", "closed_loop", "mixed")
 #: ``training_states`` of an ``estimator.json`` written before the field existed: such networks
 #: were all trained on first-step images.
 LEGACY_TRAINING_STATES = "first_step"
@@ -84,7 +84,7 @@ class SupervisedConfig:
     input_transform : {"none", "sqrt"}
         ``"sqrt"`` feeds ``sqrt(max(I, 0))`` instead of the intensities ``I``, which compresses
         the dynamic range between the core and the faint wings of the images.
-    training_states : {"closed_loop", "scaled", "first_step"}
+    training_states : {"closed_loop", "scaled", "first_step", "mixed"}
         The pupils whose images the network learns to read; the label is always the true
         residual (aberration plus DM) on the controllable modes, in action units.
         ``"closed_loop"`` (default, DAgger on the network's own policy): every batch runs
@@ -97,7 +97,8 @@ class SupervisedConfig:
         the DM range; the uncontrolled modes keep their value): residuals of every size from 0
         up to the screen's. ``"first_step"``: the screens with a zero DM command only, the
         reset state (how every network was trained before this option existed; SR 0.78 on the
-        reference benchmark, ``docs/supervised_closed_loop.md``).
+        reference benchmark, ``docs/supervised_closed_loop.md``). ``"mixed"``: half of every
+        batch ``"closed_loop"``, the other half ``"scaled"``.
     """
 
     architecture: str = "mlp"
@@ -183,6 +184,13 @@ def _batch_states(config: SupervisedConfig, env_params: EnvParams, key, params):
     the target being the residual on the controllable modes in action units."""
     n_act, batch = env_params.n_actuators, config.batch_size
     scale = jnp.float32(env_params.resolved_action_scale_nm)
+    if config.training_states == "mixed":
+        half = batch // 2
+        parts = [_batch_states(dataclasses.replace(config, batch_size=b, training_states=t),
+                               env_params, jax.random.fold_in(key, j), params)
+                 for j, (b, t) in enumerate(((half, "closed_loop"), (batch - half, "scaled")))
+                 if b > 0]
+        return tuple(jnp.concatenate(x) for x in zip(*parts))
     k_screen, k_noise = jax.random.split(key)  # those of first-step training before the option
     k_other = jax.random.fold_in(key, 1)
     if config.training_states == "first_step":
