@@ -52,6 +52,10 @@ TRAINING_STATES = ("first_step", "scaled", "closed_loop", "mixed")
 #: ``training_states`` of an ``estimator.json`` written before the field existed: such networks
 #: were all trained on first-step images.
 LEGACY_TRAINING_STATES = "first_step"
+LOSSES = ("mse", "relative")
+#: The floor of the ``"relative"`` loss's normalisation, nm RMS: about the Cramer-Rao bound of
+#: the reference case at SNR 100 (1.26 nm), below which no estimate can be asked to be relative.
+RELATIVE_LOSS_FLOOR_NM = 2.0
 #: Points of :attr:`SupervisedEstimator.history` (at most; fewer when there are fewer batches).
 HISTORY_POINTS = 100
 #: Scan segments of a training with ``progress=True`` (one tqdm tick each).
@@ -99,6 +103,12 @@ class SupervisedConfig:
         reset state (how every network was trained before this option existed; SR 0.78 on the
         reference benchmark, ``docs/supervised_closed_loop.md``). ``"mixed"``: half of every
         batch ``"closed_loop"``, the other half ``"scaled"``.
+    loss : {"mse", "relative"}
+        ``"mse"``: the mean squared error of the residual in action units. ``"relative"``: each
+        sample's squared error divided by its residual's squared norm plus
+        :data:`RELATIVE_LOSS_FLOOR_NM` squared, so that a 10 nm residual counts as much as a
+        100 nm one: what closes the loop is the estimate's *relative* error, the factor by
+        which each step shrinks the residual.
     """
 
     architecture: str = "mlp"
@@ -109,6 +119,7 @@ class SupervisedConfig:
     seed: int = 0
     input_transform: str = "none"
     training_states: str = "closed_loop"
+    loss: str = "mse"
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):  # as read back from JSON
@@ -132,6 +143,7 @@ class SupervisedConfig:
                 f"one of {INPUT_TRANSFORMS}", self.input_transform)
         require(self.training_states in TRAINING_STATES, "training_states",
                 f"one of {TRAINING_STATES}", self.training_states)
+        require(self.loss in LOSSES, "loss", f"one of {LOSSES}", self.loss)
 
     @property
     def n_batches(self) -> int:
@@ -238,8 +250,15 @@ def _train_segment(env_params: EnvParams, config: SupervisedConfig, key, params,
         # keyed by the batch index, so that splitting the scan into segments changes nothing
         images, target = _batch_states(config, env_params, jax.random.fold_in(key, i), params)
 
+        if config.loss == "relative":
+            floor = RELATIVE_LOSS_FLOOR_NM / env_params.resolved_action_scale_nm
+            weight = 1.0 / (jnp.sum(target * target, -1, keepdims=True) + jnp.float32(floor) ** 2)
+            weight = weight / jnp.mean(weight)  # the same mean step size as "mse"
+        else:
+            weight = jnp.float32(1.0)
+
         def loss_fn(p):
-            return optax.squared_error(_forward(config, n_act, p, images), target).mean()
+            return (weight * optax.squared_error(_forward(config, n_act, p, images), target)).mean()
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, opt_state = tx.update(grads, opt_state, params)
