@@ -42,27 +42,27 @@ VARIANTS = {
         training_states="closed_loop", n_samples=2 * M)),
     "closed_loop_mlp256_2M": ("closed loop, MLP 256-256", dict(
         training_states="closed_loop", hidden_sizes=(256, 256), n_samples=2 * M)),
+    "closed_loop_mlp64_sqrt_2M": ("closed loop, MLP 64-64, sqrt input", dict(
+        training_states="closed_loop", input_transform="sqrt", n_samples=2 * M)),
     "closed_loop_mlp256_sqrt_2M": ("closed loop, MLP 256-256, sqrt input", dict(
         training_states="closed_loop", hidden_sizes=(256, 256), input_transform="sqrt",
         n_samples=2 * M)),
     "scaled_mlp256_2M": ("scaled, MLP 256-256", dict(
         training_states="scaled", hidden_sizes=(256, 256), n_samples=2 * M)),
-    "closed_loop_mlp64_sqrt_2M": ("closed loop, MLP 64-64, sqrt input", dict(
-        training_states="closed_loop", input_transform="sqrt", n_samples=2 * M)),
     "closed_loop_mlp64_sqrt_relative_2M": ("closed loop, MLP 64-64, sqrt, relative loss", dict(
         training_states="closed_loop", input_transform="sqrt", loss="relative",
         n_samples=2 * M)),
     "mixed_mlp256_sqrt_2M": ("half closed loop, half scaled, MLP 256-256, sqrt", dict(
         training_states="mixed", hidden_sizes=(256, 256), input_transform="sqrt",
         n_samples=2 * M)),
+    "closed_loop_cnn_2M": ("closed loop, CNN", dict(
+        training_states="closed_loop", architecture="cnn", n_samples=2 * M)),
     "closed_loop_mlp256_sqrt_10M": ("closed loop, MLP 256-256, sqrt, 10 M", dict(
         training_states="closed_loop", hidden_sizes=(256, 256), input_transform="sqrt",
         n_samples=10 * M)),
     "mixed_mlp256_sqrt_10M": ("mixed, MLP 256-256, sqrt, 10 M", dict(
         training_states="mixed", hidden_sizes=(256, 256), input_transform="sqrt",
         n_samples=10 * M)),
-    "closed_loop_cnn_2M": ("closed loop, CNN", dict(
-        training_states="closed_loop", architecture="cnn", n_samples=2 * M)),
 }
 
 
@@ -120,7 +120,8 @@ def main(argv=None):
     if unknown:
         ap.error(f"--variants: unknown {unknown}; known: {list(VARIANTS)}")
     results = json.loads(args.results.read_text()) if args.results.is_file() else {}
-    env = EnvParams()
+    env = EnvParams()  # the DM scale resolved to its number, as wavefront-rl compare trains
+    env = env.replace(action_scale_nm=env.resolved_action_scale_nm)
     for name in names:
         if name in results and not args.retrain and results[name]["quick"] == args.quick:
             print(f"{name}: cached", flush=True)

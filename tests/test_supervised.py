@@ -1,5 +1,6 @@
 """The supervised-regression baseline: it learns, it runs in closed loop, it round-trips."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -19,17 +20,23 @@ P3 = EnvParams(n_modes=3, n_actuators=3, rms_nm=60.0)
 LEGACY = Path(__file__).resolve().parents[1] / "docs" / "baselines_reference" / "supervised_mlp"
 
 
+def _small(**fields):
+    """100 batches of 256 for the agent's 64-64 actor on intensities (the defaults before
+    training_states existed), trained on ``fields["training_states"]``."""
+    return SupervisedConfig(n_samples=25_600, batch_size=256, hidden_sizes=(64, 64),
+                            input_transform="none", **fields)
+
+
 @pytest.fixture(scope="module")
 def mlp():
-    # 100 batches of 256, about 4 s of CPU: measured SR 0.997 after the episode
-    return train_supervised(P3, SupervisedConfig(n_samples=25_600, batch_size=256,
-                                                 training_states="first_step"))
+    # about 4 s of CPU: measured SR 0.997 after the episode
+    return train_supervised(P3, _small(training_states="first_step"))
 
 
 @pytest.fixture(scope="module")
 def closed_loop():
-    # the same samples on the states of its own closed loop: about 6 s of CPU
-    return train_supervised(P3, SupervisedConfig(n_samples=25_600, batch_size=256))
+    # the same network and samples on the states of its own closed loop: about 6 s of CPU
+    return train_supervised(P3, _small(training_states="closed_loop"))
 
 
 def _bench(est):
@@ -50,13 +57,24 @@ def test_mlp_corrects_in_closed_loop(mlp):
 
 
 def test_closed_loop_states_beat_first_step_training(mlp, closed_loop):
-    assert closed_loop.config.training_states == "closed_loop"  # the default
     first, closed = _bench(mlp), _bench(closed_loop)
     # measured on the benchmark: residual 4.16 nm (SR 0.9972) trained on first-step images,
     # 0.82 nm (SR 0.9999) on its own closed-loop states; the first step itself is no better
     assert float(closed["bench_residual_rms_nm"]) < float(first["bench_residual_rms_nm"]) / 2.5
     assert float(closed["bench_strehl_mean"]) > 0.999 > float(first["bench_strehl_mean"])
     assert float(closed["bench_strehl_per_step"][1]) < float(first["bench_strehl_per_step"][1])
+
+
+def test_defaults_train_on_the_closed_loop_and_correct(mlp):
+    # the defaults (mixed states, 256-256, sqrt input) on the same 25,600 samples; measured
+    # SR MEASURED_DEFAULT
+    cfg = SupervisedConfig(n_samples=25_600, batch_size=256)
+    assert (cfg.training_states, cfg.hidden_sizes, cfg.input_transform, cfg.loss) == (
+        "mixed", (256, 256), "sqrt", "mse")
+    est = train_supervised(P3, cfg)
+    m, first = _bench(est), _bench(mlp)
+    assert float(m["bench_residual_rms_nm"]) < float(first["bench_residual_rms_nm"]) / 2
+    assert float(m["bench_strehl_mean"]) > 0.999
 
 
 def _rms(x):
@@ -66,8 +84,9 @@ def _rms(x):
 def test_training_states_and_their_labels(mlp):
     key = jax.random.PRNGKey(3)
     batch_states = jax.jit(_batch_states, static_argnums=(0, 1))
-    first = SupervisedConfig(batch_size=256, training_states="first_step")
-    scaled = SupervisedConfig(batch_size=256, training_states="scaled")
+    # configurations of the fixture's network (its width and input), only the states differ
+    states = lambda t, b=256: dataclasses.replace(mlp.config, batch_size=b, training_states=t)
+    first, scaled = states("first_step"), states("scaled")
     img0, t0 = batch_states(first, P3, key, mlp.params)
     img1, t1 = batch_states(scaled, P3, key, mlp.params)
     assert img0.shape == img1.shape == (256, 2, 16, 16) and t0.shape == t1.shape == (256, 3)
@@ -77,16 +96,18 @@ def test_training_states_and_their_labels(mlp):
     cos = np.sum(np.asarray(t0) * np.asarray(t1), -1) / (_rms(t0) * _rms(t1) + 1e-12)
     assert np.all(cos[ratio > 1e-3] > 0.999)
     # the closed loop of a trained network: 4 steps of 64 screens, residuals falling each step
-    cfg = SupervisedConfig(batch_size=256, training_states="closed_loop")
-    img, t = batch_states(cfg, P3, key, mlp.params)
+    img, t = batch_states(states("closed_loop"), P3, key, mlp.params)
     per_step = _rms(np.asarray(t).reshape(4, 64, 3)).mean(axis=1)
     assert np.all(np.diff(per_step) < 0) and per_step[-1] < per_step[0] / 5
     # the states are consistent with their labels: the largest residuals make the dimmest cores
     peak = np.asarray(img)[:, 0].max(axis=(-1, -2))
     assert np.corrcoef(peak, _rms(t))[0, 1] < -0.5
     # a batch that is not whole episodes: a random subset of ceil(250 / 4) = 63 episodes
-    img, t = batch_states(SupervisedConfig(batch_size=250), P3, key, mlp.params)
+    img, t = batch_states(states("closed_loop", 250), P3, key, mlp.params)
     assert img.shape == (250, 2, 16, 16) and t.shape == (250, 3)
+    # "mixed": 125 closed-loop states then 126 scaled ones
+    img, t = batch_states(states("mixed", 251), P3, key, mlp.params)
+    assert img.shape == (251, 2, 16, 16) and t.shape == (251, 3)
 
 
 @pytest.mark.slow  # 15-40 s of compilation on 2 cores; make test-all and CI run it
@@ -144,7 +165,7 @@ def test_load_rejects_missing_or_mismatched(mlp, tmp_path):
     ("architecture", "resnet"), ("hidden_sizes", ()), ("hidden_sizes", (64, 0)),
     ("n_samples", 0), ("n_samples", 2.5), ("batch_size", 0), ("learning_rate", -1e-3),
     ("learning_rate", float("nan")), ("seed", -1), ("input_transform", "log"),
-    ("training_states", "dagger"), ("training_states", None),
+    ("training_states", "dagger"), ("training_states", None), ("loss", "l1"),
 ])
 def test_bad_config_raises(field, value):
     with pytest.raises(ValueError, match=f"^{field} must be"):

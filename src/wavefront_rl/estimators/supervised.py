@@ -10,9 +10,10 @@ the environment's SNR), fresh pairs every batch, generated inside one jit-compil
 is subtracted from the previous command at every step.
 
 Which pupils it learns from is :attr:`SupervisedConfig.training_states`. By default
-(``"closed_loop"``) every batch is the states of whole episodes of the network's own closed loop
-with its current parameters (DAgger without a stored data set): the partly corrected pupils
-that it meets after the first step, in the proportions it meets them. Trained on first-step
+(``"mixed"``) half of every batch is the states of whole episodes of the network's own closed
+loop with its current parameters (DAgger without a stored data set): the partly corrected pupils
+that it meets after the first step, in the proportions it meets them; the other half is screens
+partly corrected by a random fraction of themselves. Trained on first-step
 images only (``"first_step"``, the screens with a zero DM command, how this baseline was first
 built) the network never sees a small residual and stops at SR 0.78 on the reference benchmark;
 ``docs/supervised_closed_loop.md`` has the measurements.
@@ -74,7 +75,9 @@ class SupervisedConfig:
         convolutions of 16 and 32 channels, each with stride 2 (16x16 -> 8x8 -> 4x4 pixels), a
         64-unit dense layer, ReLU throughout, flax's default (LeCun-normal) init (:class:`CNN`).
     hidden_sizes : tuple of int
-        Hidden widths of the ``"mlp"`` (the actor's ``(64, 64)``); unused by ``"cnn"``.
+        Hidden widths of the ``"mlp"``; unused by ``"cnn"``. Default ``(256, 256)``; the agent's
+        actor is ``(64, 64)``, which reaches SR 0.9917 where ``(256, 256)`` reaches 0.9932 (2 M
+        closed-loop samples, sqrt input, ``docs/supervised_closed_loop.md``).
     n_samples : int
         Environment samples (labelled image pairs) to train on; rounded *up* to a whole number
         of batches, ``ceil(n_samples / batch_size)``. Default 10 000 000, the RL reference
@@ -87,11 +90,12 @@ class SupervisedConfig:
         Seeds the initial parameters and every sample; the same seed gives the same network.
     input_transform : {"none", "sqrt"}
         ``"sqrt"`` feeds ``sqrt(max(I, 0))`` instead of the intensities ``I``, which compresses
-        the dynamic range between the core and the faint wings of the images.
-    training_states : {"closed_loop", "scaled", "first_step", "mixed"}
+        the dynamic range between the core and the faint wings of the images. Default
+        ``"sqrt"`` (measured: SR 0.9932 against 0.9900 with ``"none"``, same training).
+    training_states : {"mixed", "closed_loop", "scaled", "first_step"}
         The pupils whose images the network learns to read; the label is always the true
         residual (aberration plus DM) on the controllable modes, in action units.
-        ``"closed_loop"`` (default, DAgger on the network's own policy): every batch runs
+        ``"closed_loop"`` (DAgger on the network's own policy): every batch runs
         ``ceil(batch_size / episode_length)`` fresh screens through a whole episode of the
         closed loop with the *current* parameters (no gradient through the rollout) and trains
         on the ``batch_size`` states of it (a random subset when the division is not exact), so
@@ -101,8 +105,10 @@ class SupervisedConfig:
         the DM range; the uncontrolled modes keep their value): residuals of every size from 0
         up to the screen's. ``"first_step"``: the screens with a zero DM command only, the
         reset state (how every network was trained before this option existed; SR 0.78 on the
-        reference benchmark, ``docs/supervised_closed_loop.md``). ``"mixed"``: half of every
-        batch ``"closed_loop"``, the other half ``"scaled"``.
+        reference benchmark, ``docs/supervised_closed_loop.md``). ``"mixed"`` (default): half of
+        every batch ``"closed_loop"``, the other half ``"scaled"``: the closed loop's states and
+        the small residuals of every shape that ``"scaled"`` adds (measured on the reference
+        case, 10 M samples: SR 0.9987, residual 2.8 nm; ``docs/supervised_closed_loop.md``).
     loss : {"mse", "relative"}
         ``"mse"``: the mean squared error of the residual in action units. ``"relative"``: each
         sample's squared error divided by its residual's squared norm plus
@@ -112,13 +118,13 @@ class SupervisedConfig:
     """
 
     architecture: str = "mlp"
-    hidden_sizes: tuple[int, ...] = (64, 64)
+    hidden_sizes: tuple[int, ...] = (256, 256)
     n_samples: int = 10_000_000
     batch_size: int = 1024
     learning_rate: float = 1e-3
     seed: int = 0
-    input_transform: str = "none"
-    training_states: str = "closed_loop"
+    input_transform: str = "sqrt"
+    training_states: str = "mixed"
     loss: str = "mse"
 
     def __post_init__(self):
