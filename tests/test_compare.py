@@ -64,7 +64,7 @@ def test_compare_trains_again_a_cached_network_of_the_old_training(tmp_path, mon
         pass
 
     def train(env, config, progress=False):
-        assert config.training_states == "closed_loop" and config.n_samples == 1024
+        assert config.training_states == "mixed" and config.n_samples == 1024  # the default
         raise Trained
 
     monkeypatch.setattr("wavefront_rl.estimators.supervised.train_supervised", train)

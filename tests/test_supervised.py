@@ -67,7 +67,7 @@ def test_closed_loop_states_beat_first_step_training(mlp, closed_loop):
 
 def test_defaults_train_on_the_closed_loop_and_correct(mlp):
     # the defaults (mixed states, 256-256, sqrt input) on the same 25,600 samples; measured
-    # SR MEASURED_DEFAULT
+    # SR 0.99985, residual 0.89 nm against the first-step fixture's 4.16 nm (about 15 s)
     cfg = SupervisedConfig(n_samples=25_600, batch_size=256)
     assert (cfg.training_states, cfg.hidden_sizes, cfg.input_transform, cfg.loss) == (
         "mixed", (256, 256), "sqrt", "mse")
