@@ -1,16 +1,22 @@
 """A supervised-regression baseline: a network trained to read Zernike coefficients off the images.
 
-The network maps the two images of an *uncorrected* pupil (in focus and defocused, in units of
-the unaberrated in-focus peak) to the controllable Zernike coefficients of its aberration. It is
-trained by mean squared error on labelled pairs drawn from the sampler the RL agent trains on
-(:func:`~wavefront_rl.env.core.sample_screen`, then the noisy observation of the reset state at
+The network maps the two images of a pupil (in focus and defocused, in units of the unaberrated
+in-focus peak) to the residual wavefront (aberration plus DM) on the controllable Zernike modes,
+in action units. It is trained by mean squared error on labelled pairs drawn from the sampler the
+RL agent trains on (:func:`~wavefront_rl.env.core.sample_screen`, then the noisy observation at
 the environment's SNR), fresh pairs every batch, generated inside one jit-compiled
-``lax.scan``; no data set is stored. Training covers the *first step only*: sampled screens
-seen with a zero DM command. In closed loop
+``lax.scan``; no data set is stored. In closed loop
 (:func:`~wavefront_rl.estimators.closed_loop.closed_loop_policy`) the estimate of the residual
-is subtracted from the previous command at every step. Later steps show the network a residual
-pupil (aberration plus DM), which is the same kind of input, only smaller than the screens it
-was trained on and with the uncontrolled modes unchanged.
+is subtracted from the previous command at every step.
+
+Which pupils it learns from is :attr:`SupervisedConfig.training_states`. By default
+(``"mixed"``) half of every batch is the states of whole episodes of the network's own closed
+loop with its current parameters (DAgger without a stored data set): the partly corrected pupils
+that it meets after the first step, in the proportions it meets them; the other half is screens
+partly corrected by a random fraction of themselves. Trained on first-step
+images only (``"first_step"``, the screens with a zero DM command, how this baseline was first
+built) the network never sees a small residual and stops at SR 0.78 on the reference benchmark;
+``docs/supervised_closed_loop.md`` has the measurements.
 
 Typical use::
 
@@ -42,6 +48,15 @@ from .closed_loop import closed_loop_policy, images_from_observation
 
 ARCHITECTURES = ("mlp", "cnn")
 INPUT_TRANSFORMS = ("none", "sqrt")
+#: The states a network trains on (:attr:`SupervisedConfig.training_states`).
+TRAINING_STATES = ("first_step", "scaled", "closed_loop", "mixed")
+#: ``training_states`` of an ``estimator.json`` written before the field existed: such networks
+#: were all trained on first-step images.
+LEGACY_TRAINING_STATES = "first_step"
+LOSSES = ("mse", "relative")
+#: The floor of the ``"relative"`` loss's normalisation, nm RMS: about the Cramer-Rao bound of
+#: the reference case at SNR 100 (1.26 nm), below which no estimate can be asked to be relative.
+RELATIVE_LOSS_FLOOR_NM = 2.0
 #: Points of :attr:`SupervisedEstimator.history` (at most; fewer when there are fewer batches).
 HISTORY_POINTS = 100
 #: Scan segments of a training with ``progress=True`` (one tqdm tick each).
@@ -60,7 +75,9 @@ class SupervisedConfig:
         convolutions of 16 and 32 channels, each with stride 2 (16x16 -> 8x8 -> 4x4 pixels), a
         64-unit dense layer, ReLU throughout, flax's default (LeCun-normal) init (:class:`CNN`).
     hidden_sizes : tuple of int
-        Hidden widths of the ``"mlp"`` (the actor's ``(64, 64)``); unused by ``"cnn"``.
+        Hidden widths of the ``"mlp"``; unused by ``"cnn"``. Default ``(256, 256)``; the agent's
+        actor is ``(64, 64)``, which reaches SR 0.9917 where ``(256, 256)`` reaches 0.9932 (2 M
+        closed-loop samples, sqrt input, ``docs/supervised_closed_loop.md``).
     n_samples : int
         Environment samples (labelled image pairs) to train on; rounded *up* to a whole number
         of batches, ``ceil(n_samples / batch_size)``. Default 10 000 000, the RL reference
@@ -73,16 +90,42 @@ class SupervisedConfig:
         Seeds the initial parameters and every sample; the same seed gives the same network.
     input_transform : {"none", "sqrt"}
         ``"sqrt"`` feeds ``sqrt(max(I, 0))`` instead of the intensities ``I``, which compresses
-        the dynamic range between the core and the faint wings of the images.
+        the dynamic range between the core and the faint wings of the images. Default
+        ``"sqrt"`` (measured: SR 0.9932 against 0.9900 with ``"none"``, same training).
+    training_states : {"mixed", "closed_loop", "scaled", "first_step"}
+        The pupils whose images the network learns to read; the label is always the true
+        residual (aberration plus DM) on the controllable modes, in action units.
+        ``"closed_loop"`` (DAgger on the network's own policy): every batch runs
+        ``ceil(batch_size / episode_length)`` fresh screens through a whole episode of the
+        closed loop with the *current* parameters (no gradient through the rollout) and trains
+        on the ``batch_size`` states of it (a random subset when the division is not exact), so
+        that the network sees the partly corrected pupils it meets in closed loop, in their
+        proportions. ``"scaled"``: each screen is partly corrected by a DM command
+        ``-(1 - u)`` times its controllable part, ``u`` uniform in [0, 1] per sample (clipped to
+        the DM range; the uncontrolled modes keep their value): residuals of every size from 0
+        up to the screen's. ``"first_step"``: the screens with a zero DM command only, the
+        reset state (how every network was trained before this option existed; SR 0.78 on the
+        reference benchmark, ``docs/supervised_closed_loop.md``). ``"mixed"`` (default): half of
+        every batch ``"closed_loop"``, the other half ``"scaled"``: the closed loop's states and
+        the small residuals of every shape that ``"scaled"`` adds (measured on the reference
+        case, 10 M samples: SR 0.9987, residual 2.8 nm; ``docs/supervised_closed_loop.md``).
+    loss : {"mse", "relative"}
+        ``"mse"``: the mean squared error of the residual in action units. ``"relative"``: each
+        sample's squared error divided by its residual's squared norm plus
+        :data:`RELATIVE_LOSS_FLOOR_NM` squared, so that a 10 nm residual counts as much as a
+        100 nm one: what closes the loop is the estimate's *relative* error, the factor by
+        which each step shrinks the residual.
     """
 
     architecture: str = "mlp"
-    hidden_sizes: tuple[int, ...] = (64, 64)
+    hidden_sizes: tuple[int, ...] = (256, 256)
     n_samples: int = 10_000_000
     batch_size: int = 1024
     learning_rate: float = 1e-3
     seed: int = 0
-    input_transform: str = "none"
+    input_transform: str = "sqrt"
+    training_states: str = "mixed"
+    loss: str = "mse"
 
     def __post_init__(self):
         if isinstance(self.hidden_sizes, list):  # as read back from JSON
@@ -104,6 +147,9 @@ class SupervisedConfig:
                 "an integer in [0, 2**31)", self.seed)
         require(self.input_transform in INPUT_TRANSFORMS, "input_transform",
                 f"one of {INPUT_TRANSFORMS}", self.input_transform)
+        require(self.training_states in TRAINING_STATES, "training_states",
+                f"one of {TRAINING_STATES}", self.training_states)
+        require(self.loss in LOSSES, "loss", f"one of {LOSSES}", self.loss)
 
     @property
     def n_batches(self) -> int:
@@ -144,26 +190,81 @@ def _init_params(config: SupervisedConfig, env_params: EnvParams, key):
     return _network(config, env_params.n_actuators).init(key, x)["params"]
 
 
+def _observe_images(key, aberration_nm, action, env_params: EnvParams):
+    """Noisy images ``(n, 2, M, M)`` (peak units) of the pupils ``aberration + DM(action)``,
+    ``action`` already clipped: what the closed loop's estimator reads."""
+    obs, _ = core.observe(key, aberration_nm, action, env_params)
+    return images_from_observation(obs, env_params)
+
+
+def _batch_states(config: SupervisedConfig, env_params: EnvParams, key, params):
+    """``(images, target)`` of one batch: ``(batch, 2, M, M)`` and ``(batch, n_actuators)``,
+    the target being the residual on the controllable modes in action units."""
+    n_act, batch = env_params.n_actuators, config.batch_size
+    scale = jnp.float32(env_params.resolved_action_scale_nm)
+    if config.training_states == "mixed":
+        half = batch // 2
+        parts = [_batch_states(dataclasses.replace(config, batch_size=b, training_states=t),
+                               env_params, jax.random.fold_in(key, j), params)
+                 for j, (b, t) in enumerate(((half, "closed_loop"), (batch - half, "scaled")))
+                 if b > 0]
+        return tuple(jnp.concatenate(x) for x in zip(*parts))
+    k_screen, k_noise = jax.random.split(key)  # those of first-step training before the option
+    k_other = jax.random.fold_in(key, 1)
+    if config.training_states == "first_step":
+        screens = core.sample_screen(k_screen, env_params, (batch,))
+        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(
+            jax.random.split(k_noise, batch), screens)
+        return images_from_observation(obs, env_params), screens[:, :n_act] / scale
+    if config.training_states == "scaled":
+        screens = core.sample_screen(k_screen, env_params, (batch,))
+        u = jax.random.uniform(k_other, (batch, 1), jnp.float32)
+        action = jnp.clip(-(1.0 - u) * screens[:, :n_act] / scale, -1.0, 1.0)
+        images = _observe_images(k_noise, screens, action, env_params)
+        return images, screens[:, :n_act] / scale + action
+    # "closed_loop": whole episodes of the current network, every state before each action
+    length = int(env_params.episode_length)
+    n_screens = -(-batch // length)
+    screens = core.sample_screen(k_screen, env_params, (n_screens,))
+    params = jax.lax.stop_gradient(params)
+
+    def one_step(action, k):
+        images = _observe_images(k, screens, action, env_params)
+        target = screens[:, :n_act] / scale + action
+        new = jnp.clip(action - _forward(config, n_act, params, images), -1.0, 1.0)
+        return new, (images, target)
+
+    zero = jnp.zeros((n_screens, n_act), jnp.float32)
+    _, (images, target) = jax.lax.scan(one_step, zero, jax.random.split(k_noise, length))
+    images = images.reshape((-1,) + images.shape[2:])
+    target = target.reshape((-1, n_act))
+    if length * n_screens != batch:  # a random subset of the states
+        keep = jax.random.permutation(k_other, length * n_screens)[:batch]
+        images, target = images[keep], target[keep]
+    return images, target
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _train_segment(env_params: EnvParams, config: SupervisedConfig, key, params, opt_state,
                    batch_indices):
     """Gradient steps on batches ``batch_indices``: ``(params, opt_state, losses)``."""
-    n_act, batch = env_params.n_actuators, config.batch_size
-    scale = jnp.float32(env_params.resolved_action_scale_nm)
+    n_act = env_params.n_actuators
     tx = _optimizer(config)
 
     def one_batch(carry, i):
         params, opt_state = carry
         # keyed by the batch index, so that splitting the scan into segments changes nothing
-        k_screen, k_noise = jax.random.split(jax.random.fold_in(key, i))
-        screens = core.sample_screen(k_screen, env_params, (batch,))
-        obs, _, _ = jax.vmap(lambda k, c: core.reset_to(k, c, env_params))(
-            jax.random.split(k_noise, batch), screens)
-        images = images_from_observation(obs, env_params)
-        target = screens[:, :n_act] / scale  # what the DM can correct, in action units
+        images, target = _batch_states(config, env_params, jax.random.fold_in(key, i), params)
+
+        if config.loss == "relative":
+            floor = RELATIVE_LOSS_FLOOR_NM / env_params.resolved_action_scale_nm
+            weight = 1.0 / (jnp.sum(target * target, -1, keepdims=True) + jnp.float32(floor) ** 2)
+            weight = weight / jnp.mean(weight)  # the same mean step size as "mse"
+        else:
+            weight = jnp.float32(1.0)
 
         def loss_fn(p):
-            return optax.squared_error(_forward(config, n_act, p, images), target).mean()
+            return (weight * optax.squared_error(_forward(config, n_act, p, images), target)).mean()
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, opt_state = tx.update(grads, opt_state, params)
@@ -271,7 +372,9 @@ class SupervisedEstimator:
                 "a directory holding params.msgpack and estimator.json", str(d))
         try:
             meta = json.loads(meta_path.read_text())
-            config = SupervisedConfig(**meta["config"])
+            # written before training_states existed: trained on first-step images
+            config = SupervisedConfig(**{"training_states": LEGACY_TRAINING_STATES,
+                                         **meta["config"]})
             env_params = EnvParams(**meta["env_params"])
             params = flax.serialization.msgpack_restore(params_path.read_bytes())
             n_samples, history = meta["n_samples"], meta["history"]
