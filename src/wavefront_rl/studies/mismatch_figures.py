@@ -15,6 +15,7 @@ from typing import Optional
 
 #: How each contender is named in the figures and tables.
 LABELS = {"pd": "phase diversity (nominal model)", "pd_myopic": "myopic phase diversity",
+          "supervised": "supervised (nominal, closed-loop states)",
           "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)"}
 
 

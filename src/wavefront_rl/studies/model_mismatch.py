@@ -60,6 +60,10 @@ REALISTIC = Mismatch(defocus_error=0.05, pixels_per_lambda_over_d=2.05, axis_off
 #: the paper's PPO reference and the NAF agent trained for 1 M steps (0.9904 on the benchmark).
 AGENT_RUNS = {"ppo": "reference", "naf": "agents/naf_1M"}
 
+#: The supervised network trained on the model's closed-loop states (0.9987 on the benchmark,
+#: docs/supervised_closed_loop.md), relative to the repository's root.
+SUPERVISED_NETWORK = "docs/supervised_closed_loop_reference/supervised_mlp"
+
 #: Fine-tuning budgets of the issue, bench frames.
 FRAME_BUDGETS = (1_000, 10_000, 35_500, 100_000)
 
@@ -111,7 +115,8 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
     PPO reference and NAF agents (:data:`AGENT_RUNS`) and
     phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
-    with ``myopic`` also myopic phase diversity."""
+    with ``myopic`` also myopic phase diversity; the supervised network of
+    :data:`SUPERVISED_NETWORK` where the repository holding ``results`` has it."""
     from ..estimators import MyopicConfig, MyopicPhaseDiversity, PhaseDiversity, PhaseDiversityConfig
     from ..runs.policy import load_policies
 
@@ -126,6 +131,12 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     if myopic:
         act = MyopicPhaseDiversity(nominal, MyopicConfig(config)).policy()
         out["pd_myopic"] = (_stateless(act), [None], nominal)
+    network = Path(results).parent / SUPERVISED_NETWORK
+    if network.is_dir():  # the supervised network trained on the model's closed loop
+        from ..estimators import SupervisedEstimator
+
+        act = SupervisedEstimator.load(network).policy(nominal)
+        out["supervised"] = (_stateless(act), [None], nominal)
     return out
 
 
