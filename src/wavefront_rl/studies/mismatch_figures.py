@@ -156,7 +156,7 @@ def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
         ax.set_ylim(max(0.0, ax.get_ylim()[0]), 1.0)
         ax.set_title(f"{pert} {json.loads(mag) if mag != 'null' else ''}", fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="center right")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)
