@@ -144,6 +144,7 @@ def _fake_run(root: Path, name: str, values) -> None:
     lines += [f"{u + 1},{s},{(u + 1) * step},1.0,{v}" for u, v in enumerate(values) for s in (0, 1)]
     (run / "metrics.csv").write_text("\n".join(lines) + "\n")
     summary = json.loads((FIXTURE / "reference" / "summary.json").read_text())
+    summary["updates"] = len(values)  # consistent with its metrics.csv, as a real run's
     summary["final_benchmark_strehl_per_seed"] = {s: {"bench_strehl_mean": values[-1]} for s in "01"}
     summary["final_benchmark_strehl_across_seeds"] = {k: values[-1] for k in ("mean", "median", "p25", "p75")}
     (run / "summary.json").write_text(json.dumps(summary))

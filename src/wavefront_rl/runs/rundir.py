@@ -289,8 +289,9 @@ def make_output_dir(path) -> Path:
 
 def run_damage(run_dir) -> Optional[str]:
     """What is wrong with a finished run's files, or ``None``: ``metrics.csv`` cross-checked
-    against ``summary.json`` (every update of every seed up to the summary's, the final values
-    the summary records) and the seeds of ``config.toml``. A run without a summary (still
+    against ``summary.json`` (its last update is the summary's, with a row of every seed there
+    holding the final values the summary records) and the seeds of ``config.toml``. (A run's
+    rows may be thinned, as in a test fixture; a file cut short is not.) A run without a summary (still
     training) is not judged."""
     run_dir = Path(run_dir)
     summary = read_summary(run_dir)
@@ -308,9 +309,10 @@ def run_damage(run_dir) -> Optional[str]:
     if not rows:
         return f"metrics.csv has no rows, but summary.json records {updates} updates"
     last = max(int(r["update"]) for r in rows)
-    if last != updates or len(rows) != updates * len(seeds):
-        return (f"metrics.csv has {len(rows)} rows up to update {last}; summary.json records "
-                f"{updates} updates of {len(seeds)} seed(s)")
+    at_last = {int(r["seed"]) for r in rows if int(r["update"]) == last}
+    if last != updates or at_last != set(seeds):
+        return (f"metrics.csv has {len(rows)} rows up to update {last} (seeds {sorted(at_last)} "
+                f"there); summary.json records {updates} updates of seeds {sorted(seeds)}")
     row_seeds = sorted({int(r["seed"]) for r in rows})
     if row_seeds != sorted(seeds):
         return f"metrics.csv holds seeds {row_seeds}, config.toml {sorted(config_seeds)}"
