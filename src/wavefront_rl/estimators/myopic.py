@@ -29,9 +29,8 @@ from ..env.params import EnvParams
 from ..optics.mft import pupil_coordinates
 from ..optics.mismatch import _nominal_diversity_phase
 from ..optics.instrument import pupil_phase
-from .closed_loop import closed_loop_policy
-from .phase_diversity import (_UNIT_NM, PhaseDiversityConfig, fit_phase_diversity, minimize,
-                              nll_of_model, validate_images)
+from .phase_diversity import (_UNIT_NM, PhaseDiversity, PhaseDiversityConfig, fit_phase_diversity,
+                              minimize, nll_of_model)
 
 #: The instrument parameters fitted with the coefficients, in the order of ``theta``.
 INSTRUMENT_PARAMETERS = ("defocus_error", "log_sampling_ratio", "background")
@@ -98,28 +97,14 @@ def fit_myopic(images_peak, params: EnvParams, config: MyopicConfig = MyopicConf
     return jax.vmap(one)(images_peak, x0)
 
 
-class MyopicPhaseDiversity:
+class MyopicPhaseDiversity(PhaseDiversity):
     """Myopic phase diversity as an estimator (see the module docstring); :meth:`policy`
     closes the loop. Learns nothing from the environment (0 samples)."""
 
     name = "pd_myopic"
-    n_samples = 0
 
     def __init__(self, env_params: EnvParams, config: MyopicConfig = MyopicConfig()):
-        self.env_params = env_params
-        self.config = config
-        self._fit = jax.jit(self._estimate)
+        super().__init__(env_params, config)
 
     def _estimate(self, images_peak):
         return fit_myopic(images_peak, self.env_params, self.config)[0]
-
-    def estimate_residual_nm(self, images_peak):
-        """``(n, 2, M, M)`` peak-unit images to ``(n, n_actuators)`` nm (traceable)."""
-        if isinstance(images_peak, jax.core.Tracer):
-            return self._estimate(images_peak)
-        validate_images(images_peak, self.env_params)
-        return self._fit(jnp.asarray(images_peak, jnp.float32))
-
-    def policy(self, env_params: EnvParams | None = None):
-        """``act(obs) -> action`` in closed loop (:func:`closed_loop_policy`)."""
-        return closed_loop_policy(self._estimate, env_params or self.env_params)
