@@ -3,6 +3,8 @@ the NAF agent fine-tuned on chosen benches with bench-frame budgets, against tra
 scratch with the same budgets.
 
     python scripts/model_mismatch_study.py zero_shot --screens 50 --pd-starts 4
+    python scripts/model_mismatch_study.py zero_shot --only supervised --screens 50
+    python scripts/model_mismatch_study.py contender pd_myopic --bench defocus_error=0.1 --bench sampling=2.1
     python scripts/model_mismatch_study.py finetune --bench defocus_error=0.1 --frames 1000,10000,35500
 
 Results are written to results/model_mismatch/ (JSON, appended as each case finishes).
@@ -30,7 +32,9 @@ def _bench_arg(text: str):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("stage", choices=("zero_shot", "finetune"))
+    ap.add_argument("stage", choices=("zero_shot", "contender", "finetune"))
+    ap.add_argument("contender", nargs="?", help="contender of the 'contender' stage (pd_myopic, ...)")
+    ap.add_argument("--only", help="zero_shot: evaluate only this contender, keep the others' cases")
     ap.add_argument("--screens", type=int, default=50)
     ap.add_argument("--pd-starts", type=int, default=4)
     ap.add_argument("--bench", action="append", default=[], help="NAME=MAGNITUDE (finetune)")
@@ -41,7 +45,11 @@ def main():
     args = ap.parse_args()
     t = time.perf_counter()
     if args.stage == "zero_shot":
-        mm.zero_shot(RESULTS, OUT, pd_starts=args.pd_starts, n_screens=args.screens)
+        mm.zero_shot(RESULTS, OUT, pd_starts=args.pd_starts, n_screens=args.screens,
+                     only=(args.only,) if args.only else None)
+    elif args.stage == "contender":
+        mm.zero_shot_on(RESULTS, OUT, args.contender, [_bench_arg(b) for b in args.bench],
+                        args.pd_starts, args.screens)
     else:
         mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
                           [int(f) for f in args.frames.split(",")], args.screens, args.seed,

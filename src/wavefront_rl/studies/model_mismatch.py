@@ -290,3 +290,30 @@ def analyse(sweep: Sweep, output, quick: bool) -> None:
         return
     zero_shot(results, where, pd_starts=4, n_screens=50)
     finetune_study(results, where, FINETUNE_BENCHES, FRAME_BUDGETS[:3], n_screens=50)
+
+
+def zero_shot_on(results: Path, output: Path, contender: str, benches, pd_starts: int = 4,
+                 n_screens: Optional[int] = None, progress: bool = True) -> list:
+    """One contender (e.g. ``"pd_myopic"``, slow) on chosen benches ``(perturbation, magnitude)``
+    only, its cases appended to ``output/zero_shot.json`` (re-read before each write)."""
+    from ..runs.policy import evaluation_params
+
+    found = contenders(Path(results), pd_starts, myopic=contender == "pd_myopic")
+    act, params_list, nominal = found[contender]
+    screens = benchmark_screens(nominal)[:n_screens]
+    noise_key = benchmark_keys()[1]
+    path = Path(output) / "zero_shot.json"
+    cases = []
+    for perturbation, magnitude in benches:
+        env = nominal if perturbation == "nominal" else bench(nominal, perturbation, magnitude)
+        t = time.perf_counter()
+        r = evaluate(act, params_list, evaluation_params(env, nominal), screens, noise_key)
+        r.update(perturbation=perturbation, magnitude=magnitude, contender=contender,
+                 wall_s=time.perf_counter() - t)
+        data = json.loads(path.read_text()) if path.is_file() else {"cases": []}
+        data["cases"].append(r)
+        path.write_text(json.dumps(data, indent=1))
+        cases.append(r)
+        if progress:
+            print(f"{perturbation} {magnitude}: {contender} SR {r['strehl_mean']:.4f}", flush=True)
+    return cases
