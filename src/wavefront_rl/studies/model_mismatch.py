@@ -303,6 +303,7 @@ def zero_shot_on(results: Path, output: Path, contender: str, benches, pd_starts
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
     path = Path(output) / "zero_shot.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     cases = []
     for perturbation, magnitude in benches:
         env = nominal if perturbation == "nominal" else bench(nominal, perturbation, magnitude)
