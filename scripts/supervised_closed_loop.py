@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from wavefront_rl.env.benchmark import benchmark_metrics
 from wavefront_rl.env.params import EnvParams
