@@ -133,9 +133,7 @@ class BenchEnv(gym.Env):
     def step(self, action):
         if self._t is None:
             raise RuntimeError("call reset() before step()")
-        a = core.validate_action(action, self.params)
-        if a.shape != (self.params.n_actuators,):
-            raise ValueError(f"action must have shape ({self.params.n_actuators},), got {a.shape}")
+        a = core.validate_command(action, self.params)
         self._t += 1
         obs, info = self._observe(layout.command_nm(a, self.params), a)
         truncated = self._t >= self.params.episode_length

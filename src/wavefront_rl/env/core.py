@@ -323,6 +323,15 @@ def validate_action(action, params: EnvParams) -> np.ndarray:
     return a
 
 
+def validate_command(action, params: EnvParams, name: str = "action") -> np.ndarray:
+    """:func:`validate_action` of one command, which must be exactly ``(n_actuators,)``
+    (``ValueError`` naming ``name`` otherwise)."""
+    a = validate_action(action, params)
+    if a.shape != (params.n_actuators,):
+        raise ValueError(f"{name} must have shape ({params.n_actuators},), got {a.shape}")
+    return a
+
+
 def host_observation(in_focus, diversity, previous_command, params: EnvParams) -> np.ndarray:
     """The observation vector, on the host, from two images and the previous DM command.
 
@@ -348,9 +357,7 @@ def host_observation(in_focus, diversity, previous_command, params: EnvParams) -
             raise ValueError(f"{name} must have shape ({m}, {m}), got {img.shape}")
         if not np.all(np.isfinite(img)):
             raise ValueError(f"{name} must be finite")
-    prev = validate_action(previous_command, params)
-    if prev.shape != (params.n_actuators,):
-        raise ValueError(f"previous_command must have shape ({params.n_actuators},), got {prev.shape}")
+    prev = validate_command(previous_command, params, "previous_command")
     return np.concatenate([imgs[0].ravel(), imgs[1].ravel(), np.clip(prev, -1, 1)])
 
 

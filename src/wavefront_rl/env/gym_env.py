@@ -162,9 +162,7 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        a = core.validate_action(action, self.params)
-        if a.shape != (self.params.n_actuators,):
-            raise ValueError(f"action must have shape ({self.params.n_actuators},), got {a.shape}")
+        a = core.validate_command(action, self.params)
         obs, self._state, reward, term, trunc, info = self._fns["step"](self._next_key(), self._state, a)
         self._last_obs = np.asarray(obs)
         return (self._last_obs, float(reward), bool(term), bool(trunc),

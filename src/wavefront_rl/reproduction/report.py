@@ -57,6 +57,7 @@ class Results:
         self.root = Path(root)
         self._runs: dict = {}
         self._analyses: dict = {}
+        self._damage: dict = {}
 
     def run(self, name: str) -> Optional[RunData]:
         if name not in self._runs:
@@ -64,8 +65,12 @@ class Results:
         return self._runs[name]
 
     def need(self, name: str) -> RunData:
-        # a run whose files contradict each other is named as damaged, never scored
-        damage = run_damage(self.root / name) if (self.root / name / "config.toml").is_file() else None
+        # a run whose files contradict each other is named as damaged, never scored (checked
+        # once per run: the claims ask for the same runs many times)
+        if name not in self._damage:
+            run_dir = self.root / name
+            self._damage[name] = run_damage(run_dir) if (run_dir / "config.toml").is_file() else None
+        damage = self._damage[name]
         if damage is not None:
             raise DamagedRun(f"{name} is damaged: {damage}")
         run = self.run(name)

@@ -151,8 +151,6 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
     one), written to ``output/NAME.json``. ``n_screens``: the first screens of the
     benchmark only (all 100 by default); ``myopic``: myopic phase diversity as well; ``only``:
     evaluate only these contenders, keeping the others' cases of an existing file."""
-    from ..runs.policy import evaluation_params
-
     found = contenders(Path(results), pd_starts, myopic=myopic)
     nominal = found["ppo"][2]
     screens = benchmark_screens(nominal)[:n_screens]
@@ -170,19 +168,28 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
             out["cases"] = [c for c in json.loads(path.read_text())["cases"]
                             if c["contender"] not in only]
     for perturbation, magnitude in cases:
-        for name, (act, params_list, trained) in found.items():
-            env = trained if perturbation == "nominal" else bench(trained, perturbation, magnitude)
-            env = evaluation_params(env, trained)
-            t = time.perf_counter()
-            r = evaluate(act, params_list, env, screens, noise_key)
-            r.update(perturbation=perturbation, magnitude=magnitude, contender=name,
-                     wall_s=time.perf_counter() - t)
-            out["cases"].append(r)
-            if progress:
-                print(f"{perturbation} {magnitude}: {name} SR {r['strehl_mean']:.4f} "
-                      f"({r['residual_nm_mean']:.1f} nm, {r['wall_s']:.0f} s)", flush=True)
+        for name, contender in found.items():
+            out["cases"].append(_case(name, contender, perturbation, magnitude, screens,
+                                      noise_key, progress))
             path.write_text(json.dumps(out, indent=1))
     return out
+
+
+def _case(name: str, contender, perturbation: str, magnitude, screens, noise_key,
+          progress: bool) -> dict:
+    """One contender ``(act, params_list, trained env)`` on one bench: its scores and wall time."""
+    from ..runs.policy import evaluation_params
+
+    act, params_list, trained = contender
+    env = trained if perturbation == "nominal" else bench(trained, perturbation, magnitude)
+    t = time.perf_counter()
+    r = evaluate(act, params_list, evaluation_params(env, trained), screens, noise_key)
+    r.update(perturbation=perturbation, magnitude=magnitude, contender=name,
+             wall_s=time.perf_counter() - t)
+    if progress:
+        print(f"{perturbation} {magnitude}: {name} SR {r['strehl_mean']:.4f} "
+              f"({r['residual_nm_mean']:.1f} nm, {r['wall_s']:.0f} s)", flush=True)
+    return r
 
 
 def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
@@ -296,25 +303,18 @@ def zero_shot_on(results: Path, output: Path, contender: str, benches, pd_starts
                  n_screens: Optional[int] = None, progress: bool = True) -> list:
     """One contender (e.g. ``"pd_myopic"``, slow) on chosen benches ``(perturbation, magnitude)``
     only, its cases appended to ``output/zero_shot.json`` (re-read before each write)."""
-    from ..runs.policy import evaluation_params
-
     found = contenders(Path(results), pd_starts, myopic=contender == "pd_myopic")
-    act, params_list, nominal = found[contender]
+    nominal = found[contender][2]
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
     path = Path(output) / "zero_shot.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     cases = []
     for perturbation, magnitude in benches:
-        env = nominal if perturbation == "nominal" else bench(nominal, perturbation, magnitude)
-        t = time.perf_counter()
-        r = evaluate(act, params_list, evaluation_params(env, nominal), screens, noise_key)
-        r.update(perturbation=perturbation, magnitude=magnitude, contender=contender,
-                 wall_s=time.perf_counter() - t)
+        r = _case(contender, found[contender], perturbation, magnitude, screens, noise_key,
+                  progress)
         data = json.loads(path.read_text()) if path.is_file() else {"cases": []}
         data["cases"].append(r)
         path.write_text(json.dumps(data, indent=1))
         cases.append(r)
-        if progress:
-            print(f"{perturbation} {magnitude}: {contender} SR {r['strehl_mean']:.4f}", flush=True)
     return cases
