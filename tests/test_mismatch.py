@@ -186,3 +186,82 @@ def test_config_overrides_and_round_trip():
 def test_estimators_keep_the_nominal_model():
     b = EnvParams().replace(mismatch=Mismatch(defocus_error=0.1))
     assert b.nominal().mismatch is None and b.nominal().instrument is b.instrument
+
+
+# -- a bank of benches (domain randomisation) --------------------------------------------------
+
+BANK = (Mismatch(defocus_error=0.1, obscuration=0.2, dm_gain_rms=0.1, background=0.001,
+                 dark_e=1.0, seed=3),
+        Mismatch(bandwidth=0.1, n_wavelengths=3, axis_offset_px=(0.2, -0.1),
+                 pixels_per_lambda_over_d=2.1, ncpa_rms_nm=20.0, hot_pixel_fraction=0.01))
+
+
+def test_each_bench_of_a_bank_is_that_bench():
+    """Bench k of a bank gives the observations and every info value of that bench alone, noisy
+    (SNR 100, dark current) and after a step (through its mirror's gain errors); the
+    monochromatic bench shares the polychromatic one's three wavelengths, identical ones."""
+    noisy = EnvParams()
+    bank = noisy.replace(mismatch=BANK)
+    key = jax.random.PRNGKey(1)
+    action = np.full((6, noisy.n_actuators), 0.1, np.float32)
+    for k, m in enumerate(BANK):
+        single = noisy.replace(mismatch=m)
+        o1, s1, i1 = core.reset_to(key, SCREENS, single)
+        o2, s2, i2 = core.reset_to(key, SCREENS, bank, bench=k)
+        np.testing.assert_allclose(o2, o1, atol=1e-5)
+        assert np.all(np.asarray(s2.bench) == k) and s1.bench is None
+        step1, step2 = core.step(key, s1, action, single), core.step(key, s2, action, bank)
+        np.testing.assert_allclose(step2[0], step1[0], atol=1e-5)
+        for name in step1[5]:
+            np.testing.assert_allclose(step2[5][name], step1[5][name], atol=1e-5, err_msg=name)
+        assert np.all(np.asarray(step2[1].bench) == k)  # a step keeps the episode's bench
+
+
+def test_reset_draws_every_bench_of_the_bank():
+    from wavefront_rl.optics.mismatch import randomized_benches
+
+    bank = EnvParams().replace(mismatch=randomized_benches(8, seed=2))
+    obs, state = jax.jit(lambda k: core.reset_batch(k, 400, bank))(jax.random.PRNGKey(0))
+    counts = np.bincount(np.asarray(state.bench), minlength=8)
+    assert counts.size == 8 and counts.min() > 20  # uniform: 50 expected each
+    assert np.isfinite(np.asarray(obs)).all()
+
+
+def test_randomized_benches_lie_in_their_ranges_and_are_seeded():
+    from wavefront_rl.optics.mismatch import RANDOMIZATION_RANGES, randomized_benches
+
+    benches = randomized_benches(32, seed=1)
+    assert benches == randomized_benches(32, seed=1) and benches != randomized_benches(32, seed=2)
+    for name, (lo, hi) in RANDOMIZATION_RANGES.items():
+        values = np.ravel([getattr(m, name) for m in benches])
+        assert lo <= values.min() and values.max() <= hi and values.std() > 0, name
+    assert len({m.seed for m in benches}) == 32  # every bench its own realisation
+    with pytest.raises(ValueError, match="n must be an integer in \\[1, 4096\\]"):
+        randomized_benches(0)
+    with pytest.raises(ValueError, match="ranges must be fields of Mismatch"):
+        randomized_benches(4, ranges={"defocus": (0, 1)})
+
+
+def test_bad_banks_get_one_line_messages():
+    with pytest.raises(ValueError, match="mismatch must be a bank of 1 to 4096 benches"):
+        EnvParams(mismatch=[])
+    with pytest.raises(ValueError, match="no None"):
+        EnvParams(mismatch=[Mismatch(), None])
+    two_bands = EnvParams(mismatch=[Mismatch(bandwidth=0.1, n_wavelengths=3),
+                                    Mismatch(bandwidth=0.1, n_wavelengths=5)])
+    with pytest.raises(ValueError, match="share one n_wavelengths"):
+        two_bands.bench_bank
+
+
+def test_a_bank_round_trips_through_toml():
+    import dataclasses
+    import tomllib
+
+    cfg = resolve(read_config_file("quick"))
+    cfg = dataclasses.replace(cfg, env=cfg.env.replace(mismatch=BANK))
+    text = cfg.to_toml()
+    assert text.count("[[env.mismatch]]") == 2
+    again = resolve(tomllib.loads(text))
+    assert again == cfg and again.env.mismatch == BANK
+    with pytest.raises(ConfigError, match="a bank of 2 benches"):
+        resolve(tomllib.loads(text), ["mismatch.defocus_error=0.1"])

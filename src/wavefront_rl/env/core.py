@@ -36,7 +36,8 @@ from flax import struct
 from ..optics.aberrations import sample_aberrations
 from ..optics.instrument import (images_peak_units, normalize_channels, phase_wrapping, strehl_on_axis,
                                  strehl_peak)
-from ..optics.mismatch import bench_dm_command, bench_images, bench_strehl, with_detector_offset
+from ..optics.mismatch import (bank_detector, bank_dm_command, bank_images, bank_strehl, bench_dm_command,
+                              bench_images, bench_strehl, with_detector_offset)
 from ..optics.noise import noisy_images, peak_photons
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
@@ -59,12 +60,16 @@ class EnvState:
     snr : float32 or None
         The episode's SNR when it is drawn per episode (``params.snr_max`` set), else ``None``
         (every episode has ``params.snr``).
+    bench : int32 or None
+        The episode's bench in the bank when ``params.mismatch`` is a bank of benches (domain
+        randomisation), else ``None``.
     """
 
     aberration_nm: jax.Array
     dm_command: jax.Array
     time: jax.Array
     snr: Any = None
+    bench: Any = None
 
 
 def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
@@ -90,24 +95,34 @@ def perfect_action(aberration_nm, params: EnvParams):
     return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
 
 
-def applied_dm_shape_nm(action, params: EnvParams):
+def applied_dm_shape_nm(action, params: EnvParams, bench=None):
     """The mirror's actual shape (nm, all ``n_modes``) for ``action``: :func:`dm_shape_nm`,
-    through the bench's gain and cross-talk errors when it has them (``params.mismatch``)."""
+    through the bench's gain and cross-talk errors when it has them (``params.mismatch``;
+    ``bench``: the bench's index when it is a bank, ``EnvState.bench``)."""
     optics = params.bench_optics
     if optics is not None:
         action = bench_dm_command(optics, action)
+    elif params.bench_bank is not None:
+        action = bank_dm_command(params.bench_bank, _bench_index(bench), action)
     return dm_shape_nm(action, params)
 
 
-def residual_nm(aberration_nm, action, params: EnvParams):
+def _bench_index(bench):
+    if bench is None:
+        raise ValueError("bench: a bank of benches (params.mismatch a tuple) needs the episode's "
+                         "bench index (EnvState.bench)")
+    return bench
+
+
+def residual_nm(aberration_nm, action, params: EnvParams, bench=None):
     """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to
     [-1, 1]), ``d`` the mirror's actual shape (:func:`applied_dm_shape_nm`)."""
-    return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
+    return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params, bench)
 
 
-def residual_rms_nm(aberration_nm, action, params: EnvParams):
+def residual_rms_nm(aberration_nm, action, params: EnvParams, bench=None):
     """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1])."""
-    res = residual_nm(aberration_nm, action, params)
+    res = residual_nm(aberration_nm, action, params, bench)
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
 
 
@@ -123,7 +138,7 @@ def residual_wrapping(aberration_nm, action, params: EnvParams) -> dict:
     return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params))
 
 
-def observe(key, aberration_nm, action, params: EnvParams, snr=None):
+def observe(key, aberration_nm, action, params: EnvParams, snr=None, bench=None):
     """Images of the pupil ``aberration + DM(action)``: ``(obs, strehls)``.
 
     ``action`` must already be clipped. Works for any leading batch shape. ``snr``: the
@@ -135,13 +150,16 @@ def observe(key, aberration_nm, action, params: EnvParams, snr=None):
     * ``strehl_measured``: the same read from the in-focus image *as observed* (noisy, clipped
       to the declared bounds, so at most ``IMAGE_HIGH`` = 3);
     * ``strehl_on_axis``, ``strehl_peak``: the noise-free value under each definition.
+
+    ``bench``: the episode's bench (int array of the batch shape) when ``params.mismatch`` is a
+    bank of benches.
     """
     if snr is None:
         snr = params.snr
     elif params.snr is not None:
         snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
     if params.mismatch is not None:
-        return _observe_bench(key, aberration_nm, action, params, snr)
+        return _observe_bench(key, aberration_nm, action, params, snr, bench)
     clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
@@ -178,25 +196,35 @@ def _strehls(obs, on_axis, peak, params: EnvParams) -> dict:
     }
 
 
-def _observe_bench(key, aberration_nm, action, params: EnvParams, snr):
+def _observe_bench(key, aberration_nm, action, params: EnvParams, snr, bench=None):
     """:func:`observe` on a bench that is not the model (``params.mismatch``, see
-    :mod:`wavefront_rl.optics.mismatch`). The images are the bench's, in the model's units;
-    ``strehl_measured`` is read from them exactly as on the model (what a bench can compute:
-    its calibration errs with the mismatch); ``strehl_on_axis`` is the bench's true Strehl and
-    ``strehl_peak`` the brightest noise-free pixel over that of the bench's flat wavefront."""
-    optics = params.bench_optics
-    wavefront = aberration_nm + applied_dm_shape_nm(action, params)
-    optical = bench_images(optics, wavefront)
-    clean = with_detector_offset(optics, optical)
-    if snr is not None and optics.mismatch.dark_e > 0:  # dark electrons, in peak units
-        clean = clean + jnp.float32(optics.mismatch.dark_e) / peak_photons(snr, params.read_noise_e)
+    :mod:`wavefront_rl.optics.mismatch`), or on bench ``bench`` of a bank. The images are the
+    bench's, in the model's units; ``strehl_measured`` is read from them exactly as on the model
+    (what a bench can compute: its calibration errs with the mismatch); ``strehl_on_axis`` is
+    the bench's true Strehl and ``strehl_peak`` the brightest noise-free pixel over that of the
+    bench's flat wavefront."""
+    wavefront = aberration_nm + applied_dm_shape_nm(action, params, bench)
+    optics, bank = params.bench_optics, params.bench_bank
+    if bank is None:
+        optical = bench_images(optics, wavefront)
+        clean = with_detector_offset(optics, optical)
+        dark_e, flat_peak = optics.mismatch.dark_e, optics.flat_peak
+        true_strehl = bench_strehl(optics, wavefront)
+    else:
+        optical = bank_images(bank, bench, wavefront)
+        clean = optical + bank_detector(bank, bench, "detector_offset")[..., None, :, :]
+        dark_e = bank_detector(bank, bench, "dark_e")[..., None, None, None]
+        flat_peak = bank_detector(bank, bench, "flat_peak")
+        true_strehl = bank_strehl(bank, bench, wavefront)
+    if snr is not None and (bank is not None or dark_e > 0):  # dark electrons, in peak units
+        clean = clean + jnp.float32(dark_e) / peak_photons(snr, params.read_noise_e)
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
     img = jnp.clip(img, IMAGE_LOW * scale, IMAGE_HIGH * scale)
     obs = _observation(img, action)
-    peak = jnp.max(optical[..., 0, :, :], axis=(-2, -1)) / jnp.float32(optics.flat_peak)
-    return obs, _strehls(obs, bench_strehl(optics, wavefront), peak, params)
+    peak = jnp.max(optical[..., 0, :, :], axis=(-2, -1)) / jnp.float32(flat_peak)
+    return obs, _strehls(obs, true_strehl, peak, params)
 
 
 def reward_from_strehl(strehl):
@@ -212,10 +240,12 @@ def sample_screen(key, params: EnvParams, shape: tuple[int, ...] = ()):
     )
 
 
-def reset_to(key, aberration_nm, params: EnvParams, snr=None):
+def reset_to(key, aberration_nm, params: EnvParams, snr=None, bench=None):
     """Start an episode on a given aberration ``(n_modes,)`` nm: ``(obs, state, info)``.
 
     ``snr``: the episode's SNR when ``params.snr_max`` is set (default ``params.snr``).
+    ``bench``: the episode's bench when ``params.mismatch`` is a bank (default: drawn
+    uniformly from ``key``).
     """
     aberration_nm = jnp.asarray(aberration_nm, jnp.float32)
     # The zero DM command goes behind an optimization barrier: compiled as a literal constant,
@@ -226,9 +256,16 @@ def reset_to(key, aberration_nm, params: EnvParams, snr=None):
         jnp.zeros(aberration_nm.shape[:-1] + (params.n_actuators,), jnp.float32))
     if params.snr_max is not None and snr is None:
         snr = jnp.full(aberration_nm.shape[:-1], params.snr, jnp.float32)
-    obs, strehls = observe(key, aberration_nm, zero, params, snr)
-    state = EnvState(aberration_nm, zero, jnp.zeros(aberration_nm.shape[:-1], jnp.int32),
-                     None if params.snr_max is None else jnp.asarray(snr, jnp.float32))
+    batch = aberration_nm.shape[:-1]
+    if params.bench_bank is not None:
+        k = len(params.mismatch)
+        bench = (jax.random.randint(jax.random.fold_in(key, 2), batch, 0, k, jnp.int32)
+                 if bench is None else jnp.broadcast_to(jnp.asarray(bench, jnp.int32), batch))
+    else:
+        bench = None
+    obs, strehls = observe(key, aberration_nm, zero, params, snr, bench)
+    state = EnvState(aberration_nm, zero, jnp.zeros(batch, jnp.int32),
+                     None if params.snr_max is None else jnp.asarray(snr, jnp.float32), bench)
     info = _info(state, strehls, params)
     return obs, state, info
 
@@ -297,8 +334,8 @@ def step(key, state: EnvState, action, params: EnvParams):
     No automatic reset.
     """
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    obs, strehls = observe(key, state.aberration_nm, action, params, state.snr)
-    state = EnvState(state.aberration_nm, action, state.time + 1, state.snr)
+    obs, strehls = observe(key, state.aberration_nm, action, params, state.snr, state.bench)
+    state = EnvState(state.aberration_nm, action, state.time + 1, state.snr, state.bench)
     reward = reward_from_strehl(
         strehls["strehl" if params.reward_strehl == "noise_free" else "strehl_measured"])
     truncated = state.time >= params.episode_length
@@ -308,7 +345,8 @@ def step(key, state: EnvState, action, params: EnvParams):
 
 def _info(state: EnvState, strehls, params: EnvParams) -> dict[str, Any]:
     return {**strehls,
-            "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params)}
+            "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params,
+                                               state.bench)}
 
 
 def validate_action(action, params: EnvParams) -> np.ndarray:

@@ -29,7 +29,7 @@ import numpy as np
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
-from ..optics.mismatch import BenchOptics, Mismatch, as_mismatch, make_bench_optics
+from ..optics.mismatch import BenchBank, BenchOptics, Mismatch, as_mismatch, make_bench_bank, make_bench_optics
 
 REWARD_STREHL = ("measured", "noise_free")
 
@@ -116,6 +116,10 @@ class EnvParams:
         the named ways (diversity error, sampling, pupil, bandwidth, DM errors, NCPA, detector),
         ``info["strehl"]`` is the bench's true Strehl, and ``info["strehl_measured"]`` is read
         from its images in the model's units, as a real bench would (docs/model_mismatch.md).
+        A tuple of them (a list of tables, ``[[env.mismatch]]``) is a *bank*: each episode
+        runs on one bench of it, drawn at reset (``EnvState.bench``), so that an agent trains
+        on all of them at once (domain randomisation, see
+        :func:`~wavefront_rl.optics.mismatch.randomized_benches`).
         Structural: each mismatch is its own compiled program.
     """
 
@@ -137,7 +141,7 @@ class EnvParams:
     normalization: str = "common"
     reward_strehl: str = "measured"
     strehl_definition: str = "on_axis"
-    mismatch: Optional[Mismatch] = None
+    mismatch: Optional[Mismatch | tuple[Mismatch, ...]] = None
 
     def __post_init__(self):
         to_python_scalars(self)
@@ -207,10 +211,17 @@ class EnvParams:
 
     @property
     def bench_optics(self) -> Optional[BenchOptics]:
-        """The cached optics of the bench (``None`` when the bench is the model)."""
-        if self.mismatch is None:
+        """The cached optics of the bench (``None`` when the bench is the model or a bank)."""
+        if not isinstance(self.mismatch, Mismatch):
             return None
         return make_bench_optics(self.instrument, self.mismatch, self.n_actuators)
+
+    @property
+    def bench_bank(self) -> Optional[BenchBank]:
+        """The cached optics of the bank of benches (``None`` unless ``mismatch`` is a bank)."""
+        if not isinstance(self.mismatch, tuple):
+            return None
+        return make_bench_bank(self.instrument, self.mismatch, self.n_actuators)
 
     def nominal(self) -> "EnvParams":
         """The model that this record's bench differs from (itself when it has no mismatch)."""

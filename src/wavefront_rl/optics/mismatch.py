@@ -192,9 +192,22 @@ def _validate(m: Mismatch) -> None:
     require(is_int(m.seed) and 0 <= m.seed < 2**31, "seed", "an integer in [0, 2**31)", m.seed)
 
 
-def as_mismatch(value) -> Optional[Mismatch]:
-    """A :class:`Mismatch` from itself, a dict of its fields (a TOML table) or ``None``;
-    ``ValueError`` naming an unknown field."""
+#: Most benches in a bank (:func:`as_mismatch` with a sequence).
+MAX_BANK = 4096
+
+
+def as_mismatch(value):
+    """A :class:`Mismatch` from itself, a dict of its fields (a TOML table) or ``None``; a
+    *bank* of benches (a tuple of :class:`Mismatch`, each episode on one of them: domain
+    randomisation) from a list or tuple of those (a TOML array of tables). ``ValueError``
+    naming an unknown field or a bad bank."""
+    if isinstance(value, (list, tuple)) and not isinstance(value, Mismatch):
+        require(1 <= len(value) <= MAX_BANK, "mismatch",
+                f"a bank of 1 to {MAX_BANK} benches", f"{len(value)} benches")
+        bank = tuple(as_mismatch(v) for v in value)
+        require(all(isinstance(m, Mismatch) for m in bank), "mismatch",
+                "a bank of Mismatch records or tables of their fields (no None)", value)
+        return bank
     if value is None or isinstance(value, Mismatch):
         return value
     if isinstance(value, dict):
@@ -374,11 +387,39 @@ def _nominal_diversity_phase(inst: Instrument) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 
 
-def _phase(optics: BenchOptics, coeffs_nm):
-    n = optics.aperture.shape[0]
+def _phase(basis_rad_per_nm, n_pupil: int, coeffs_nm):
     c = jnp.asarray(coeffs_nm, jnp.float32)
-    batch = c.shape[:-1]
-    return (c.reshape(-1, optics.n_modes) @ jnp.asarray(optics.basis_rad_per_nm)).reshape(batch + (n, n))
+    basis = jnp.asarray(basis_rad_per_nm)
+    return (c.reshape(-1, basis.shape[0]) @ basis).reshape(c.shape[:-1] + (n_pupil, n_pupil))
+
+
+def _images(aperture, mft, diversity_rad, scales, phase):
+    """Noise-free images ``(..., 2, M, M)`` (intensity, not yet in peak units) of the pupil
+    phase ``(..., N, N)`` rad through one bench's arrays (:class:`BenchOptics`' fields)."""
+    amp = jnp.asarray(aperture)
+    div = jnp.asarray(diversity_rad)
+    out = 0.0
+    for k in range(len(scales)):
+        a = jnp.asarray(mft[k])  # (2, M, N): rows, columns
+        channels = jnp.stack([phase, phase + div], axis=-3) / jnp.float32(scales[k])
+        field = amp * jnp.exp(1j * channels.astype(jnp.complex64))
+        img = jnp.einsum("kn,...nm,lm->...kl", a[0], field, a[1])
+        out = out + jnp.real(img * jnp.conj(img))
+    return out
+
+
+def _strehl(aperture, scales, phase):
+    """The true Strehl ratio ``(...)`` of the phase ``(..., N, N)`` rad through one bench's
+    pupil and band."""
+    amp = jnp.asarray(aperture)
+    total = amp.sum()
+    out = 0.0
+    for k in range(len(scales)):
+        p = phase / jnp.float32(scales[k])
+        re = jnp.sum(amp * jnp.cos(p), axis=(-2, -1)) / total
+        im = jnp.sum(amp * jnp.sin(p), axis=(-2, -1)) / total
+        out = out + re * re + im * im
+    return out / len(scales)
 
 
 def bench_images(optics: BenchOptics, coeffs_nm):
@@ -386,16 +427,8 @@ def bench_images(optics: BenchOptics, coeffs_nm):
     units, of the in-focus wavefront ``coeffs_nm`` (``(..., n_modes)`` nm: aberration plus the
     mirror's actual shape); detector background and hot pixels not included
     (:func:`with_detector_offset`)."""
-    phase = _phase(optics, coeffs_nm)
-    amp = jnp.asarray(optics.aperture)
-    div = jnp.asarray(optics.diversity_rad)
-    out = 0.0
-    for k, s in enumerate(optics.scales):
-        a = jnp.asarray(optics.mft[k])  # (2, M, N): rows, columns
-        channels = jnp.stack([phase, phase + div], axis=-3) / jnp.float32(s)
-        field = amp * jnp.exp(1j * channels.astype(jnp.complex64))
-        img = jnp.einsum("kn,...nm,lm->...kl", a[0], field, a[1])
-        out = out + jnp.real(img * jnp.conj(img))
+    phase = _phase(optics.basis_rad_per_nm, optics.aperture.shape[0], coeffs_nm)
+    out = _images(optics.aperture, optics.mft, optics.diversity_rad, optics.scales, phase)
     return out * jnp.float32(optics.intensity_to_peak / len(optics.scales))
 
 
@@ -407,16 +440,8 @@ def with_detector_offset(optics: BenchOptics, images):
 def bench_strehl(optics: BenchOptics, coeffs_nm):
     """The bench's true Strehl ratio ``(...)`` of the in-focus wavefront ``coeffs_nm``: noise-free,
     on the optical axis, against its own unaberrated pupil, averaged over the band."""
-    phase = _phase(optics, coeffs_nm)
-    amp = jnp.asarray(optics.aperture)
-    total = amp.sum()
-    out = 0.0
-    for s in optics.scales:
-        p = phase / jnp.float32(s)
-        re = jnp.sum(amp * jnp.cos(p), axis=(-2, -1)) / total
-        im = jnp.sum(amp * jnp.sin(p), axis=(-2, -1)) / total
-        out = out + re * re + im * im
-    return out / len(optics.scales)
+    phase = _phase(optics.basis_rad_per_nm, optics.aperture.shape[0], coeffs_nm)
+    return _strehl(optics.aperture, optics.scales, phase)
 
 
 def bench_dm_command(optics: BenchOptics, command):
@@ -426,5 +451,155 @@ def bench_dm_command(optics: BenchOptics, command):
     return command @ jnp.asarray(optics.dm_matrix).T
 
 
+# ------------------------------------------------------------------------------------------------
+# A bank of benches: domain randomisation, one compiled program
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BenchBank:
+    """K benches' optics stacked on a leading axis (build with :func:`make_bench_bank`): each
+    episode runs on one of them (its index in ``EnvState.bench``), so that an agent trained on
+    the bank has seen every one, in one compiled program (domain randomisation).
+
+    The arrays are those of :class:`BenchOptics` with a leading axis of K. Every bench is
+    sampled with as many wavelengths as the most finely sampled one (a monochromatic bench
+    repeats its one wavelength: the same images); a bench without mirror errors has ``G = I``.
+    """
+
+    mismatches: tuple
+    n_modes: int
+    basis_rad_per_nm: np.ndarray
+    intensity_to_peak: float
+    aperture: np.ndarray
+    scales: np.ndarray
+    mft: np.ndarray
+    diversity_rad: np.ndarray
+    dm_matrix: np.ndarray
+    detector_offset: np.ndarray
+    flat_peak: np.ndarray
+    dark_e: np.ndarray
+
+
+@functools.lru_cache(maxsize=8)
+def make_bench_bank(inst: Instrument, mismatches: tuple, n_actuators: int) -> BenchBank:
+    """Build (and cache) the bank of the model ``inst`` with each bench of ``mismatches``."""
+    benches = [make_bench_optics(inst, m, n_actuators) for m in mismatches]
+    n_wl = max(len(b.scales) for b in benches)
+
+    def spread(x):  # a bench's (L, ...) per-wavelength array over the bank's n_wl wavelengths
+        return x if len(x) == n_wl else np.repeat(x[:1], n_wl, axis=0) if len(x) == 1 else None
+
+    for b in benches:
+        require(len(b.scales) in (1, n_wl), "mismatch",
+                f"a bank whose polychromatic benches share one n_wavelengths (here {n_wl})",
+                f"a bench with {len(b.scales)}")
+    eye = np.eye(n_actuators, dtype=np.float32)
+    return BenchBank(
+        mismatches=tuple(mismatches), n_modes=inst.n_modes,
+        basis_rad_per_nm=inst.basis_rad_per_nm, intensity_to_peak=inst.intensity_to_peak,
+        aperture=np.stack([b.aperture for b in benches]),
+        scales=np.stack([spread(b.scales) for b in benches]).astype(np.float32),
+        mft=np.stack([spread(b.mft) for b in benches]),
+        diversity_rad=np.stack([b.diversity_rad for b in benches]),
+        dm_matrix=np.stack([eye if b.dm_matrix is None else b.dm_matrix for b in benches]),
+        detector_offset=np.stack([b.detector_offset for b in benches]),
+        flat_peak=np.array([b.flat_peak for b in benches], np.float32),
+        dark_e=np.array([m.dark_e for m in mismatches], np.float32))
+
+
+def _gather(bank: BenchBank, index, name: str):
+    return jnp.asarray(getattr(bank, name))[index]
+
+
+def bank_images(bank: BenchBank, index, coeffs_nm):
+    """:func:`bench_images` on bench ``index`` (int array, the batch shape of ``coeffs_nm``
+    less its last axis) of the bank."""
+    n = bank.aperture.shape[-1]
+    phase = _phase(bank.basis_rad_per_nm, n, coeffs_nm)
+    batch = phase.shape[:-2]
+    idx = jnp.broadcast_to(jnp.asarray(index, jnp.int32), batch).reshape(-1)
+    arrays = [_gather(bank, idx, f) for f in ("aperture", "mft", "diversity_rad", "scales")]
+    out = jax.vmap(_images)(*arrays, phase.reshape((-1, n, n)))
+    out = out * jnp.float32(bank.intensity_to_peak / bank.scales.shape[1])
+    return out.reshape(batch + out.shape[-3:])
+
+
+def bank_strehl(bank: BenchBank, index, coeffs_nm):
+    """:func:`bench_strehl` on bench ``index`` of the bank."""
+    n = bank.aperture.shape[-1]
+    phase = _phase(bank.basis_rad_per_nm, n, coeffs_nm)
+    batch = phase.shape[:-2]
+    idx = jnp.broadcast_to(jnp.asarray(index, jnp.int32), batch).reshape(-1)
+    out = jax.vmap(_strehl)(_gather(bank, idx, "aperture"), _gather(bank, idx, "scales"),
+                            phase.reshape((-1, n, n)))
+    return out.reshape(batch)
+
+
+def bank_dm_command(bank: BenchBank, index, command):
+    """What bench ``index``'s mirror applies for ``command (..., n_actuators)``: ``G_k d``."""
+    g = _gather(bank, jnp.asarray(index, jnp.int32), "dm_matrix")  # (..., n, n)
+    return jnp.einsum("...ij,...j->...i", g, command)
+
+
+def bank_detector(bank: BenchBank, index, name: str):
+    """Bench ``index``'s ``detector_offset`` ``(..., M, M)``, ``flat_peak`` or ``dark_e`` ``(...)``."""
+    return _gather(bank, jnp.asarray(index, jnp.int32), name)
+
+
+#: Default ranges of :func:`randomized_benches`: each error up to the largest magnitude of the
+#: model-mismatch study (docs/model_mismatch.md), the axis offset within a quarter pixel.
+RANDOMIZATION_RANGES = {
+    "defocus_error": (-0.2, 0.2), "pixels_per_lambda_over_d": (1.8, 2.2),
+    "axis_offset_px": (-0.25, 0.25), "obscuration": (0.0, 0.3), "transmission_rms": (0.0, 0.2),
+    "bandwidth": (0.0, 0.2), "dm_gain_rms": (0.0, 0.2), "dm_crosstalk_rms": (0.0, 0.05),
+    "ncpa_rms_nm": (0.0, 30.0), "background": (0.0, 0.002), "dark_e": (0.0, 2.0),
+    "hot_pixel_fraction": (0.0, 0.01),
+}
+
+
+def randomized_benches(n: int, seed: int = 0, ranges: Optional[dict] = None,
+                       fixed: Optional[dict] = None) -> tuple:
+    """``n`` benches with each error drawn uniformly in its range (a bank for
+    ``EnvParams(mismatch=...)``: domain randomisation).
+
+    Parameters
+    ----------
+    n : int
+        Benches in the bank, in [1, MAX_BANK].
+    seed : int
+        Seed of the draws; bench ``k`` has realisation seed ``seed * MAX_BANK + k`` (its
+        transmission map, mirror errors, NCPA and hot pixels).
+    ranges : dict, optional
+        ``{field: (low, high)}`` of :class:`Mismatch` fields (default
+        :data:`RANDOMIZATION_RANGES`); ``axis_offset_px`` draws dx and dy each in the range.
+    fixed : dict, optional
+        Fields every bench shares (default: 3 wavelengths across the band, four spiders of
+        1 % of the diameter, hot pixels at 5 % of the peak).
+    """
+    require(is_int(n) and 1 <= n <= MAX_BANK, "n", f"an integer in [1, {MAX_BANK}]", n)
+    require(is_int(seed) and 0 <= seed < 2**31 // MAX_BANK, "seed",
+            f"an integer in [0, {2**31 // MAX_BANK})", seed)
+    ranges = RANDOMIZATION_RANGES if ranges is None else ranges
+    unknown = sorted(set(ranges) - set(Mismatch.field_names()))
+    require(not unknown, "ranges", f"fields of Mismatch ({', '.join(Mismatch.field_names())})",
+            unknown)
+    fixed = {"n_wavelengths": 3, "spiders": 4, "spider_width": 0.01, "hot_pixel_level": 0.05,
+             **(fixed or {})}
+    rng = np.random.default_rng([seed, 5])
+    out = []
+    for k in range(n):
+        fields = dict(fixed, seed=seed * MAX_BANK + k)
+        for name, (lo, hi) in ranges.items():
+            if name == "axis_offset_px":
+                fields[name] = tuple(float(v) for v in rng.uniform(lo, hi, 2))
+            else:
+                fields[name] = float(rng.uniform(lo, hi))
+        out.append(Mismatch(**fields))
+    return tuple(out)
+
+
 __all__ = ["Mismatch", "BenchOptics", "as_mismatch", "make_bench_optics", "bench_images",
-           "with_detector_offset", "bench_strehl", "bench_dm_command", "bench_pupil"]
+           "with_detector_offset", "bench_strehl", "bench_dm_command", "bench_pupil",
+           "BenchBank", "make_bench_bank", "bank_images", "bank_strehl", "bank_dm_command",
+           "randomized_benches"]

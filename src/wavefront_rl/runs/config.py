@@ -91,9 +91,12 @@ class RunConfig:
         env = {k: ("none" if v is None else v) for k, v in dataclasses.asdict(self.env).items()}
         if self.env.mismatch is None:  # the bench is the model: written as before it existed
             del env["mismatch"]
-        else:
-            env["mismatch"] = {k: (list(v) if isinstance(v, tuple) else v)
-                               for k, v in env["mismatch"].items() if v is not None}
+        else:  # a table, or a bank of benches as an array of tables
+            table = lambda m: {k: (list(v) if isinstance(v, tuple) else v)
+                               for k, v in m.items() if v is not None}
+            mismatch = env["mismatch"]
+            env["mismatch"] = ([table(m) for m in mismatch] if isinstance(mismatch, (list, tuple))
+                               else table(mismatch))
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
         agent = agents.get(self.agent)
@@ -202,6 +205,9 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         section, key, value = parse_override(item, agent)
         if key.startswith("mismatch."):
             mismatch = env.get("mismatch")
+            if isinstance(mismatch, list):
+                raise ConfigError(f"--set {item}: the configuration's mismatch is a bank of "
+                                  f"{len(mismatch)} benches; set a bank's fields in its file")
             env["mismatch"] = {**(mismatch if isinstance(mismatch, dict) else {}),
                                key.split(".", 1)[1]: value}
         else:

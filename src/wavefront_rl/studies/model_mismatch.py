@@ -271,6 +271,30 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
     return out
 
 
+#: Benches in the domain-randomisation bank (:func:`randomized_config`).
+RANDOMIZED_BENCHES = 64
+
+
+def randomized_config(results: Path, n_benches: int = RANDOMIZED_BENCHES, seed: int = 0,
+                      total_steps: Optional[int] = None):
+    """The NAF run of :data:`AGENT_RUNS` (its configuration, first seed) trained instead on a
+    bank of ``n_benches`` benches with every error drawn in the ranges of the study
+    (:func:`~wavefront_rl.optics.mismatch.randomized_benches`, realisation seed ``seed``): each
+    episode on one of them, drawn at reset (domain randomisation). Trained in simulation, it is
+    rewarded with the bench's *true* Strehl ratio (``reward_strehl="noise_free"``), which a
+    simulator has and a bench does not: the measured one errs with the axis offset and the
+    pupil (docs/model_mismatch.md), which would teach the agent a tilt."""
+    import dataclasses
+
+    from ..optics.mismatch import randomized_benches
+    from ..runs.rundir import load_run_config
+
+    cfg = load_run_config(Path(results) / AGENT_RUNS["naf"])
+    env = cfg.env.replace(mismatch=randomized_benches(n_benches, seed), reward_strehl="noise_free")
+    algo = cfg.algo if total_steps is None else cfg.algo.replace(total_timesteps=total_steps)
+    return dataclasses.replace(cfg, env=env, algo=algo, seeds=(0,))
+
+
 #: The benches the agent is fine-tuned on: the diversity error and the obscuration at which
 #: nominal phase diversity falls below 0.99 (docs/model_mismatch.md), and the realistic bench.
 FINETUNE_BENCHES = (("defocus_error", 0.1), ("obscuration", 0.3), ("realistic", None))
