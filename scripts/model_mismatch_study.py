@@ -42,6 +42,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scratch", action="store_true", help="also train from scratch on the bench")
     ap.add_argument("--name", default="finetune", help="JSON file name of the results (finetune)")
+    ap.add_argument("--save-runs", type=Path, help="finetune: also write each fine-tuned agent as "
+                    "a run directory under this folder (e.g. results/agents/finetuned)")
     args = ap.parse_args()
     t = time.perf_counter()
     if args.stage == "zero_shot":
@@ -53,7 +55,7 @@ def main():
     else:
         mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
                           [int(f) for f in args.frames.split(",")], args.screens, args.seed,
-                          args.scratch, name=args.name)
+                          args.scratch, name=args.name, save_runs=args.save_runs)
     print(f"done in {time.perf_counter() - t:.0f} s")
 
 

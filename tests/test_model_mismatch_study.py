@@ -43,3 +43,35 @@ def test_benches_are_named_and_checked():
         model_mismatch.bench(EnvParams(), "no_such_error", 1.0)
     cfg = model_mismatch.tuning_config(OffPolicyConfig(algorithm="naf"), 1000)
     assert cfg.learning_starts >= cfg.minibatch_size and cfg.exploration_std == 0.03
+
+
+def test_a_fine_tuned_agent_is_a_run_directory_with_its_bench(tmp_path):
+    """save_finetuned_run writes what load_policy reads, the bench's errors in its config."""
+    import jax
+    import numpy as np
+
+    import wavefront_rl
+    from wavefront_rl.agents import offpolicy
+    from wavefront_rl.env.params import EnvParams
+
+    env = model_mismatch.bench(EnvParams(), "obscuration", 0.3)
+    algo = model_mismatch.tuning_config(OffPolicyConfig(algorithm="naf"), 1000)
+    params = offpolicy.init_params(jax.random.PRNGKey(0), env.observation_size, env.n_actuators, algo)
+    run = model_mismatch.save_finetuned_run(tmp_path / "run", params, algo, env, 3,
+                                            {"bench_frames": 1000})
+    policy = wavefront_rl.load_policy(run)
+    assert policy.env_params == env.replace(action_scale_nm=env.resolved_action_scale_nm)
+    assert policy.env_params.mismatch.obscuration == 0.3
+    assert policy.seed == 3 and json.loads((run / "finetune.json").read_text())["bench_frames"] == 1000
+    obs = np.zeros((1, env.observation_size), np.float32)
+    want = offpolicy.deterministic_action(params, obs, algo)
+    np.testing.assert_allclose(policy.act_batch(obs), want, atol=1e-6)
+
+
+def test_the_randomised_agent_trains_on_a_bank_with_the_true_strehl():
+    from pathlib import Path
+
+    cfg = model_mismatch.randomized_config(Path("results"), n_benches=8, total_steps=10_000)
+    assert len(cfg.env.mismatch) == 8 and cfg.env.reward_strehl == "noise_free"
+    assert cfg.env.nominal() == cfg.env.replace(mismatch=None) and cfg.seeds == (0,)
+    assert cfg.algo.total_timesteps == 10_000

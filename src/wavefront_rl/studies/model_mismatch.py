@@ -234,12 +234,38 @@ def tuning_config(algo, frames: int, overrides: Optional[dict] = None):
     return algo.replace(**changes)
 
 
+def save_finetuned_run(run_dir: Path, params, algo, bench_env: EnvParams, seed: int,
+                       record: dict) -> Path:
+    """Write a fine-tuned agent as a run directory that :func:`wavefront_rl.load_policy` reads:
+    ``config.toml`` (the *bench's* parameters, its errors included, so that anyone can score
+    it on their own simulator of the same bench; the fine-tuning's off-policy configuration),
+    ``policy.msgpack`` and its checksum, and ``finetune.json`` (``record``: where it comes
+    from, its frames and its scores). No ``summary.json`` or ``metrics.csv``: it was not
+    trained by the run trainer."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from ..runs.checkpoint import save_policy
+    from ..runs.config import RunConfig
+    from ..runs.rundir import atomic_write, prepare_run_dir
+
+    run_dir = Path(run_dir)
+    cfg = RunConfig(agent="naf", env=bench_env, algo=dataclasses.replace(algo), seeds=(seed,))
+    prepare_run_dir(run_dir, cfg)
+    members = jax.tree.map(lambda x: np.asarray(x)[None], params)  # one member, as a run stores
+    save_policy(run_dir, SimpleNamespace(params=members, update=np.array([1])), cfg)
+    atomic_write(run_dir / "finetune.json", json.dumps(record, indent=1).encode())
+    return run_dir
+
+
 def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Optional[int] = None,
                    seed: int = 0, scratch: bool = True, progress: bool = True,
-                   name: str = "finetune") -> dict:
+                   name: str = "finetune", save_runs: Optional[Path] = None) -> dict:
     """The NAF agent fine-tuned on each bench ``(perturbation, magnitude)`` with each frame
     budget, and (``scratch``) trained from scratch with the same budget; written to
-    ``output/NAME.json``, case by case (a case already there is not trained again)."""
+    ``output/NAME.json``, case by case (a case already there is not trained again).
+    ``save_runs``: also write each agent fine-tuned here as a run directory
+    ``save_runs/naf_finetuned-BENCH-FRAMES-seedSEED`` (:func:`save_finetuned_run`)."""
     from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
@@ -263,6 +289,17 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
                 r = evaluate(offpolicy.policy_function(algo), [params], env, screens, noise_key)
                 r.update(perturbation=name, magnitude=magnitude, frames=frames, seed=seed,
                          start=start, train_s=seconds)
+                if save_runs is not None and pretrained:
+                    label = name if magnitude is None else f"{name}_{magnitude}"
+                    run = Path(save_runs) / f"naf_finetuned-{label}-{frames}-seed{seed}"
+                    record = {"pretrained": f"{AGENT_RUNS['naf']} seed 0", "bench_frames": frames,
+                              "perturbation": name, "magnitude": magnitude,
+                              **{k: r[k] for k in ("strehl_mean", "strehl_median", "strehl_p25",
+                                                   "residual_nm_mean", "train_s")},
+                              "scored_on": f"the first {out['n_screens']} benchmark screens, "
+                                           "the bench's true Strehl"}
+                    save_finetuned_run(run, params, algo, env, seed, record)
+                    r["run"] = str(run)
                 out["cases"].append(r)
                 path.write_text(json.dumps(out, indent=1))
                 if progress:
