@@ -17,7 +17,8 @@ def test_quick_study_scores_every_contender_and_fine_tunes(tmp_path):
     folder = tmp_path / "out" / "sweeps" / "model_mismatch"
     zero = json.loads((folder / "zero_shot.json").read_text())
     contenders = {c["contender"] for c in zero["cases"]}
-    assert contenders == {"pd", "ppo", "naf", "supervised"}  # the committed network too
+    # the committed supervised network and randomised agent too
+    assert contenders == {"pd", "ppo", "naf", "supervised", "naf_randomized"}
     nominal = {c["contender"]: c["strehl_mean"] for c in zero["cases"] if c["perturbation"] == "nominal"}
     assert nominal["pd"] > 0.99  # the model is the bench: phase diversity at its best
     worst = {c["contender"]: c["strehl_mean"] for c in zero["cases"]

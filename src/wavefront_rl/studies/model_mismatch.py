@@ -60,6 +60,10 @@ REALISTIC = Mismatch(defocus_error=0.05, pixels_per_lambda_over_d=2.05, axis_off
 #: the paper's PPO reference and the NAF agent trained for 1 M steps (0.9904 on the benchmark).
 AGENT_RUNS = {"ppo": "reference", "naf": "agents/naf_1M"}
 
+#: The NAF agent trained on a bank of randomised benches (:func:`randomized_config`), a
+#: zero-shot contender where the results folder has it.
+RANDOMIZED_RUN = "agents/naf_randomized"
+
 #: The supervised network trained on the model's closed-loop states (0.9987 on the benchmark,
 #: docs/supervised_closed_loop.md), relative to the repository's root.
 SUPERVISED_NETWORK = "docs/supervised_closed_loop_reference/supervised_mlp"
@@ -115,7 +119,8 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
     PPO reference and NAF agents (:data:`AGENT_RUNS`) and
     phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
-    with ``myopic`` also myopic phase diversity; the supervised network of
+    with ``myopic`` also myopic phase diversity; the agent trained on randomised benches
+    (:data:`RANDOMIZED_RUN`) and the supervised network of
     :data:`SUPERVISED_NETWORK` where the repository holding ``results`` has it."""
     from ..estimators import MyopicConfig, MyopicPhaseDiversity, PhaseDiversity, PhaseDiversityConfig
     from ..runs.policy import load_policies
@@ -125,6 +130,10 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
         policies = load_policies(results / run)
         out[name] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
                      policies[0].env_params)
+    if (results / RANDOMIZED_RUN / "policy.msgpack").is_file():
+        policies = load_policies(results / RANDOMIZED_RUN)
+        out["naf_randomized"] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
+                                 policies[0].env_params)
     nominal = out["ppo"][2]
     config = PhaseDiversityConfig(n_starts=pd_starts)
     out["pd"] = (_stateless(PhaseDiversity(nominal, config).policy()), [None], nominal)
@@ -181,7 +190,7 @@ def _case(name: str, contender, perturbation: str, magnitude, screens, noise_key
     from ..runs.policy import evaluation_params
 
     act, params_list, trained = contender
-    env = trained if perturbation == "nominal" else bench(trained, perturbation, magnitude)
+    env = trained.nominal() if perturbation == "nominal" else bench(trained, perturbation, magnitude)
     t = time.perf_counter()
     r = evaluate(act, params_list, evaluation_params(env, trained), screens, noise_key)
     r.update(perturbation=perturbation, magnitude=magnitude, contender=name,
