@@ -45,7 +45,10 @@ class Agent:
 
     ``section`` is the name of its hyperparameter table in a run's ``config.toml``; the
     formats are the strings written into its checkpoints and policy files (kept as runs have
-    always written them, so that committed runs still load).
+    always written them, so that committed runs still load). ``gymnasium_checkpoint_format``:
+    that of the checkpoints of a training frame by frame through the Gymnasium interface
+    (``train_gymnasium_state``; ``wavefront-rl train --bench``), ``None`` for an agent that
+    cannot train so.
     """
 
     name: str
@@ -54,6 +57,7 @@ class Agent:
     checkpoint_format: str
     policy_format: str
     summary: str
+    gymnasium_checkpoint_format: str | None = None
 
     @property
     def module(self) -> ModuleType:
@@ -107,17 +111,18 @@ class Agent:
 _PPO = "wavefront_rl.agents.ppo"
 _OFFPOLICY = "wavefront_rl.agents.offpolicy"
 _OFF_CKPT, _OFF_POLICY = "wavefront-rl/offpolicy-checkpoint/1", "wavefront-rl/offpolicy-policy/1"
+_OFF_GYM = "wavefront-rl/offpolicy-gymnasium-checkpoint/1"
 
 #: Every agent a run can train, by name.
 AGENTS: dict[str, Agent] = {a.name: a for a in (
     Agent("ppo", _PPO, "ppo", "wavefront-rl/ppo-checkpoint/1", "wavefront-rl/ppo-policy/1",
           "PPO as Stable-Baselines3 2.x, the paper's agent"),
     Agent("td3", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
-          "deterministic actor, critic ensemble (gamma = 0 TD3)"),
+          "deterministic actor, critic ensemble (gamma = 0 TD3)", _OFF_GYM),
     Agent("sac", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
-          "entropy-regularised actor, critic ensemble (gamma = 0 SAC)"),
+          "entropy-regularised actor, critic ensemble (gamma = 0 SAC)", _OFF_GYM),
     Agent("naf", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
-          "quadratic-advantage critic whose maximiser is the policy"),
+          "quadratic-advantage critic whose maximiser is the policy", _OFF_GYM),
 )}
 #: The agent of a configuration that names none (the paper's).
 DEFAULT_AGENT = "ppo"

@@ -4,7 +4,10 @@
   environments, RNG key, update counter; an off-policy agent's replay buffer), written every
   ``checkpoint_every`` updates, every :data:`CHECKPOINT_SECONDS`, at the end and when the run
   is interrupted; ``checkpoint.json`` beside it records its format, update and the fingerprint
-  of the ``config.toml`` it belongs to. Resumable state: never committed to git.
+  of the ``config.toml`` it belongs to. Resumable state: never committed to git. A training
+  frame by frame through a bench (``wavefront-rl train --bench``) writes the same two files in
+  the agent's ``gymnasium_checkpoint_format`` (:func:`save_gymnasium_checkpoint`: parameters,
+  optimiser states, PRNG key and counters, no replay buffer: the run's frame log holds it).
 * ``policy.msgpack``: what acting needs of every seed (the agent's
   :func:`~wavefront_rl.agents.Agent.acting_params`, float32, with the update and the config
   fingerprint): enough to load, evaluate and compare the agents once the checkpoint is deleted
@@ -38,20 +41,70 @@ CHECKPOINT_SECONDS = 60.0
 def save_checkpoint(run_dir: Path, state, cfg: RunConfig,
                     checkpoint_every: int | None = None) -> None:
     """Write the train state atomically, then its description (``checkpoint.json``)."""
-    data = flax.serialization.to_bytes(state)
+    extra = {} if checkpoint_every is None else {"checkpoint_every": checkpoint_every}
+    _write_checkpoint(run_dir, flax.serialization.to_bytes(state), cfg,
+                      agents.get(cfg.agent).checkpoint_format, int(np.asarray(state.update).max()),
+                      extra)
+
+
+def _write_checkpoint(run_dir: Path, data: bytes, cfg: RunConfig, fmt: str, update: int,
+                      extra: dict) -> None:
+    """``checkpoint.msgpack`` (``data``), then ``checkpoint.json``: its format, update counter,
+    config fingerprint, version, SHA-256 and ``extra``; both atomically, in that order."""
     atomic_write(run_dir / "checkpoint.msgpack", data)
-    meta = {"format": agents.get(cfg.agent).checkpoint_format, "update": int(np.asarray(state.update).max()),
+    meta = {"format": fmt, "update": int(update),
             "fingerprint": file_fingerprint(run_dir) or fingerprint(cfg), "version": __version__,
             "action_scale_nm": cfg.env.resolved_action_scale_nm,
-            "strehl_definition": cfg.env.strehl_definition, "sha256": sha256_of(data)}
-    if checkpoint_every is not None:
-        meta["checkpoint_every"] = checkpoint_every
+            "strehl_definition": cfg.env.strehl_definition, "sha256": sha256_of(data), **extra}
     atomic_write(run_dir / "checkpoint.json", json.dumps(meta, indent=1).encode())
 
 
-def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
+def save_gymnasium_checkpoint(run_dir: Path, blob: dict, cfg: RunConfig, **extra) -> None:
+    """Write the checkpoint of a training frame by frame through the Gymnasium interface
+    (``wavefront-rl train --bench``, :mod:`wavefront_rl.bench.train`), in the agent's
+    ``gymnasium_checkpoint_format``.
+
+    Parameters
+    ----------
+    blob : dict
+        What to store: ``"params"`` (leading axis members, one), ``"update"`` (``(1,)``: the
+        learning iterations done) and anything else the trainer restores (optimiser states,
+        PRNG key, counters): a pytree :func:`flax.serialization.to_bytes` writes.
+    **extra
+        Entries of ``checkpoint.json`` beside the usual ones (JSON values).
+    """
+    fmt = agents.get(cfg.agent).gymnasium_checkpoint_format
+    if fmt is None:
+        raise ConfigError(f"agent {cfg.agent!r} does not train through the Gymnasium interface")
+    _write_checkpoint(run_dir, flax.serialization.to_bytes(blob), cfg, fmt,
+                      int(np.asarray(blob["update"]).max()), extra)
+
+
+def load_gymnasium_checkpoint(run_dir: Path, cfg: RunConfig) -> tuple[dict, dict]:
+    """``(meta, raw)`` of a checkpoint written by :func:`save_gymnasium_checkpoint`: its
+    ``checkpoint.json`` and the restored state dict of its ``checkpoint.msgpack``, whose
+    SHA-256 is checked first; :class:`ConfigError` (one line) if either is missing, corrupt,
+    damaged or of another run."""
+    fmt = agents.get(cfg.agent).gymnasium_checkpoint_format
+    meta = read_checkpoint_meta(run_dir, cfg, formats=(fmt,))
+    ckpt = run_dir / "checkpoint.msgpack"
+    data = _read_checked(ckpt, meta.get("sha256"), "checkpoint.json")
+    try:
+        raw = flax.serialization.msgpack_restore(data)
+        update = int(np.asarray(raw["update"]).max())
+    except Exception as e:  # msgpack / structure errors: a corrupt or foreign file
+        raise ConfigError(f"{ckpt} is corrupt or does not match the run ({type(e).__name__})") from None
+    if update != meta["update"]:
+        raise ConfigError(f"{ckpt} does not match checkpoint.json (update counter differs)")
+    return meta, raw
+
+
+def read_checkpoint_meta(run_dir: Path, cfg: RunConfig, formats: tuple | None = None) -> dict:
     """``checkpoint.json`` of a run, checked against the run; :class:`ConfigError` if it is
-    missing, corrupt, foreign or written by another configuration."""
+    missing, corrupt, foreign or written by another configuration. ``formats``: the formats
+    accepted (default: the agent's train-state checkpoint, what ``--resume`` continues)."""
+    agent = agents.get(cfg.agent)
+    formats = (agent.checkpoint_format,) if formats is None else formats
     meta_path, ckpt = run_dir / "checkpoint.json", run_dir / "checkpoint.msgpack"
     if not ckpt.is_file() or not meta_path.is_file():
         raise ConfigError(f"{run_dir} has no checkpoint yet (checkpoint.msgpack + checkpoint.json)")
@@ -59,8 +112,14 @@ def read_checkpoint_meta(run_dir: Path, cfg: RunConfig) -> dict:
         meta = json.loads(meta_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ConfigError(f"{meta_path} is corrupt") from None
-    if not isinstance(meta, dict) or meta.get("format") != agents.get(cfg.agent).checkpoint_format:
-        fmt = meta.get("format") if isinstance(meta, dict) else None
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt not in formats:
+        if fmt is not None and fmt == agent.gymnasium_checkpoint_format:
+            raise ConfigError(f"{ckpt} is the checkpoint of a training through a bench: resume it "
+                              f"with wavefront-rl train --resume {run_dir} --bench ADDRESS")
+        if fmt is not None and fmt == agent.checkpoint_format:
+            raise ConfigError(f"{ckpt} is the checkpoint of a training in simulation, not through "
+                              f"a bench: resume it without --bench")
         raise ConfigError(f"{ckpt} is not a wavefront-rl {cfg.agent.upper()} checkpoint "
                           f"(format {fmt!r})")
     # A checkpoint belongs to the config.toml beside it: the fingerprint is that of the file as
@@ -149,18 +208,22 @@ def save_policy(run_dir: Path, state, cfg: RunConfig) -> None:
     write_policy_checksum(run_dir, data)
 
 
-def load_policy_params(run_dir: Path, cfg: RunConfig):
+def load_policy_params(run_dir: Path, cfg: RunConfig, everything: bool = False):
     """The policy parameters of every seed (leading axis seeds), read without building a train
     state: ``policy.msgpack`` when there is no checkpoint or when it is the checkpoint's update
     (it is the smaller file: an off-policy checkpoint holds the replay buffer), else the
-    checkpoint's ``params`` entry; checksums verified, shapes checked against the run.
+    checkpoint's ``params`` entry; checksums verified, shapes checked against the run. The
+    checkpoint of a training through a bench (``train --bench``) counts as a checkpoint.
 
     This is what loading a trained policy needs; it costs a file read, no environment resets
-    and no compilation.
+    and no compilation. ``everything``: read the checkpoint's parameters whenever there is a
+    checkpoint (all of them, the critic too, where the policy file may keep only what acting
+    needs), to start another training from them.
     """
     agent = agents.get(cfg.agent)
     ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
-    ckpt_meta = read_checkpoint_meta(run_dir, cfg) if ckpt.is_file() else None
+    formats = tuple(f for f in (agent.checkpoint_format, agent.gymnasium_checkpoint_format) if f)
+    ckpt_meta = read_checkpoint_meta(run_dir, cfg, formats) if ckpt.is_file() else None
     raw = None
     if policy.is_file():
         data = _read_checked(policy, _policy_checksum(run_dir), POLICY_CHECKSUM)
@@ -173,7 +236,7 @@ def load_policy_params(run_dir: Path, cfg: RunConfig):
             raise ConfigError(f"{run_dir} has no checkpoint yet and no policy.msgpack")
         raise ConfigError(f"{policy} is corrupt or not a wavefront-rl policy file")
     use_policy = isinstance(raw, dict) and raw.get("format") == agent.policy_format and (
-        ckpt_meta is None or raw.get("update") == ckpt_meta["update"])
+        ckpt_meta is None or (raw.get("update") == ckpt_meta["update"] and not everything))
     if use_policy:
         if raw.get("fingerprint") not in {fingerprint(cfg), file_fingerprint(run_dir)}:
             raise ConfigError(f"{policy} was written by a different configuration than "
