@@ -83,6 +83,7 @@ class FrameLog:
             self._create(description, action_scale_nm, strehl_definition)
         self.frames = int(self._file.attrs["frames"])
         self.episode = int(self._file["episode"][self.frames - 1]) if self.frames else -1
+        self._datasets = {name: self._file[name] for name in self._cols}  # looked up once
 
     def _create(self, description: dict, action_scale_nm: float, strehl_definition: str) -> None:
         f = self._file
@@ -126,7 +127,7 @@ class FrameLog:
                "episode": episode, "step": step, "truncated": truncated}
         i = self.frames
         for name, value in row.items():
-            d = self._file[name]
+            d = self._datasets[name]
             d.resize(i + 1, axis=0)
             d[i] = value
         self._file.attrs["frames"] = i + 1
@@ -160,33 +161,71 @@ def read_log(path) -> tuple[dict[str, np.ndarray], dict]:
     return columns, attrs
 
 
-def transitions(path, **fields) -> Iterator[dict]:
+def _env_actions(cols: dict, params) -> np.ndarray:
+    """Every row's DM command in action units as the environment put it into the observation:
+    the action asked for, clipped to [-1, 1], where the command applied is exactly that
+    action's command (the safety layer changed nothing), else the applied command's action (a
+    reset frame: the flat DM's). (:class:`~wavefront_rl.bench.gym_env.BenchEnv` does the
+    same, so the observations rebuilt here are the agent's, bit for bit.)"""
+    out = np.empty(cols["command_nm"].shape, np.float32)
+    for i, (asked, applied) in enumerate(zip(cols["action"], cols["command_nm"])):
+        if np.all(np.isfinite(asked)) and np.array_equal(layout.command_nm(asked, params), applied):
+            out[i] = np.clip(asked, -1.0, 1.0)
+        else:
+            out[i] = layout.action_of(applied, params)
+    return out
+
+
+def _ranges(rows, frames: int) -> list[tuple[int, int]]:
+    """``rows`` (``[(start, stop), ...]``, default the whole log) checked against the log."""
+    rows = [(0, frames)] if rows is None else [(int(a), int(b)) for a, b in rows]
+    for a, b in rows:
+        if not 0 <= a <= b <= frames:
+            raise ValueError(f"rows must be ranges (start, stop) with 0 <= start <= stop <= "
+                             f"{frames} (the log's frames), got {(a, b)}")
+    return rows
+
+
+def transitions(path, rows=None, **fields) -> Iterator[dict]:
     """The log's transitions in the environment's layout, one dict per step that follows a frame
-    of the same episode: ``obs`` (the frame before, with its command), ``action`` (the command
-    applied, in action units), ``reward``, ``next_obs``, ``terminated`` (always False) and
-    ``truncated``. ``fields``: other :class:`~wavefront_rl.env.params.EnvParams` fields for the
-    layout (the log's action scale and Strehl definition are used)."""
-    cols, attrs = read_log(path)
-    params = layout.bench_params(attrs["description"], float(attrs["action_scale_nm"]),
+    of the same episode: ``obs`` (the frame before, with its command), ``action`` (the action
+    that made the command applied: the one asked for, or, where the safety layer changed it,
+    the applied command in action units), ``reward``, ``next_obs``, ``terminated`` (always
+    False) and ``truncated``. The observations are those the environment gave (:func:`_env_actions`).
+
+    ``rows``: ranges ``[(start, stop), ...]`` of log rows to read (default: all); a transition
+    needs both its frames in one range. ``fields``: other :class:`~wavefront_rl.env.params.EnvParams`
+    fields for the layout (the log's action scale and Strehl definition are used)."""
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("format") != FORMAT:
+            raise ValueError(f"{str(path)!r} is not a frame log ({FORMAT!r})")
+        attrs = dict(f.attrs)
+        ranges = _ranges(rows, int(attrs["frames"]))
+        names = ("in_focus", "diversity", "command_nm", "action", "reward", "episode", "step",
+                 "truncated")
+        parts = [{name: f[name][a:b] for name in names} for a, b in ranges if b > a]
+    params = layout.bench_params(json.loads(attrs["description"]), float(attrs["action_scale_nm"]),
                                  strehl_definition=str(attrs["strehl_definition"]), **fields)
+    for cols in parts:
+        actions = _env_actions(cols, params)
 
-    def obs(i):
-        frame = Frame(cols["in_focus"][i], cols["diversity"][i], 0.0, 0.0, 0)
-        return layout.observation(frame, layout.action_of(cols["command_nm"][i], params), params)
+        def obs(i):
+            frame = Frame(cols["in_focus"][i], cols["diversity"][i], 0.0, 0.0, 0)
+            return layout.observation(frame, actions[i], params)
 
-    for i in range(1, len(cols["step"])):
-        if cols["episode"][i] != cols["episode"][i - 1] or cols["step"][i] != cols["step"][i - 1] + 1:
-            continue
-        yield {"obs": obs(i - 1), "action": layout.action_of(cols["command_nm"][i], params),
-               "reward": np.float32(cols["reward"][i]), "next_obs": obs(i),
-               "terminated": False, "truncated": bool(cols["truncated"][i])}
+        for i in range(1, len(cols["step"])):
+            if cols["episode"][i] != cols["episode"][i - 1] or cols["step"][i] != cols["step"][i - 1] + 1:
+                continue
+            yield {"obs": obs(i - 1), "action": actions[i], "reward": np.float32(cols["reward"][i]),
+                   "next_obs": obs(i), "terminated": False, "truncated": bool(cols["truncated"][i])}
 
 
-def replay_batch(path) -> dict[str, np.ndarray]:
-    """The log's transitions stacked as an off-policy replay buffer stores them:
-    ``{"obs": (n, obs_size), "action": (n, n_actuators), "reward": (n,)}`` float32, for
-    ``wavefront_rl.agents.replay.add(buffer, batch)``."""
-    ts = list(transitions(path))
+def replay_batch(path, rows=None) -> dict[str, np.ndarray]:
+    """The log's transitions (``rows``: as :func:`transitions`) stacked as an off-policy replay
+    buffer stores them: ``{"obs": (n, obs_size), "action": (n, n_actuators), "reward": (n,)}``
+    float32, oldest first, for ``wavefront_rl.agents.replay.add(buffer, batch)`` (or
+    ``offpolicy.train_gymnasium(..., replay=batch)``)."""
+    ts = list(transitions(path, rows))
     if not ts:
         raise ValueError(f"log {str(path)!r} holds no transition (no two frames of one episode)")
     return {k: np.stack([t[k] for t in ts]).astype(np.float32) for k in ("obs", "action", "reward")}
