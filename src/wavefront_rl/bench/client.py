@@ -10,6 +10,9 @@ command is absolute, and a repeated ``step`` only takes one more frame.
 The client keeps one id (``client_id``, a random one by default) across reconnections, which is
 how the server knows it is still the controlling client.
 
+:class:`LocalClient` answers the same requests from a bench in this process (no server, no
+ZeroMQ): what a served bench is compared with.
+
 This module only moves messages; what may be sent (stroke and slew limits, NaN guards,
 saturated frames, the flat DM on exit) is :mod:`wavefront_rl.bench.safety`'s job.
 """
@@ -23,7 +26,7 @@ import zmq
 
 from .._checks import is_int, is_real, require
 from . import messages
-from .protocol import Frame, validate_description
+from .protocol import Frame, FrameDropped, check_command, validate_description
 
 
 class BenchError(RuntimeError):
@@ -64,6 +67,8 @@ class BenchClient:
         self.tries = int(tries)
         self.client_id = client_id or uuid.uuid4().hex[:12]
         self.reconnections = 0
+        #: Whether the last request went unanswered (:class:`BenchTimeout`).
+        self.timed_out = False
         # the process-wide context: never terminated by the garbage collector, which could
         # run a context's term() before an unclosed socket's close() and wait forever
         self._context = zmq.Context.instance()
@@ -104,12 +109,14 @@ class BenchClient:
                 self._drop_socket()
                 raise
             if reply is not None:
+                self.timed_out = False
                 header, out = messages.decode(reply)
                 if header["type"] == "error":
                     raise BenchError(header.get("code", "bench"), header.get("error", "error"))
                 return header, out
             self._drop_socket()  # lazy pirate: a REQ socket that timed out cannot be reused
             self.reconnections += 1
+        self.timed_out = True
         raise BenchTimeout(f"no reply from {self.address} within {self.timeout_s:g} s "
                            f"({self.tries} tries); is the bench server running?")
 
@@ -173,3 +180,101 @@ class BenchClient:
 def _frame(header: dict, arrays: dict) -> Frame:
     return Frame(np.array(arrays["in_focus"], np.float32), np.array(arrays["diversity"], np.float32),
                  float(header["timestamp_s"]), float(header["exposure_s"]), int(header["frame_index"]))
+
+
+class LocalClient:
+    """:class:`BenchClient`'s requests answered by a bench in this process: no server, no
+    ZeroMQ, no watchdog (``BenchEnv(client=LocalClient(bench))``).
+
+    What a bench behind a server gives, without the server: the command is checked as the
+    server checks it (shape, finite, stroke: a ``refused`` :class:`BenchError`), a dropped frame
+    is a ``dropped`` :class:`BenchError` with the command applied, and ``release`` flattens the
+    DM. The tests compare a training through a server process with one through this.
+
+    Parameters
+    ----------
+    bench : Bench
+        The driver, e.g. :class:`~wavefront_rl.bench.simulated.SimulatedBench`.
+    client_id : str, optional
+        This client's id (default: a random one).
+    """
+
+    address = "in-process"
+    timeout_s = float("inf")
+    tries = 1
+    reconnections = 0
+    timed_out = False
+
+    def __init__(self, bench, client_id: str | None = None):
+        self.bench = bench
+        self.client_id = client_id or uuid.uuid4().hex[:12]
+        self._description = validate_description(bench.describe())
+        self._command = np.zeros(self._description["n_actuators"], np.float32)
+        self._controller = None
+        self._frames = 0
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        self._closed = True
+
+    def _control(self) -> None:
+        if self._closed:
+            raise RuntimeError("this in-process client is closed; make a new LocalClient")
+        self._controller = self.client_id
+
+    def describe(self) -> dict:
+        return self._description
+
+    def state(self) -> dict:
+        return {"controller": self._controller, "silence_s": None, "watchdog_s": None,
+                "last_flatten": None, "frames": self._frames, "command_nm": self._command.copy()}
+
+    def apply(self, command_nm) -> None:
+        self._control()
+        d = self._description
+        try:
+            c = check_command(command_nm, d["n_actuators"], d["stroke_limit_nm"])
+            self.bench.apply(c)
+        except (ValueError, NotImplementedError) as e:
+            raise BenchError("refused", str(e)) from None
+        self._command = c
+
+    def grab(self) -> Frame:
+        self._control()
+        self._frames += 1
+        try:
+            f = self.bench.grab()
+        except FrameDropped as e:
+            raise BenchError("dropped", str(e)) from None
+        return Frame(np.array(f.in_focus, np.float32), np.array(f.diversity, np.float32),
+                     float(f.timestamp_s), float(f.exposure_s), int(f.frame_index))
+
+    def step(self, command_nm) -> tuple[Frame, np.ndarray]:
+        self.apply(command_nm)
+        return self.grab(), self._command.copy()
+
+    def introduce_aberration(self, coeffs_nm) -> None:
+        self._control()
+        if not self._description["supports_aberration"]:
+            raise BenchError("refused", "this bench cannot introduce aberrations (its "
+                                        "description says supports_aberration false)")
+        try:
+            self.bench.introduce_aberration(np.asarray(coeffs_nm, np.float32))
+        except ValueError as e:
+            raise BenchError("refused", str(e)) from None
+
+    def inject_fault(self, kind: str, **options) -> None:
+        self._control()
+        self.bench.inject_fault(kind, **options)
+
+    def ping(self) -> None:
+        self._control()
+
+    def release(self) -> None:
+        self.bench.apply(np.zeros_like(self._command))
+        self._command = np.zeros_like(self._command)
+        self._controller = None

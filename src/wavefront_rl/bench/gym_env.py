@@ -66,6 +66,10 @@ class BenchEnv(gym.Env):
     client_id : str, optional
         The id this client gives the server.
     render_mode : {None, "rgb_array"}
+    client : BenchClient or LocalClient, optional
+        The client to use instead of connecting to ``address``: e.g.
+        :class:`~wavefront_rl.bench.client.LocalClient` for a bench in this process. It is
+        closed with the environment.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -75,12 +79,13 @@ class BenchEnv(gym.Env):
                  timeout_s: float = 1.0, tries: int = 3, stroke_nm: float | None = None,
                  slew_nm: float | None = None, frame_retries: int = 2,
                  random_aberrations: bool | None = False, rms_nm: float = 125.0, psd_exponent: float = 1.0,
-                 log=None, client_id: str | None = None, render_mode: str | None = None):
+                 log=None, client_id: str | None = None, render_mode: str | None = None,
+                 client=None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         limits = SafetyLimits(stroke_nm, slew_nm, frame_retries)
-        self.client = BenchClient(address, timeout_s, tries, client_id)
+        self.client = BenchClient(address, timeout_s, tries, client_id) if client is None else client
         try:
             self.description = self.client.describe()
             self.params = layout.bench_params(self.description, action_scale_nm,

@@ -199,12 +199,15 @@ class SafeBench:
 
     def close(self) -> None:
         """Flatten the DM, release the bench and close the connection (idempotent; a failure to
-        reach the server is ignored: its watchdog flattens the DM then)."""
+        reach the server is ignored: its watchdog flattens the DM then; after a request that
+        timed out, the flat command is tried once, not ``tries`` times)."""
         if self._closed:
             return
         self._closed = True
         atexit.unregister(self.close)
         with contextlib.suppress(Exception):
+            if getattr(self.client, "timed_out", False):
+                self.client.tries = 1  # the server did not answer just now: one try, not several
             self.flat()
             self.client.release()
         self.client.close()
