@@ -140,19 +140,21 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     def run_slice(state, i):
         return jax.tree.map(lambda x: x[bounds[i]:bounds[i + 1]], state)
 
-    # built on the numbers' placeholders: the member's own numbers are traced in
-    evaluate = benchmark_evaluator(agent.policy_function(algo), cfg0.env.canonical())
-    fresh = agent.init(seeds, [cfg.env for cfg, _ in runs for _ in cfg.seeds],
-                       [cfg.algo for cfg, _ in runs for _ in cfg.seeds], evaluate=evaluate)
     has_ckpt = [(d / "checkpoint.msgpack").is_file() or (d / "checkpoint.json").is_file()
                 for _, d in runs]
-    if resume and any(has_ckpt):
+    resuming = resume and any(has_ckpt)
+    if resuming:  # checked before the train state is built (seconds): a bad checkpoint fails at once
         if not all(has_ckpt):
             raise ConfigError("runs resumed together must all have a checkpoint")
         metas = [read_checkpoint_meta(d, cfg) for cfg, d in runs]
         if len({m["update"] for m in metas}) > 1:
             raise ConfigError("runs resumed together must stand at the same update; got "
                               + ", ".join(f"{d}: {m['update']}" for (_, d), m in zip(runs, metas)))
+    # built on the numbers' placeholders: the member's own numbers are traced in
+    evaluate = benchmark_evaluator(agent.policy_function(algo), cfg0.env.canonical())
+    fresh = agent.init(seeds, [cfg.env for cfg, _ in runs for _ in cfg.seeds],
+                       [cfg.algo for cfg, _ in runs for _ in cfg.seeds], evaluate=evaluate)
+    if resuming:
         if checkpoint_every is None:
             checkpoint_every = metas[0].get("checkpoint_every")
         state = _concat_states(fresh, [load_checkpoint(d, cfg, run_slice(fresh, i))
