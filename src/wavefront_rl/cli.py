@@ -15,6 +15,9 @@ Examples::
     wavefront-rl sweep episode_length                    # train what results/ lacks, resume the rest
     wavefront-rl bench serve --config quick --address tcp://*:5555     # a simulated testbed
     wavefront-rl correct runs/quick --bench tcp://127.0.0.1:5555 --frames 20 --log frames.h5
+    wavefront-rl train --agent naf --config quick --bench tcp://127.0.0.1:5555 --total-steps 20000
+    wavefront-rl train --resume runs/quick-naf-bench --bench tcp://127.0.0.1:5555
+    wavefront-rl train --bench tcp://127.0.0.1:5555 --init-from results/agents/naf --total-steps 2000
 """
 
 from __future__ import annotations
@@ -65,7 +68,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also log TensorBoard scalars to OUTPUT/tensorboard (needs tensorboardX)")
     t.add_argument("--bench", metavar="ADDRESS",
                    help="train frame by frame through a bench server (an off-policy agent, one "
-                        "seed; docs/testbed.md), e.g. tcp://127.0.0.1:5555")
+                        "seed; docs/testbed.md), e.g. tcp://127.0.0.1:5555; with --resume DIR, "
+                        "continue the bench run in DIR")
+    t.add_argument("--init-from", type=Path, metavar="RUN",
+                   help="with --bench: start from the parameters of the trained run RUN (its "
+                        "configuration too, unless --config is given; change it with --set) "
+                        "to fine-tune it on the bench")
+    t.add_argument("--init-seed-index", type=int, metavar="I",
+                   help="with --init-from: which seed of RUN, by position (default 0)")
+    t.add_argument("--checkpoint-frames", type=int, metavar="N",
+                   help="with --bench: frames between checkpoints (default 2000; on --resume the "
+                        "run's own value); a checkpoint is also written every minute")
+    t.add_argument("--timeout-s", type=float,
+                   help="with --bench: reply timeout of each request, s (default 1)")
     e = sub.add_parser("evaluate", help="score a trained run on the benchmark or fresh screens")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--screens", type=int, help="N fresh screens instead of the 100 benchmark screens")
@@ -229,6 +244,13 @@ def _train(args) -> int:
         raise ConfigError(f"--checkpoint-every must be an integer >= 1, got {args.checkpoint_every}")
     if args.bench is not None:
         return _train_bench(args)
+    bench_only = [name for name, v in (("--init-from", args.init_from),
+                                       ("--init-seed-index", args.init_seed_index),
+                                       ("--checkpoint-frames", args.checkpoint_frames),
+                                       ("--timeout-s", args.timeout_s)) if v is not None]
+    if bench_only:
+        raise ConfigError(f"{', '.join(bench_only)}: only for a training through a bench "
+                          "(give --bench ADDRESS)")
     if args.resume is not None:
         given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
                                       ("--seed", args.seed), ("--seeds", args.seeds),
@@ -262,29 +284,68 @@ def _train(args) -> int:
 
 
 def _train_bench(args) -> int:
-    from .bench.train import gymnasium_trainer, train_on_bench
+    from .bench.train import (CHECKPOINT_FRAMES, gymnasium_trainer, initial_params_from,
+                              resume_on_bench, run_config_raw, train_on_bench)
 
-    given = [name for name, v in (("--resume", args.resume), ("--seeds", args.seeds),
-                                  ("--stop-at-steps", args.stop_at_steps),
+    given = [name for name, v in (("--seeds", args.seeds), ("--stop-at-steps", args.stop_at_steps),
                                   ("--checkpoint-every", args.checkpoint_every),
                                   ("--tensorboard", args.tensorboard or None)) if v is not None]
     if given:
-        raise ConfigError(f"--bench trains one seed frame by frame; it takes no {', '.join(given)}")
-    config = args.config or "reference"
-    seeds = None if args.seed is None else [args.seed]
-    cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
-    gymnasium_trainer(cfg.agent)  # refuse an agent that cannot, before connecting
-    out = args.output or Path("runs") / f"{Path(config).stem}-{cfg.agent}-bench"
+        hint = " (--checkpoint-frames sets its checkpoints)" if args.checkpoint_every is not None else ""
+        raise ConfigError(f"--bench trains one seed frame by frame; it takes no {', '.join(given)}{hint}")
+    if args.init_seed_index is not None and args.init_from is None:
+        raise ConfigError("--init-seed-index picks a seed of --init-from RUN; give --init-from")
+    if args.checkpoint_frames is not None and args.checkpoint_frames < 1:
+        raise ConfigError(f"--checkpoint-frames must be an integer >= 1, got {args.checkpoint_frames}")
+    if args.timeout_s is not None and not args.timeout_s > 0:
+        raise ConfigError(f"--timeout-s must be a number > 0 (s), got {args.timeout_s}")
+    timeout_s = 1.0 if args.timeout_s is None else args.timeout_s
 
-    def on_update(steps, info):
+    def on_update(frames, info):
         if not args.no_progress:
-            print(f"{steps:,}/{cfg.algo.total_timesteps:,} frames: mean reward "
-                  f"{info['reward_mean']:.4f}", file=sys.stderr, flush=True)
+            print(f"{frames:,}/{total:,} frames: mean reward {info['reward_mean']:.4f}, SR "
+                  f"estimate {info['strehl_measured_mean']:.4f}", file=sys.stderr, flush=True)
 
     try:
-        train_on_bench(cfg, args.bench, out, on_update=on_update)
-    except (TimeoutError, RuntimeError) as e:
+        if args.resume is not None:
+            if args.init_from is not None:
+                raise ConfigError("--resume continues a bench run from its own checkpoint; it takes "
+                                  "no --init-from (a run starts from another's parameters only when "
+                                  "it begins)")
+            given = [name for name, v in (("--set", args.overrides), ("--total-steps", args.total_steps),
+                                          ("--seed", args.seed), ("--agent", args.agent),
+                                          ("--config", args.config), ("--output", args.output))
+                     if v not in (None, [])]
+            if given:
+                raise ConfigError(f"--resume continues a run as configured; it takes no {', '.join(given)}")
+            from .runs.rundir import load_run_config
+
+            out = args.resume
+            total = load_run_config(out).algo.total_timesteps
+            r = resume_on_bench(out, args.bench, timeout_s, on_update,
+                                checkpoint_frames=args.checkpoint_frames)
+        else:
+            seeds = None if args.seed is None else [args.seed]
+            initial = None
+            if args.init_from is not None:
+                initial = initial_params_from(args.init_from, args.init_seed_index or 0)
+            if args.config is None and initial is not None:
+                raw, name = run_config_raw(args.init_from), Path(args.init_from).name
+                seeds = seeds or [0]
+            else:
+                config = args.config or "reference"
+                raw, name = read_config_file(config), Path(config).stem
+            cfg = resolve(raw, args.overrides, seeds, args.total_steps, args.agent)
+            gymnasium_trainer(cfg.agent)  # refuse an agent that cannot, before connecting
+            out = args.output or Path("runs") / f"{name}-{cfg.agent}-bench"
+            total = cfg.algo.total_timesteps
+            r = train_on_bench(cfg, args.bench, out, timeout_s, on_update, initial=initial,
+                               checkpoint_frames=args.checkpoint_frames or CHECKPOINT_FRAMES)
+    except (TimeoutError, RuntimeError, ValueError) as e:
         raise ConfigError(str(e)) from None
+    print(f"{out}: {r['frames']:,} frames through {args.bench} ({r['session_frames']:,} in "
+          f"{r['wall_s']:.0f} s, {r['frames_per_s']:.1f} frames/s); frame log "
+          f"{out / 'frames.h5'}: {r['log_frames']:,} frames")
     return 0
 
 
