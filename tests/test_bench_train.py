@@ -23,7 +23,7 @@ from wavefront_rl.bench.simulated import SimulatedBench
 from wavefront_rl.bench.train import (METRICS_COLUMNS, initial_params_from, resume_on_bench,
                                       train_on_bench)
 from wavefront_rl.cli import main
-from wavefront_rl.runs.config import read_config_file, resolve
+from wavefront_rl.runs.config import ConfigError, read_config_file, resolve
 from wavefront_rl.runs.rundir import prepare_run_dir
 
 #: The networks and buffer of every training here (8 frames per learning iteration, a buffer
@@ -218,6 +218,14 @@ def test_init_from_a_run_fine_tunes_its_parameters(bench_server, tmp_path, capsy
     for part in ("actor", "critic"):
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9),
                      got["params"][part], src["params"][part])
+
+    wide = _cfg(8, "offpolicy.actor_hidden_sizes=[64]")
+    with pytest.raises(ConfigError) as e:
+        train_on_bench(wide, "in-process", tmp_path / "wide", client=_local(wide), initial=full)
+    assert str(e.value) == (f"--init-from {source} (seed 0): 'actor/Dense_0/kernel' has shape "
+                            "(515, 32), this agent's networks need (515, 64) (its [offpolicy] "
+                            "differs from this run's)")
+    assert not (tmp_path / "wide").exists()
 
     actor_only = tmp_path / "actor_only"  # as a committed run keeps it: no checkpoint
     shutil.copytree(source, actor_only, ignore=shutil.ignore_patterns("checkpoint.*"))

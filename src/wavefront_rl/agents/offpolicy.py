@@ -1004,7 +1004,7 @@ def _checked_params(given, template, what: str) -> dict:
             raise ValueError(f"{what} has no {name!r} entry (shape {tuple(np.shape(want))})")
         if tuple(np.shape(flat_g[name])) != tuple(np.shape(want)):
             raise ValueError(f"{what}: {name!r} has shape {tuple(np.shape(flat_g[name]))}, this "
-                             f"agent needs {tuple(np.shape(want))}")
+                             f"agent's networks need {tuple(np.shape(want))}")
     extra = sorted(set(flat_g) - set(flat_t))
     if extra:
         raise ValueError(f"{what} has entries this agent does not: {extra[:3]}")
@@ -1013,7 +1013,7 @@ def _checked_params(given, template, what: str) -> dict:
 
 
 def complete_params(given: dict, obs_size: int, n_actions: int, cfg: OffPolicyConfig,
-                    seed: int = 0) -> tuple[dict, list]:
+                    seed: int = 0, what: str = "the parameters") -> tuple[dict, list]:
     """Parameters of one member read from a file (a checkpoint's, or a policy file's) as a
     whole set to train from (``initial_params``).
 
@@ -1022,16 +1022,17 @@ def complete_params(given: dict, obs_size: int, n_actions: int, cfg: OffPolicyCo
     critic, the temperature, the reward statistics) are fresh: those
     ``train_gymnasium(seed=seed)`` starts with. ``ValueError`` (one line) for a missing actor
     or observation statistics, or an entry whose shape differs from this agent's for
-    ``obs_size`` and ``n_actions``. Returns ``(params, names of the fresh parts)``.
+    ``obs_size`` and ``n_actions`` (its message starts with ``what``). Returns ``(params, names
+    of the fresh parts)``.
     """
     fresh = init_params(jax.random.split(jax.random.PRNGKey(seed))[0], obs_size, n_actions, cfg)
     lacking = [k for k in acting_params(fresh) if k not in given]
     if lacking:
-        raise ValueError(f"the parameters have no {', '.join(lacking)} (what acting needs)")
+        raise ValueError(f"{what} have no {', '.join(lacking)} (what acting needs)")
     missing = [k for k in fresh if k not in given]
     full = {k: given[k] if k in given else fresh[k] for k in fresh}
     full.update({k: v for k, v in given.items() if k not in fresh})  # refused just below
-    return _checked_params(full, fresh, "the parameters"), missing
+    return _checked_params(full, fresh, what), missing
 
 
 def checkpoint_dict(state: GymnasiumState) -> dict:
@@ -1064,6 +1065,18 @@ def from_checkpoint_dict(raw: dict, obs_size: int, n_actions: int,
         raise ValueError(f"the checkpoint's PRNG key has shape {key.shape}, expected (2,)")
     return GymnasiumState(params, opt_state, jnp.asarray(key), int(raw["steps"]),
                           int(raw["episode"]), int(raw["episode_frames"]))
+
+
+def _host_config(cfg: OffPolicyConfig) -> OffPolicyConfig:
+    """``cfg`` with placeholders for the numbers the host loop passes to :func:`_host_act` and
+    :func:`_host_learn` (the learning rates, their schedule, the training length), so that
+    trainings that differ only in them share the two compiled programs (as
+    :func:`~wavefront_rl.agents.common.member_setup` does for :func:`update`)."""
+    with warnings.catch_warnings():  # warned once already, when cfg was made
+        warnings.simplefilter("ignore")
+        return cfg.replace(critic_learning_rate=OffPolicyConfig.critic_learning_rate,
+                           actor_learning_rate=OffPolicyConfig.actor_learning_rate,
+                           lr_schedule=OffPolicyConfig.lr_schedule, total_timesteps=cfg.batch_size)
 
 
 def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf"),
@@ -1163,6 +1176,7 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
         reset_seed = int(np.random.SeedSequence([seed, s.steps]).generate_state(1)[0] >> 1)
     if replay is not None:
         buffer = fill_buffer(buffer, replay)
+    static = _host_config(cfg)
     obs, _ = env.reset(seed=reset_seed)
     pending = {"obs": [], "action": [], "reward": [], "std": [], "strehl": []}
     steps, episode_frames = start, 0
@@ -1170,7 +1184,7 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
         key, k_act, k_learn = jax.random.split(key, 3)
         o = jnp.asarray(obs, jnp.float32).reshape(1, -1)
         params, action, std = _host_act(params, o, k_act, hyper["exploration_std"], step, total,
-                                        episode, cfg)
+                                        episode, static)
         a = np.asarray(action[0])
         obs, reward, terminated, truncated, step_info = env.step(a)
         steps, episode_frames = step + 1, episode_frames + 1
@@ -1186,7 +1200,7 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
             lrs = learning_rates(steps, total, cfg, hyper)
             batch = {k: jnp.asarray(np.stack(pending[k])) for k in ("obs", "action", "reward")}
             params, opt_state, buffer, aux = _host_learn(params, opt_state, buffer, batch, k_learn,
-                                                         lrs, cfg)
+                                                         lrs, static)
             info = {k: float(v) for k, v in aux.items()}
             info.update(reward_mean=float(np.mean(pending["reward"])),
                         strehl_measured_mean=float(np.mean(pending["strehl"])),

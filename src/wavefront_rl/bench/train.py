@@ -77,8 +77,9 @@ CHECKPOINT_FRAMES = 2000
 #: * ``wall_s``: training time of the run so far, s (every session's);
 #: * ``reward_mean``, ``strehl_measured_mean``: mean reward and Strehl estimate of the
 #:   iteration's ``num_envs`` frames, as the agent saw them (exploring);
-#: * ``critic_loss``, ``q_mean``, ``actor_loss``, ``entropy``: the iteration's gradient steps
-#:   (means; 0 before ``learning_starts``), as :func:`wavefront_rl.agents.offpolicy.update`;
+#: * ``critic_loss``, ``q_mean``, ``actor_loss``, ``entropy``: means over the iteration's
+#:   gradient steps, as :func:`wavefront_rl.agents.offpolicy.update` (computed on the buffer's
+#:   minibatches before ``learning_starts`` too, when no step is applied);
 #: * ``exploration_std``: mean noise std of the iteration's frames, action units;
 #: * ``critic_learning_rate``, ``actor_learning_rate``: the Adam rates of its gradient steps.
 METRICS_COLUMNS = ("iteration", "frames", "episodes", "log_frames", "wall_s", "reward_mean",
@@ -201,40 +202,43 @@ def train_on_bench(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float
         raise ConfigError(f"training through a bench takes one seed, got {list(cfg.seeds)}")
     _check_checkpoint_frames(checkpoint_frames)
     client = BenchClient(address, timeout_s) if client is None else client
+    start = _Start(iteration=0, wall_s=0.0, segments=[], state=None, replay=None, initial=None)
     try:
         description = client.describe()
         params = layout.bench_params(description, cfg.env.resolved_action_scale_nm, base=cfg.env)
         run_cfg = dataclasses.replace(cfg, env=params)
         if initial is not None:
-            bad = _layout_mismatch(initial.cfg.env, params, f"{initial.run} was trained with")
-            if bad:
-                raise ConfigError(f"--init-from {initial.run}: {bad}")
-            if initial.cfg.agent != cfg.agent:
-                raise ConfigError(f"--init-from {initial.run} is a {initial.cfg.agent} run; "
-                                  f"--agent must be {initial.cfg.agent} (or left out)")
+            start = dataclasses.replace(start, initial=_initial(initial, run_cfg))
         prepare_run_dir(run_dir, run_cfg)
     except BaseException:
         client.close()
         raise
-    start = _Start(iteration=0, wall_s=0.0, segments=[], state=None, replay=None,
-                   initial=None)
-    if initial is not None:
-        module = agents.get(cfg.agent).module
-        try:
-            full, fresh = module.complete_params(initial.params, params.observation_size,
-                                                 params.n_actuators, cfg.algo, cfg.seeds[0])
-        except ValueError as e:
-            client.close()
-            raise ConfigError(f"--init-from {initial.run} (seed {initial.seed}): {e}; this run's "
-                              f"networks (config [{agents.get(cfg.agent).section}]) differ") from None
-        if fresh:
-            print(f"--init-from {initial.run}: its policy file holds the actor only (with its "
-                  f"observation statistics); the {_listed(_parts(fresh))} start fresh",
-                  file=sys.stderr, flush=True)
-        start = dataclasses.replace(start, initial=full)
     _write_metrics_header(run_dir)
     return _train(run_cfg, address, run_dir, timeout_s, on_update, checkpoint_frames, start,
                   client)
+
+
+def _initial(initial: InitialParams, cfg: RunConfig) -> dict:
+    """``initial``'s parameters as a whole set for ``cfg`` on its bench, the parts its file
+    lacks fresh (and a line that says so); ``ConfigError`` naming what differs."""
+    bad = _layout_mismatch(initial.cfg.env, cfg.env, f"{initial.run} was trained with")
+    if bad:
+        raise ConfigError(f"--init-from {initial.run}: {bad}")
+    if initial.cfg.agent != cfg.agent:
+        raise ConfigError(f"--init-from {initial.run} is a {initial.cfg.agent} run; "
+                          f"--agent must be {initial.cfg.agent} (or left out)")
+    module = agents.get(cfg.agent).module
+    try:
+        full, fresh = module.complete_params(initial.params, cfg.env.observation_size,
+                                             cfg.env.n_actuators, cfg.algo, cfg.seeds[0],
+                                             f"--init-from {initial.run} (seed {initial.seed})")
+    except ValueError as e:
+        raise ConfigError(f"{e} (its [{agents.get(cfg.agent).section}] differs from this run's)") from None
+    if fresh:
+        print(f"--init-from {initial.run}: its policy file holds the actor only (with its "
+              f"observation statistics); the {_listed(_parts(fresh))} start fresh",
+              file=sys.stderr, flush=True)
+    return full
 
 
 def _listed(words: list) -> str:
