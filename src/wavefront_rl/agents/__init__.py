@@ -29,6 +29,14 @@ comparing agent names. An agent's module provides:
 ``METRICS_COLUMNS``
     Its columns of ``metrics.csv`` after the run's and the benchmark's.
 
+An agent that trains frame by frame through the Gymnasium interface (a testbed; its
+``gymnasium_checkpoint_format`` is set) also provides ``train_gymnasium_state(env, cfg,
+total_steps, seed, callback, initial_params, *, resume_from, replay, checkpoint)``,
+``checkpoint_dict(state)`` and ``from_checkpoint_dict(raw, obs_size, n_actions, cfg)`` (what
+its checkpoints hold, the replay buffer left out), ``complete_params(given, obs_size,
+n_actions, cfg, seed, what)`` (a policy file's parameters as a whole set to train from) and
+``fill_buffer`` / ``empty_buffer`` (:mod:`wavefront_rl.bench.train` uses them).
+
 Adding an agent means adding its module and one line to :data:`AGENTS`.
 """
 
