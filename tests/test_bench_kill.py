@@ -77,7 +77,7 @@ def test_kill_9_of_the_server_mid_training_then_resume(tmp_path, capsys):
         # 3 tries of 0.3 s, the checkpoint of the last iteration, one try of the flat command
         assert time.monotonic() - killed["at"] <= 3 * 0.3 + 0.3 + 1.5
         assert (f"{run}: stopped; its checkpoint (learning iteration 6) is kept; resume with: "
-                f"wavefront-rl train --resume {run} --bench ADDRESS") in capsys.readouterr().err
+                f"wavefront-rl train --resume {run} --bench {first.address}") in capsys.readouterr().err
         meta = json.loads((run / "checkpoint.json").read_text())
         assert (meta["frames"], meta["update"], meta["address"]) == (48, 6, first.address)
         before, attrs = read_log(run / "frames.h5")

@@ -150,7 +150,7 @@ def test_resume_from_an_older_checkpoint_keeps_every_logged_frame(tmp_path, caps
                        client=_local(cfg))
     err = capsys.readouterr().err
     assert (f"{run}: stopped; its checkpoint (learning iteration 11) is kept; resume with: "
-            f"wavefront-rl train --resume {run} --bench ADDRESS") in err
+            f"wavefront-rl train --resume {run} --bench in-process") in err
     meta, _ = _checkpoint(run)  # the last completed iteration was saved as it stopped
     assert (meta["frames"], meta["update"]) == (88, 11)
     # as if it had been killed right after its checkpoint of frame 40

@@ -39,10 +39,13 @@ from the flat DM (:mod:`wavefront_rl.bench.safety`).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -292,7 +295,6 @@ def resume_on_bench(run_dir: Path, address: str, timeout_s: float = 1.0,
         raise ConfigError(f"{log} holds {len(replay['reward'])} transitions in the rows the "
                           f"checkpoint names, but the checkpoint was written after {state.steps} "
                           "frames: the log is not this run's")
-    _keep_metrics(run_dir, meta["update"])
     client = BenchClient(address, timeout_s) if client is None else client
     try:
         bench = layout.bench_params(client.describe(), cfg.env.resolved_action_scale_nm, base=cfg.env)
@@ -306,6 +308,7 @@ def resume_on_bench(run_dir: Path, address: str, timeout_s: float = 1.0,
     except BaseException:
         client.close()
         raise
+    _keep_metrics(run_dir, meta["update"])  # once the bench is there: a refused resume keeps them
     start = _Start(iteration=meta["update"], wall_s=wall0, segments=segments, state=state,
                    replay=replay, initial=None)
     return _train(cfg, address, run_dir, timeout_s, on_update, checkpoint_frames, start, client)
@@ -321,6 +324,19 @@ class _Start:
     state: Any
     replay: Any
     initial: Any
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM held back (delivered when the block ends), in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
 def _check_checkpoint_frames(n) -> None:
@@ -365,10 +381,9 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
                    log=run_dir / FRAME_LOG, rms_nm=cfg.env.rms_nm,
                    psd_exponent=cfg.env.psd_exponent, random_aberrations=None, client=client)
     log_start = env.log.frames
-    segments = start.segments + [[log_start, log_start]]
     frames0 = 0 if start.state is None else start.state.steps
     done = {"iteration": start.iteration, "saved_iteration": start.iteration,
-            "saved_at": time.perf_counter(), "state": None}
+            "saved_frames": frames0, "saved_at": time.perf_counter(), "state": None}
     t0 = time.perf_counter()
     csv_file = open(run_dir / "metrics.csv", "a", newline="")
     writer = csv.DictWriter(csv_file, METRICS_COLUMNS)
@@ -376,14 +391,20 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
     def wall() -> float:
         return start.wall_s + time.perf_counter() - t0
 
+    def segments() -> list:
+        """The log rows the buffer holds now: earlier sessions', then this one's so far."""
+        return [list(s) for s in start.segments] + [[log_start, env.log.frames]]
+
     def save(state, iteration, segs) -> None:
         blob = {**spec.module.checkpoint_dict(state), "update": np.array([iteration], np.int64)}
-        save_gymnasium_checkpoint(run_dir, blob, cfg, frames=int(state.steps),
-                                  episodes=int(state.episode), log=FRAME_LOG, log_segments=segs,
-                                  wall_s=wall(), checkpoint_frames=checkpoint_frames,
-                                  address=address)
-        save_policy(run_dir, SimpleNamespace(params=blob["params"], update=blob["update"]), cfg)
-        done.update(saved_iteration=iteration, saved_at=time.perf_counter())
+        with _signals_held():  # checkpoint.msgpack and its checkpoint.json, both or neither
+            save_gymnasium_checkpoint(run_dir, blob, cfg, frames=int(state.steps),
+                                      episodes=int(state.episode), log=FRAME_LOG,
+                                      log_segments=segs, wall_s=wall(),
+                                      checkpoint_frames=checkpoint_frames, address=address)
+            save_policy(run_dir, SimpleNamespace(params=blob["params"], update=blob["update"]), cfg)
+        done.update(saved_iteration=iteration, saved_frames=int(state.steps),
+                    saved_at=time.perf_counter())
 
     def on_iteration(frames, info):
         done["iteration"] += 1
@@ -401,13 +422,10 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
             on_update(frames, {**row, **info})
 
     def on_state(state):
-        segs = [list(s) for s in segments[:-1]] + [[log_start, env.log.frames]]
-        done["state"] = (state, done["iteration"], segs)
-        saved_frames = done["saved_frames"] if "saved_frames" in done else frames0
-        if (state.steps // checkpoint_frames > saved_frames // checkpoint_frames
+        done["state"] = (state, done["iteration"], segments())
+        if (state.steps // checkpoint_frames > done["saved_frames"] // checkpoint_frames
                 or time.perf_counter() - done["saved_at"] >= CHECKPOINT_SECONDS):
-            save(state, done["iteration"], segs)
-            done["saved_frames"] = state.steps
+            save(*done["state"])
 
     print(f"{run_dir}: {cfg.agent.upper()} through {address}, DM action scale "
           f"{cfg.env.resolved_action_scale_nm:.4g} nm per unit, Strehl {cfg.env.strehl_definition}, "
@@ -426,11 +444,10 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
                 if done["saved_iteration"] > 0:
                     print(f"{run_dir}: stopped; its checkpoint (learning iteration "
                           f"{done['saved_iteration']}) is kept; resume with: wavefront-rl train "
-                          f"--resume {run_dir} --bench ADDRESS", file=sys.stderr, flush=True)
+                          f"--resume {run_dir} --bench {address}", file=sys.stderr, flush=True)
                 raise
             log_frames = env.log.frames
-            save(final, done["iteration"],
-                 [list(s) for s in segments[:-1]] + [[log_start, log_frames]])
+            save(final, done["iteration"], segments())
     finally:
         csv_file.close()
     session = final.steps - frames0
