@@ -1001,13 +1001,13 @@ def _checked_params(given, template, what: str) -> dict:
         raise ValueError(f"{what} must be a dict of parameters like init_params'") from None
     for name, want in flat_t.items():
         if name not in flat_g:
-            raise ValueError(f"{what} has no {name!r} entry (shape {tuple(np.shape(want))})")
+            raise ValueError(f"{what}: no {name!r} entry (shape {tuple(np.shape(want))})")
         if tuple(np.shape(flat_g[name])) != tuple(np.shape(want)):
             raise ValueError(f"{what}: {name!r} has shape {tuple(np.shape(flat_g[name]))}, this "
                              f"agent's networks need {tuple(np.shape(want))}")
     extra = sorted(set(flat_g) - set(flat_t))
     if extra:
-        raise ValueError(f"{what} has entries this agent does not: {extra[:3]}")
+        raise ValueError(f"{what}: entries this agent does not have: {extra[:3]}")
     restored = flax.serialization.from_state_dict(template, flax.serialization.to_state_dict(given))
     return jax.tree.map(lambda t, x: jnp.asarray(x, jnp.asarray(t).dtype), template, restored)
 
@@ -1017,10 +1017,10 @@ def complete_params(given: dict, obs_size: int, n_actions: int, cfg: OffPolicyCo
     """Parameters of one member read from a file (a checkpoint's, or a policy file's) as a
     whole set to train from (``initial_params``).
 
-    A policy file written since policy files keep what acting needs holds only
-    :func:`acting_params` (the actor and the observation statistics); the parts it lacks (the
-    critic, the temperature, the reward statistics) are fresh: those
-    ``train_gymnasium(seed=seed)`` starts with. ``ValueError`` (one line) for a missing actor
+    Newer policy files hold only :func:`acting_params` (the actor and the observation
+    statistics), older ones and checkpoints everything; the parts ``given`` lacks (the critic,
+    the temperature, the reward statistics) are fresh: those ``train_gymnasium(seed=seed)``
+    starts with. ``ValueError`` (one line) for a missing actor
     or observation statistics, or an entry whose shape differs from this agent's for
     ``obs_size`` and ``n_actions`` (its message starts with ``what``). Returns ``(params, names
     of the fresh parts)``.
@@ -1028,7 +1028,7 @@ def complete_params(given: dict, obs_size: int, n_actions: int, cfg: OffPolicyCo
     fresh = init_params(jax.random.split(jax.random.PRNGKey(seed))[0], obs_size, n_actions, cfg)
     lacking = [k for k in acting_params(fresh) if k not in given]
     if lacking:
-        raise ValueError(f"{what} have no {', '.join(lacking)} (what acting needs)")
+        raise ValueError(f"{what}: no {', '.join(lacking)} parameters (what acting needs)")
     missing = [k for k in fresh if k not in given]
     full = {k: given[k] if k in given else fresh[k] for k in fresh}
     full.update({k: v for k, v in given.items() if k not in fresh})  # refused just below
