@@ -16,7 +16,8 @@ from typing import Optional
 #: How each contender is named in the figures and tables.
 LABELS = {"pd": "phase diversity (nominal model)", "pd_myopic": "myopic phase diversity",
           "supervised": "supervised (nominal, closed-loop states)",
-          "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)"}
+          "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)",
+          "naf_randomized": "NAF (randomised benches, zero-shot)"}
 
 
 #: The zero-shot contenders drawn as horizontal lines on the fine-tuning figure.
@@ -82,18 +83,38 @@ def zero_shot_table(data: dict) -> str:
     return "\n".join(lines)
 
 
-def finetune_table(data: dict) -> str:
-    """Markdown: SR after fine-tuning and from scratch, per bench and frame budget."""
-    lines = ["| bench | frames | fine-tuned SR | from scratch SR | fine-tuning wall time (s) |",
-             "|---|---|---|---|---|"]
+def _by_seed(data: dict) -> dict:
+    """``{(perturbation, magnitude json, frames, start): [case of each seed]}``."""
     rows: dict = {}
     for c in data["cases"]:
-        rows.setdefault((c["perturbation"], json.dumps(c["magnitude"]), c["frames"]), {})[c["start"]] = c
-    for (pert, mag, frames), by in sorted(rows.items()):
-        sr = {k: f"{by[k]['strehl_mean']:.4f}" if k in by else "-" for k in ("pretrained", "scratch")}
-        wall = f"{by['pretrained']['train_s']:.0f}" if "pretrained" in by else "-"
+        key = (c["perturbation"], json.dumps(c["magnitude"]), c["frames"], c["start"])
+        rows.setdefault(key, []).append(c)
+    return rows
+
+
+def _mean(cases: list, key: str = "strehl_mean") -> float:
+    return sum(c[key] for c in cases) / len(cases)
+
+
+def finetune_table(data: dict) -> str:
+    """Markdown: SR after fine-tuning and from scratch, per bench and frame budget (the mean
+    over the fine-tuning seeds run, each seed's value in brackets where there are several)."""
+    lines = ["| bench | frames | fine-tuned SR | from scratch SR | fine-tuning wall time (s) |",
+             "|---|---|---|---|---|"]
+    by_seed = _by_seed(data)
+    keys = sorted({k[:3] for k in by_seed})
+    for pert, mag, frames in keys:
+        cells = {}
+        for start in ("pretrained", "scratch"):
+            cases = sorted(by_seed.get((pert, mag, frames, start), []), key=lambda c: c["seed"])
+            each = ", ".join(f"{c['strehl_mean']:.4f}" for c in cases)
+            cells[start] = "-" if not cases else f"{_mean(cases):.4f}" + (
+                "" if len(cases) == 1 else f" ({len(cases)} seeds: {each})")
+        tuned = by_seed.get((pert, mag, frames, "pretrained"), [])
+        wall = f"{_mean(tuned, 'train_s'):.0f}" if tuned else "-"
         magnitude = json.loads(mag) if mag != "null" else ""
-        lines.append(f"| {pert} {magnitude} | {frames:,} | {sr['pretrained']} | {sr['scratch']} | {wall} |")
+        lines.append(f"| {pert} {magnitude} | {frames:,} | {cells['pretrained']} | "
+                     f"{cells['scratch']} | {wall} |")
     return "\n".join(lines)
 
 
@@ -140,9 +161,8 @@ def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
     fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.4), dpi=110, squeeze=False)
     for ax, (pert, mag) in zip(axes.flat, benches):
         for start, style in (("pretrained", "o-"), ("scratch", "s--")):
-            pts = sorted((c["frames"], c["strehl_mean"]) for c in data["cases"]
-                         if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag
-                         and c["start"] == start)
+            pts = sorted((k[2], _mean(cases)) for k, cases in _by_seed(data).items()
+                         if k[:2] == (pert, mag) and k[3] == start)  # mean over seeds
             if pts:
                 ax.plot(*zip(*pts), style, label=f"NAF {start}")
         for c in (zero or {}).get("cases", []):
