@@ -81,3 +81,72 @@ def sample_aberrations(
     cap = jnp.float32(tiptilt_cap_nm(wavelength_nm, tiptilt_cap_lambda_over_d))
     tt = jnp.clip(c[..., :2], -cap, cap)
     return jnp.concatenate([tt, c[..., 2:]], axis=-1)
+
+
+def stationary_screens(key, shape: tuple[int, ...], n_pupil: int, rms_nm: float,
+                       psd_exponent: float, oversize: int = 4):
+    """Stationary phase screens with a power-law spectrum ``f^-psd_exponent`` on the pupil grid.
+
+    The Zernike screens of :func:`sample_aberrations` serve as high-order screens only within
+    their band. Measured on the 36-sample pupil (``scripts/actuator_dm_checks.py``,
+    ``docs/actuator_dm.md``), with ``n_modes`` at the pupil's limit (189 modes, radial order
+    18) they follow ``f^-2`` and ``f^-3`` (log-slopes within 0.15 of them) from about 1 to 5
+    cycles per D, the range that an 8 x 8 mirror controls (4 cycles per D), but
+
+    * they have no power beyond radial order ``n_pupil / 2`` (their spectrum steepens past
+      about 5 cycles per D, where a polished surface goes on to the pupil's Nyquist frequency,
+      ``n_pupil / 2`` cycles per D): what a mirror of more actuators leaves is understated;
+    * independent coefficients make a screen that is not stationary: its RMS grows towards
+      the pupil's edge (1.9x to 2.6x the centre's within the outer tenth of the radius), where
+      an actuator mirror fits worst, so they overstate the edge (the correlations between
+      coefficients of a stationary field, absent from the paper's sampler, would even it out);
+    * the sampled basis is far from orthonormal there (Gram eigenvalues 0.03 to 1.66 at 189
+      modes), so a coefficient vector's norm is not its RMS.
+
+    These screens have none of those limits: Gaussian white noise filtered by ``f^-alpha/2`` in
+    Fourier space (the FFT method) on a grid ``oversize`` times the pupil, cropped to it, so
+    that scales up to ``oversize`` D (an outer scale) contribute tip, tilt and low orders; the
+    spectrum runs to the pupil's Nyquist frequency. Each screen has its piston removed over
+    the pupil and is rescaled to exactly ``rms_nm`` there. The environment's state stays
+    Zernike coefficients; these screens are for fitting-limit studies of the actuator mirror
+    (``wavefront_rl.optics.dm.fitting_limit``).
+
+    Parameters
+    ----------
+    key : JAX key
+    shape : tuple of int
+        Batch shape.
+    n_pupil : int
+        Pupil samples across the diameter (the model's grid, :mod:`wavefront_rl.optics.mft`).
+    rms_nm : float
+        RMS of each screen over the pupil, piston removed, nm.
+    psd_exponent : float
+        alpha of the phase PSD ``f^-alpha`` (2 to 3 for polished optics), in [0, 4].
+    oversize : int
+        Size of the generating grid in pupil diameters, >= 1.
+
+    Returns
+    -------
+    float32 array ``shape + (n_pupil, n_pupil)``
+        Wavefront in nm, zero outside the pupil (``r <= D / 2``), x the last axis.
+    """
+    from .instrument import circular_aperture  # (a module import would be circular)
+
+    from .._checks import require
+
+    require(0 <= psd_exponent <= 4, "psd_exponent", "a number in [0, 4]", psd_exponent)
+    require(isinstance(oversize, int) and oversize >= 1, "oversize", "an integer >= 1", oversize)
+    n = oversize * n_pupil
+    f = np.fft.fftfreq(n, d=1.0 / n_pupil)  # cycles per pupil diameter
+    ff = np.hypot(*np.meshgrid(f, f))
+    amp = np.where(ff > 0, np.maximum(ff, 1e-30) ** (-psd_exponent / 2.0), 0.0)
+    k_re, k_im = jax.random.split(key)
+    noise = (jax.random.normal(k_re, shape + (n, n), jnp.float32)
+             + 1j * jax.random.normal(k_im, shape + (n, n), jnp.float32))
+    screen = jnp.real(jnp.fft.ifft2(noise * jnp.asarray(amp, jnp.float32)))[..., :n_pupil, :n_pupil]
+    pupil = jnp.asarray(circular_aperture(n_pupil), jnp.float32)
+    count = pupil.sum()
+    screen = screen - (jnp.sum(screen * pupil, axis=(-2, -1), keepdims=True) / count)
+    screen = screen * pupil
+    rms = jnp.sqrt(jnp.sum(screen * screen, axis=(-2, -1), keepdims=True) / count)
+    return (screen * (jnp.float32(rms_nm) / jnp.maximum(rms, 1e-30))).astype(jnp.float32)
