@@ -15,7 +15,11 @@ declared bounds (:func:`observation_bounds`).
 
 Action: the *absolute* DM shape in action units, ``d in [-1, 1]^n_actuators``, times
 ``params.resolved_action_scale_nm`` nm on Zernike modes Noll 2 .. n_actuators+1. Finite
-out-of-range values are clipped. NaN checks live in the Gymnasium wrappers (a jit-compiled
+out-of-range values are clipped. With ``params.dm == "gaussian"`` (the actuator mirror,
+:mod:`wavefront_rl.optics.dm`) the action is the command of the mirror's active actuators (or of
+its first ``dm_n_controlled`` mirror modes) in the same units, clipped, then clipped to the
+stroke (:func:`dm_command_nm`); the in-focus phase is the aberration's Zernike phase map plus
+the mirror's wavefront, and residuals are maps over the pupil (see "The actuator mirror" below). NaN checks live in the Gymnasium wrappers (a jit-compiled
 function cannot raise); see :func:`validate_action`.
 
 Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
@@ -33,9 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ..optics import dm as _dm
 from ..optics.aberrations import sample_aberrations
-from ..optics.instrument import (images_peak_units, normalize_channels, phase_wrapping, strehl_on_axis,
-                                 strehl_peak)
+from ..optics.instrument import (images_of_phase, images_peak_units, normalize_channels, phase_wrapping,
+                                 strehl_on_axis, strehl_peak, wrapped_phase_stats)
 from ..optics.mismatch import bench_dm_command, bench_images, bench_strehl, with_detector_offset
 from ..optics.noise import noisy_images, peak_photons
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
@@ -79,14 +84,26 @@ def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 def dm_shape_nm(action, params: EnvParams):
-    """DM shape on all ``n_modes`` modes (nm) of an action in [-1, 1] (zeros beyond n_actuators)."""
+    """DM shape on all ``n_modes`` modes (nm) of an action in [-1, 1] (zeros beyond n_actuators).
+
+    With ``dm="gaussian"``: the mirror's wavefront map ``(..., n_pupil, n_pupil)`` nm.
+    """
+    if params.dm == "gaussian":
+        return _dm.mirror_wavefront_nm(params.mirror, dm_command_nm(action, params))
     dm = jnp.asarray(action, jnp.float32) * jnp.float32(params.resolved_action_scale_nm)
     pad = params.n_modes - params.n_actuators
     return jnp.pad(dm, [(0, 0)] * (dm.ndim - 1) + [(0, pad)])
 
 
 def perfect_action(aberration_nm, params: EnvParams):
-    """The action that cancels the correctable part of an aberration (may exceed [-1, 1])."""
+    """The action that cancels the correctable part of an aberration (may exceed [-1, 1]).
+
+    With ``dm="gaussian"`` on actuators: the fitting limit's command (least squares over the
+    pupil within the stroke and the action's range, :func:`_dm.box_least_squares`), within
+    [-1, 1]; on mirror modes: the aberration's coefficients on them (may exceed [-1, 1]).
+    """
+    if params.dm == "gaussian":
+        return _gaussian_perfect_action(aberration_nm, params)
     return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
 
 
@@ -96,17 +113,27 @@ def applied_dm_shape_nm(action, params: EnvParams):
     optics = params.bench_optics
     if optics is not None:
         action = bench_dm_command(optics, action)
-    return dm_shape_nm(action, params)
+    return dm_shape_nm(action, params)  # (dm="gaussian" has no bench: its shape)
 
 
 def residual_nm(aberration_nm, action, params: EnvParams):
     """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to
-    [-1, 1]), ``d`` the mirror's actual shape (:func:`applied_dm_shape_nm`)."""
+    [-1, 1]), ``d`` the mirror's actual shape (:func:`applied_dm_shape_nm`).
+
+    With ``dm="gaussian"``: the residual wavefront map ``(..., n_pupil, n_pupil)`` nm (piston
+    included; only the pupil's samples mean anything)."""
+    if params.dm == "gaussian":
+        return _gaussian_phase(aberration_nm, jnp.clip(action, -1.0, 1.0), params) * _nm_per_rad(params)
     return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
 
 
 def residual_rms_nm(aberration_nm, action, params: EnvParams):
-    """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1])."""
+    """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1]).
+
+    With ``dm="gaussian"``: the RMS of the residual map over the pupil, piston removed.
+    """
+    if params.dm == "gaussian":
+        return _pupil_rms(residual_nm(aberration_nm, action, params), params)
     res = residual_nm(aberration_nm, action, params)
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
 
@@ -120,6 +147,12 @@ def residual_wrapping(aberration_nm, action, params: EnvParams) -> dict:
     with little in the images for the agent to correct
     (:func:`~wavefront_rl.env.benchmark.classify_wrapping`).
     """
+    if params.dm == "gaussian":
+        s = wrapped_phase_stats(_gaussian_phase(aberration_nm, jnp.clip(action, -1.0, 1.0), params),
+                                params.instrument.aperture)
+        k = _nm_per_rad(params)
+        return {"rms_nm": s["rms_rad"] * k, "wrapped_rms_nm": s["wrapped_rms_rad"] * k,
+                "wrapped_fraction": s["wrapped_fraction"]}
     return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params))
 
 
@@ -142,7 +175,10 @@ def observe(key, aberration_nm, action, params: EnvParams, snr=None):
         snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
     if params.mismatch is not None:
         return _observe_bench(key, aberration_nm, action, params, snr)
-    clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
+    if params.dm == "gaussian":
+        clean = images_of_phase(params.instrument, _gaussian_phase(aberration_nm, action, params))
+    else:
+        clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
@@ -207,7 +243,7 @@ def reward_from_strehl(strehl):
 def sample_screen(key, params: EnvParams, shape: tuple[int, ...] = ()):
     """Random entrance aberrations ``shape + (n_modes,)`` nm, drawn as the paper's section 4."""
     return sample_aberrations(
-        key, shape, params.n_modes, params.n_actuators, params.rms_nm, params.psd_exponent,
+        key, shape, params.n_modes, params.screen_modes, params.rms_nm, params.psd_exponent,
         params.wavelength_nm, params.tiptilt_cap_lambda_over_d,
     )
 
@@ -377,3 +413,68 @@ def validate_aberration(aberration_nm, params: EnvParams, batch: tuple[int, ...]
         raise ValueError(f"aberration_nm must have an RMS (norm) of at most {MAX_WAVEFRONT_WAVES} "
                          f"wavelengths = {max_nm:g} nm, got {rms.max():g} nm")
     return c
+
+
+# ------------------------------------------------------------------------------------------------
+# The actuator mirror (params.dm == "gaussian")
+# ------------------------------------------------------------------------------------------------
+
+
+def _nm_per_rad(params: EnvParams) -> float:
+    return params.wavelength_nm / (2 * np.pi)
+
+
+def _pupil_rms(maps, params: EnvParams):
+    """RMS ``(...)`` over the pupil, about the mean there, of maps ``(..., N, N)``."""
+    a = jnp.asarray(params.instrument.aperture)
+    n = a.sum()
+    mean = jnp.sum(a * maps, axis=(-2, -1), keepdims=True) / n
+    d = (maps - mean) * a
+    return jnp.sqrt(jnp.sum(d * d, axis=(-2, -1)) / n)
+
+
+def dm_command_nm(action, params: EnvParams):
+    """The actuator mirror's commands ``(..., n_active)`` nm for an action ``(..., n_actuators)``
+    (clip it to [-1, 1] first): action times :attr:`EnvParams.resolved_action_scale_nm`, through
+    the mirror modes' commands with ``dm_n_controlled``, clipped to the stroke."""
+    mirror = params.mirror
+    x = jnp.asarray(action, jnp.float32) * jnp.float32(params.resolved_action_scale_nm)
+    if params.dm_n_controlled is not None:
+        x = _dm.modes_to_command(mirror, x)
+    return _dm.clip_to_stroke(mirror, x)
+
+
+def _gaussian_phase(aberration_nm, action, params: EnvParams):
+    """In-focus pupil phase ``(..., N, N)`` rad: the aberration's Zernike phase plus the mirror's."""
+    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
+    return _dm.mirror_phase(optics, aberration_nm, dm_command_nm(action, params))
+
+
+def _gaussian_perfect_action(aberration_nm, params: EnvParams):
+    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
+    c = jnp.asarray(aberration_nm, jnp.float32)
+    s = jnp.float32(params.resolved_action_scale_nm)
+    if params.dm_n_controlled is not None:
+        return -(c @ jnp.asarray(optics.modal_projection[: params.dm_n_controlled]).T) / s
+    box = jnp.minimum(1.0, jnp.float32(params.dm_stroke_nm) / s)  # the action's range, the stroke
+    x0 = jnp.clip(c @ jnp.asarray(optics.unconstrained).T / s, -box, box)
+    h = jnp.asarray(optics.gram) * (s * s)
+    b = (c @ jnp.asarray(optics.zernike_coupling).T) * s
+    return _dm.box_least_squares(h, b, box, x0, lipschitz=optics.gram_norm * s * s)
+
+
+def fitting_limit(aberration_nm, params: EnvParams) -> dict:
+    """The actuator mirror's fitting limit of one screen (host, float64; ``dm="gaussian"``).
+
+    :func:`wavefront_rl.optics.dm.fitting_limit` of the screen's Zernike wavefront
+    ``(n_modes,)`` nm, on the controlled space (the actuators within their stroke, or the first
+    ``dm_n_controlled`` mirror modes), plus ``action``: that command in action units (before
+    the environment's clip to [-1, 1]). ``ValueError`` with ``dm="zernike"``.
+    """
+    mirror = params.mirror
+    c = np.asarray(validate_aberration(aberration_nm, params), np.float64)
+    wavefront = c @ (params.instrument.basis_rad_per_nm.astype(np.float64) * _nm_per_rad(params))
+    fit = _dm.fitting_limit(mirror, wavefront, params.wavelength_nm, params.dm_n_controlled)
+    command = fit["command_nm"] if params.dm_n_controlled is None else fit["modal_nm"]
+    fit["action"] = command / params.resolved_action_scale_nm
+    return fit

@@ -27,11 +27,17 @@ import jax
 import numpy as np
 
 from .._checks import is_int, is_real, require, to_python_scalars
+from ..optics import dm as _dm
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
 from ..optics.mismatch import BenchOptics, Mismatch, as_mismatch, make_bench_optics
 
 REWARD_STREHL = ("measured", "noise_free")
+#: Deformable mirrors: the paper's ideal Zernike corrector, or Gaussian actuators
+#: (:mod:`wavefront_rl.optics.dm`).
+DM_KINDS = ("zernike", "gaussian")
+#: The fields that describe the actuator mirror (unused with ``dm="zernike"``).
+DM_FIELDS = ("dm_actuators_across", "dm_coupling", "dm_stroke_nm", "dm_n_controlled")
 
 #: Fields that are only numbers: traced (not compiled in) by the trainer, so a sweep over them
 #: is one program. ``None`` (``snr``, ``snr_max``, ``action_scale_nm``) is structural.
@@ -116,7 +122,29 @@ class EnvParams:
         the named ways (diversity error, sampling, pupil, bandwidth, DM errors, NCPA, detector),
         ``info["strehl"]`` is the bench's true Strehl, and ``info["strehl_measured"]`` is read
         from its images in the model's units, as a real bench would (docs/model_mismatch.md).
-        Structural: each mismatch is its own compiled program.
+        Structural: each mismatch is its own compiled program. Not yet with ``dm="gaussian"``.
+    dm : {"zernike", "gaussian"}
+        The deformable mirror. ``"zernike"`` (default, the paper's): an ideal corrector of the
+        first ``n_actuators`` Zernike modes. ``"gaussian"``: ``dm_actuators_across`` squared
+        actuators with Gaussian influence functions (:mod:`wavefront_rl.optics.dm`); the
+        action is then the command of its active actuators, or of its first
+        ``dm_n_controlled`` mirror modes, in units of :attr:`resolved_action_scale_nm`, and
+        ``n_actuators`` is set to that command's length (given, it must be that length or the
+        default 21); the screens' ``rms_nm`` is then that of all ``n_modes`` modes (there is no
+        "correctable part" of them) and the residual RMS is measured over the pupil.
+    dm_actuators_across : int
+        N >= 2, actuators across the pupil (``dm="gaussian"``), pitch D / N; the pupil needs
+        at least 2.5 samples per pitch (``n_pupil >= 2.5 N``) and the detector must reach the
+        control radius N/2 lambda/D (``detector_pixels >= pixels_per_lambda_over_d * N``).
+    dm_coupling : float
+        Influence of an actuator at its nearest neighbour, in (0, 1) (HCIPy's 0.15 default).
+    dm_stroke_nm : float
+        Largest command of an actuator, nm of wavefront (twice the surface's stroke), > 0.
+    dm_n_controlled : int or None
+        ``None``: the action commands the active actuators directly. An integer in
+        ``[1, n_active]``: the action is the coefficients (nm RMS per action unit) of the first
+        ``dm_n_controlled`` mirror modes, orthonormal over the pupil and ordered by spatial
+        frequency; the actuators' commands are clipped to the stroke.
     """
 
     n_modes: int = 21
@@ -138,10 +166,17 @@ class EnvParams:
     reward_strehl: str = "measured"
     strehl_definition: str = "on_axis"
     mismatch: Optional[Mismatch] = None
+    dm: str = "zernike"
+    dm_actuators_across: int = 8
+    dm_coupling: float = _dm.DEFAULT_COUPLING
+    dm_stroke_nm: float = _dm.DEFAULT_STROKE_NM
+    dm_n_controlled: Optional[int] = None
 
     def __post_init__(self):
         to_python_scalars(self)
         object.__setattr__(self, "mismatch", as_mismatch(self.mismatch))
+        if self.dm == "gaussian":
+            _resolve_gaussian(self)
         validate(self)
 
     # -- numeric fields as traced values -------------------------------------------------------
@@ -189,7 +224,12 @@ class EnvParams:
                      else (f.name, getattr(self, f.name)) for f in dataclasses.fields(self))
 
     def replace(self, **changes) -> "EnvParams":
-        """A copy with some fields changed (validated); unknown names raise ``TypeError``."""
+        """A copy with some fields changed (validated); unknown names raise ``TypeError``.
+
+        With ``dm="gaussian"`` the command length ``n_actuators`` is derived again unless given.
+        """
+        if changes.get("dm", self.dm) == "gaussian" and "n_actuators" not in changes:
+            changes["n_actuators"] = _N_ACTUATORS_DEFAULT
         return dataclasses.replace(self, **changes)
 
     @property
@@ -206,6 +246,20 @@ class EnvParams:
         )
 
     @property
+    def mirror(self) -> _dm.Mirror:
+        """The cached actuator mirror (:func:`wavefront_rl.optics.dm.make_mirror`) of
+        ``dm="gaussian"``; ``ValueError`` with the Zernike mirror."""
+        require(self.dm == "gaussian", "dm", "'gaussian' for an actuator mirror", self.dm)
+        return _dm.make_mirror(self.n_pupil, self.dm_actuators_across, float(self.dm_coupling),
+                               float(self.dm_stroke_nm))
+
+    @property
+    def screen_modes(self) -> int:
+        """Modes whose RMS is ``rms_nm`` in each screen: the first ``n_actuators`` (the Zernike
+        mirror's correctable part) or, with ``dm="gaussian"``, all ``n_modes``."""
+        return self.n_modes if self.dm == "gaussian" else self.n_actuators
+
+    @property
     def bench_optics(self) -> Optional[BenchOptics]:
         """The cached optics of the bench (``None`` when the bench is the model)."""
         if self.mismatch is None:
@@ -219,14 +273,18 @@ class EnvParams:
     @property
     def mode_bounds_nm(self):
         """Per-mode uniform bounds ``max(c_i)``, nm (see :func:`mode_bounds_nm`)."""
-        return mode_bounds_nm(self.n_modes, self.n_actuators, self.rms_nm, self.psd_exponent)
+        return mode_bounds_nm(self.n_modes, self.screen_modes, self.rms_nm, self.psd_exponent)
 
     @property
     def resolved_action_scale_nm(self) -> float:
-        """DM nm per action unit: ``action_scale_nm`` or, when ``None``, ``max_i max(c_i)``."""
+        """DM nm per action unit: ``action_scale_nm`` or, when ``None``, ``max_i max(c_i)``;
+        with ``dm="gaussian"`` on actuators (``dm_n_controlled=None``), ``dm_stroke_nm``, so
+        that the action's range [-1, 1] is the stroke."""
         if self.action_scale_nm is not None:
             v = self.action_scale_nm
             return float(v) if isinstance(v, (int, float)) else v  # traced: as it is
+        if self.dm == "gaussian" and self.dm_n_controlled is None:
+            return float(self.dm_stroke_nm)
         return float(self.mode_bounds_nm.max())
 
     @property
@@ -253,7 +311,7 @@ def validate(p: EnvParams) -> None:
     """Raise ``ValueError`` naming the first out-of-range parameter and its allowed range."""
     require(is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
     require(
-        is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes,
+        is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes or p.dm == "gaussian",
         "n_actuators", f"an integer in [1, n_modes={p.n_modes}]", p.n_actuators,
     )
     require(is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
@@ -304,3 +362,43 @@ def validate(p: EnvParams) -> None:
              f"one of {STREHL_DEFINITIONS}", p.strehl_definition)
     require(p.action_scale_nm is not None or p.rms_nm > 0, "action_scale_nm",
              "set explicitly (> 0) when rms_nm is 0", p.action_scale_nm)
+    _validate_dm(p)
+
+
+_N_ACTUATORS_DEFAULT = next(f.default for f in dataclasses.fields(EnvParams) if f.name == "n_actuators")
+_DM_NAMES = {"actuators_across": "dm_actuators_across", "coupling": "dm_coupling",
+             "stroke_nm": "dm_stroke_nm", "n_pupil": "n_pupil"}
+
+
+def _resolve_gaussian(p: EnvParams) -> None:
+    """Check the actuator mirror's fields and set ``n_actuators`` to its command length."""
+    require(is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
+            p.n_pupil)
+    _dm.check_geometry(p.n_pupil, p.dm_actuators_across, p.dm_coupling, p.dm_stroke_nm, _DM_NAMES)
+    mirror = p.mirror
+    _dm.check_n_controlled(p.dm_n_controlled, mirror, "dm_n_controlled")
+    length = mirror.n_active if p.dm_n_controlled is None else p.dm_n_controlled
+    require(p.n_actuators in (length, _N_ACTUATORS_DEFAULT), "n_actuators",
+            f"the mirror's command length {length} with dm='gaussian' (its active actuators, or "
+            f"dm_n_controlled), or left at its default", p.n_actuators)
+    object.__setattr__(p, "n_actuators", length)
+
+
+def _validate_dm(p: EnvParams) -> None:
+    """The mirror's fields (``ValueError`` naming the first bad one and its range)."""
+    require(p.dm in DM_KINDS, "dm", f"one of {DM_KINDS}", p.dm)
+    if p.dm == "zernike":
+        require(p.dm_n_controlled is None, "dm_n_controlled", "None with dm='zernike'",
+                p.dm_n_controlled)
+        return
+    max_nm = MAX_WAVEFRONT_WAVES * p.wavelength_nm
+    require(p.dm_stroke_nm <= max_nm, "dm_stroke_nm",
+            f"a number in (0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)", p.dm_stroke_nm)
+    # the mirror controls the halo out to N/2 lambda/D: the detector must see that far each side
+    need = p.pixels_per_lambda_over_d * p.dm_actuators_across
+    require(p.detector_pixels >= need - 1e-9, "detector_pixels",
+            f"at least pixels_per_lambda_over_d x dm_actuators_across = {need:g} with "
+            f"dm='gaussian' (the control radius N/2 lambda/D on each side of the axis)",
+            p.detector_pixels)
+    require(p.mismatch is None, "mismatch", "None with dm='gaussian' (a bench of the actuator "
+            "mirror is not implemented yet)", p.mismatch)

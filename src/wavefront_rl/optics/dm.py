@@ -536,7 +536,7 @@ def mirror_wavefront_nm(mirror: Mirror, command_nm):
     return w.reshape(batch + (mirror.n_pupil, mirror.n_pupil))
 
 
-def box_least_squares(hessian, linear, bound, x0, iterations: int = 300):
+def box_least_squares(hessian, linear, bound, x0, iterations: int = 300, lipschitz=None):
     """Minimise ``x^T H x / 2 + b^T x`` over ``|x_i| <= bound`` (JAX, any leading batch axes).
 
     Accelerated projected gradient (FISTA, step ``1 / ||H||``), started from ``x0`` (for example
@@ -549,6 +549,8 @@ def box_least_squares(hessian, linear, bound, x0, iterations: int = 300):
     bound : float or array broadcasting to ``(..., n)``, > 0
     x0 : array ``(..., n)``
     iterations : int
+    lipschitz : float, optional
+        ``||H||_2`` if known (computed otherwise).
 
     Returns
     -------
@@ -556,7 +558,7 @@ def box_least_squares(hessian, linear, bound, x0, iterations: int = 300):
     """
     h = jnp.asarray(hessian, jnp.float32)
     b = jnp.asarray(linear, jnp.float32)
-    step = 1.0 / jnp.linalg.norm(h, 2)
+    step = 1.0 / (jnp.linalg.norm(h, 2) if lipschitz is None else lipschitz)
     proj = lambda x: jnp.clip(x, -bound, bound)
 
     def body(_, carry):
@@ -569,6 +571,93 @@ def box_least_squares(hessian, linear, bound, x0, iterations: int = 300):
     x0 = proj(jnp.asarray(x0, jnp.float32))
     x, _, _ = jax.lax.fori_loop(0, iterations, body, (x0, x0, jnp.float32(1.0)))
     return x
+
+
+# ------------------------------------------------------------------------------------------------
+# The mirror on an instrument (what the environment uses)
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MirrorOptics:
+    """An actuator mirror on an instrument's pupil, precomputed for the environment (build with
+    :func:`make_mirror_optics`). Float32 unless stated; ``n`` is the pupil's sample count.
+
+    Attributes
+    ----------
+    mirror : Mirror
+    n_modes : int
+        Zernike modes of the instrument's aberrations.
+    basis_rad_per_nm : ndarray ``(n_modes + n_active, n_pupil^2)``
+        The instrument's Zernike basis then the influence functions, phase in rad per nm:
+        ``concat(coefficients, command) @ basis`` is the in-focus pupil phase.
+    offset_rad : ndarray ``(n_pupil^2,)`` or None
+        Phase of the stuck actuators (``None`` when there are none).
+    gram : ndarray ``(n_active, n_active)``
+        ``F F^T / n``, ``F`` the piston-removed influence functions over the pupil.
+    gram_norm : float
+        Its largest eigenvalue.
+    zernike_coupling : ndarray ``(n_active, n_modes)``
+        ``F Z^T / n``, ``Z`` the piston-removed Zernike maps (nm per nm) over the pupil.
+    unconstrained : ndarray ``(n_active, n_modes)``
+        ``-gram^-1 zernike_coupling``: the least-squares actuator commands (nm) of a Zernike
+        aberration (nm), without the stroke.
+    modal_projection : ndarray ``(n_active, n_modes)``
+        ``M Z^T / n``, ``M`` the mirror modes: their coefficients (nm RMS) in a Zernike
+        aberration.
+    """
+
+    mirror: Mirror
+    n_modes: int
+    basis_rad_per_nm: np.ndarray
+    offset_rad: Optional[np.ndarray]
+    gram: np.ndarray
+    gram_norm: float
+    zernike_coupling: np.ndarray
+    unconstrained: np.ndarray
+    modal_projection: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def make_mirror_optics(inst, mirror: Mirror) -> MirrorOptics:
+    """Build (and cache) :class:`MirrorOptics` of ``mirror`` on the instrument ``inst``
+    (an :class:`~wavefront_rl.optics.instrument.Instrument` of the same ``n_pupil``)."""
+    require(inst.n_pupil == mirror.n_pupil, "n_pupil", f"the mirror's {mirror.n_pupil}",
+            inst.n_pupil)
+    rad_per_nm = 2 * np.pi / inst.wavelength_nm
+    pupil = mirror.pupil
+    n = pupil.sum()
+    zernike_nm = inst.basis_rad_per_nm.astype(np.float64) / rad_per_nm
+    f = _piston_removed(mirror.influence, pupil)
+    z = _piston_removed(zernike_nm, pupil)
+    gram = f @ f.T / n
+    coupling = f @ z.T / n
+    live = mirror.gains != 0  # dead and stuck actuators: held at 0 by the fit
+    unconstrained = np.zeros_like(coupling)
+    unconstrained[live] = -np.linalg.solve(gram[np.ix_(live, live)], coupling[live])
+    f32 = np.float32
+    offset = None if not np.any(mirror.offset_nm) else (mirror.offset_nm * rad_per_nm).astype(f32)
+    return MirrorOptics(
+        mirror=mirror, n_modes=inst.n_modes,
+        basis_rad_per_nm=np.concatenate([inst.basis_rad_per_nm,
+                                         (mirror.influence * rad_per_nm).astype(f32)]),
+        offset_rad=offset, gram=gram.astype(f32), gram_norm=float(np.linalg.eigvalsh(gram).max()),
+        zernike_coupling=coupling.astype(f32), unconstrained=unconstrained.astype(f32),
+        modal_projection=(mirror.modes[:, pupil] @ z.T / n).astype(f32))
+
+
+def mirror_phase(optics: MirrorOptics, coeffs_nm, command_nm):
+    """In-focus pupil phase ``(..., n_pupil, n_pupil)`` rad of a Zernike aberration
+    ``(..., n_modes)`` nm plus the mirror's actuator commands ``(..., n_active)`` nm (as
+    given: clip them with :func:`clip_to_stroke`); one matrix product."""
+    c = jnp.concatenate([jnp.asarray(coeffs_nm, jnp.float32),
+                         jnp.asarray(command_nm, jnp.float32)], axis=-1)
+    batch = c.shape[:-1]
+    phase = c.reshape(-1, c.shape[-1]) @ jnp.asarray(optics.basis_rad_per_nm)
+    if optics.offset_rad is not None:
+        phase = phase + jnp.asarray(optics.offset_rad)
+    n = optics.mirror.n_pupil
+    return phase.reshape(batch + (n, n))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -639,4 +728,5 @@ def fitting_limit(mirror: Mirror, wavefront_nm, wavelength_nm: float,
 __all__ = ["Mirror", "MirrorErrors", "make_mirror", "gaussian_influence", "gaussian_sigma",
            "actuator_positions", "active_actuators", "check_geometry", "check_n_controlled",
            "clip_to_stroke", "modes_to_command", "mirror_wavefront_nm", "box_least_squares",
-           "fitting_limit", "DEFAULT_COUPLING", "DEFAULT_STROKE_NM", "CUTOFF_PITCHES", "MIN_SAMPLES_PER_PITCH"]
+           "fitting_limit", "MirrorOptics", "make_mirror_optics", "mirror_phase",
+           "DEFAULT_COUPLING", "DEFAULT_STROKE_NM", "CUTOFF_PITCHES", "MIN_SAMPLES_PER_PITCH"]

@@ -160,7 +160,12 @@ def images_peak_units(inst: Instrument, coeffs_nm):
         flux, so the unaberrated in-focus centre pixel is exactly 1 and no pixel can exceed 1.
         Use :func:`normalize_channels` for the configured normalisation.
     """
-    phase = pupil_phase(inst, coeffs_nm)
+    return images_of_phase(inst, pupil_phase(inst, coeffs_nm))
+
+
+def images_of_phase(inst: Instrument, phase):
+    """:func:`images_peak_units` of an in-focus pupil phase ``(..., N, N)`` in radians (any
+    wavefront, not only Zernike coefficients: the actuator mirror's), ``(..., 2, M, M)``."""
     p = jnp.asarray(inst.aperture)
     sin, cos = sincos(phase)
     ur, ui = p * cos, p * sin

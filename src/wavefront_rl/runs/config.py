@@ -32,7 +32,7 @@ from typing import Any
 import tomli_w
 
 from .. import agents
-from ..env.params import EnvParams
+from ..env.params import DM_FIELDS, EnvParams
 
 ENV_FIELDS = EnvParams.field_names()
 #: The agents a run can train, and the section of their hyperparameters.
@@ -94,6 +94,9 @@ class RunConfig:
         else:
             env["mismatch"] = {k: (list(v) if isinstance(v, tuple) else v)
                                for k, v in env["mismatch"].items() if v is not None}
+        if self.env.dm == "zernike":  # the paper's mirror: written as before the others existed
+            for k in ("dm",) + DM_FIELDS:
+                del env[k]
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
         agent = agents.get(self.agent)
