@@ -9,10 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import wavefront_rl.env  # noqa: F401  (registers the Gymnasium env)
+import wavefront_rl  # noqa: F401  (registers the environment)
 from wavefront_rl.env import core
 from wavefront_rl.env.params import EnvParams
-from wavefront_rl.optics import dm
 from wavefront_rl.optics.instrument import images_of_phase, images_peak_units, strehl_exact
 from wavefront_rl.runs.config import read_config_file, resolve
 
@@ -163,7 +162,8 @@ def test_zernike_default_is_unchanged_and_configs_round_trip():
     (dict(dm_coupling=0.0), "dm_coupling", "a number in (0, 1)"),
     (dict(dm_stroke_nm=0.0), "dm_stroke_nm", "a finite number > 0"),
     (dict(dm_stroke_nm=1e6), "dm_stroke_nm", "100 wavelengths"),
-    (dict(dm_actuators_across=16), "n_pupil", ">= 2.5 samples per actuator pitch x 16 actuators = 40"),
+    (dict(dm_actuators_across=16), "n_pupil",
+     ">= 2.5 samples per actuator pitch x 16 actuators = 40"),
     (dict(dm_actuators_across=12, detector_pixels=16), "detector_pixels",
      "at least pixels_per_lambda_over_d x dm_actuators_across = 24"),
     (dict(dm_n_controlled=0), "dm_n_controlled", "None (actuators) or an integer in [1, 60]"),

@@ -19,8 +19,9 @@ out-of-range values are clipped. With ``params.dm == "gaussian"`` (the actuator 
 :mod:`wavefront_rl.optics.dm`) the action is the command of the mirror's active actuators (or of
 its first ``dm_n_controlled`` mirror modes) in the same units, clipped, then clipped to the
 stroke (:func:`dm_command_nm`); the in-focus phase is the aberration's Zernike phase map plus
-the mirror's wavefront, and residuals are maps over the pupil (see "The actuator mirror" below). NaN checks live in the Gymnasium wrappers (a jit-compiled
-function cannot raise); see :func:`validate_action`.
+the mirror's wavefront, and residuals are maps over the pupil (see "The actuator mirror"
+below). NaN checks live in the Gymnasium wrappers (a jit-compiled function cannot raise); see
+:func:`validate_action`.
 
 Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
 read under ``params.strehl_definition`` (default: the optical-axis pixel), measured on the noisy
@@ -123,7 +124,8 @@ def residual_nm(aberration_nm, action, params: EnvParams):
     With ``dm="gaussian"``: the residual wavefront map ``(..., n_pupil, n_pupil)`` nm (piston
     included; only the pupil's samples mean anything)."""
     if params.dm == "gaussian":
-        return _gaussian_phase(aberration_nm, jnp.clip(action, -1.0, 1.0), params) * _nm_per_rad(params)
+        clipped = jnp.clip(action, -1.0, 1.0)
+        return _gaussian_phase(aberration_nm, clipped, params) * _nm_per_rad(params)
     return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params)
 
 

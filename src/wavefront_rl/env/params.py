@@ -365,7 +365,8 @@ def validate(p: EnvParams) -> None:
     _validate_dm(p)
 
 
-_N_ACTUATORS_DEFAULT = next(f.default for f in dataclasses.fields(EnvParams) if f.name == "n_actuators")
+_N_ACTUATORS_DEFAULT = next(f.default for f in dataclasses.fields(EnvParams)
+                            if f.name == "n_actuators")
 _DM_NAMES = {"actuators_across": "dm_actuators_across", "coupling": "dm_coupling",
              "stroke_nm": "dm_stroke_nm", "n_pupil": "n_pupil"}
 

@@ -90,14 +90,14 @@ def stationary_screens(key, shape: tuple[int, ...], n_pupil: int, rms_nm: float,
     The Zernike screens of :func:`sample_aberrations` serve as high-order screens only within
     their band. Measured on the 36-sample pupil (``scripts/actuator_dm_checks.py``,
     ``docs/actuator_dm.md``), with ``n_modes`` at the pupil's limit (189 modes, radial order
-    18) they follow ``f^-2`` and ``f^-3`` (log-slopes within 0.15 of them) from about 1 to 5
+    18) they follow ``f^-2`` and ``f^-3`` (log-slopes within 0.25 of them) from about 1 to 5
     cycles per D, the range that an 8 x 8 mirror controls (4 cycles per D), but
 
     * they have no power beyond radial order ``n_pupil / 2`` (their spectrum steepens past
       about 5 cycles per D, where a polished surface goes on to the pupil's Nyquist frequency,
       ``n_pupil / 2`` cycles per D): what a mirror of more actuators leaves is understated;
     * independent coefficients make a screen that is not stationary: its RMS grows towards
-      the pupil's edge (1.9x to 2.6x the centre's within the outer tenth of the radius), where
+      the pupil's edge (2.0x to 2.7x the centre's within the outer tenth of the radius), where
       an actuator mirror fits worst, so they overstate the edge (the correlations between
       coefficients of a stationary field, absent from the paper's sampler, would even it out);
     * the sampled basis is far from orthonormal there (Gram eigenvalues 0.03 to 1.66 at 189

@@ -34,14 +34,15 @@ functions over the pupil and ``G`` their analytic gradients, solve the generalis
 squared gradient ``<|grad m|^2>`` at unit RMS, in increasing order. A sinusoid of ``f``
 cycles per D has ``<|grad m|^2> / <m^2> = (2 pi f)^2``, so ``sqrt(mu) / (2 pi)``
 (:attr:`Mirror.mode_frequency`) is each mode's RMS spatial frequency, in cycles per D, and the
-order is by that frequency: tip and tilt first (0.64 cycles per D), then defocus and the
-astigmatisms, up to the waffle-like patterns near the control radius ``N / 2`` cycles per D.
+order is by that frequency: tip and tilt first (0.71 cycles per D at N = 8; a perfect tip has
+0.64), then the astigmatisms and defocus, up to waffle-like patterns (6.9 cycles per D at
+N = 8: beyond the control radius ``N / 2``, their gradient being steepest between actuators).
 A phase with an ``f^-2`` spectrum has the Laplacian as its precision operator (on an unbounded
 domain), so these modes are akin to its Karhunen-Loeve modes within the mirror's space (the
-"KL-like" modes benches control). Degenerate pairs (x and y versions of one pattern, which
-the square grid makes exactly degenerate) are split by their parity under ``x -> -x``, then
-``y -> -y``, and each mode's sign is fixed by its last large sample (row-major) being positive, so that
-the modes are the same on every machine.
+"KL-like" modes benches control). Degenerate pairs (x and y versions of one pattern, which the
+square grid makes exactly degenerate) are split by their parity under ``x -> -x``, then
+``y -> -y``, and each mode's sign is fixed by its last large sample (row-major) being
+positive, so that the modes are the same on every machine.
 
 Errors a real mirror has (:class:`MirrorErrors`): per-actuator gain errors, dead actuators
 (no response, flat), stuck actuators (no response, frozen at a value), and misregistration of
@@ -94,7 +95,7 @@ MIN_SAMPLES_PER_PITCH = 2.5
 #: = 0.62 at the edge). Actuators beyond reach the pupil only with their tails and the least
 #: squares fit drives them to huge commands for little gain; actuators just outside are what
 #: holds the pupil's edge (``docs/actuator_dm.md``: the fitting error of 21-mode screens on
-#: 12 x 12 actuators is 21 nm with them, 32 nm with the centres inside the pupil only).
+#: 12 x 12 actuators is 21 nm with them, 33 nm with the centres inside the pupil only).
 ACTIVE_MARGIN_PITCH = 0.5
 #: Largest misregistration accepted: shift in pitches, rotation in degrees, relative
 #: magnification; and the largest gain error RMS.
@@ -438,7 +439,8 @@ def _split_degenerate(v, modes, mu, pupil, shape, rtol=1e-7):
 
 @functools.lru_cache(maxsize=32)
 def make_mirror(n_pupil: int, actuators_across: int, coupling: float = DEFAULT_COUPLING,
-                stroke_nm: float = DEFAULT_STROKE_NM, errors: Optional[MirrorErrors] = None) -> Mirror:
+                stroke_nm: float = DEFAULT_STROKE_NM,
+                errors: Optional[MirrorErrors] = None) -> Mirror:
     """Build (and cache) a mirror of ``actuators_across`` x ``actuators_across`` Gaussian
     actuators on an ``n_pupil`` pupil grid.
 
