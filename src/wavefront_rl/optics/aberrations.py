@@ -25,7 +25,8 @@ import numpy as np
 import jax.scipy.special as jsp
 from scipy.special import gammaln
 
-from .._checks import is_concrete
+from .._checks import is_concrete, require
+from .instrument import circular_aperture
 from .zernike import radial_orders
 
 
@@ -130,10 +131,6 @@ def stationary_screens(key, shape: tuple[int, ...], n_pupil: int, rms_nm: float,
     float32 array ``shape + (n_pupil, n_pupil)``
         Wavefront in nm, zero outside the pupil (``r <= D / 2``), x the last axis.
     """
-    from .instrument import circular_aperture  # (a module import would be circular)
-
-    from .._checks import require
-
     require(0 <= psd_exponent <= 4, "psd_exponent", "a number in [0, 4]", psd_exponent)
     require(isinstance(oversize, int) and oversize >= 1, "oversize", "an integer >= 1", oversize)
     n = oversize * n_pupil
