@@ -32,7 +32,7 @@ from typing import Any
 import tomli_w
 
 from .. import agents
-from ..env.params import EnvParams
+from ..env.params import DM_FIELDS, EnvParams
 
 ENV_FIELDS = EnvParams.field_names()
 #: The agents a run can train, and the section of their hyperparameters.
@@ -97,6 +97,9 @@ class RunConfig:
             mismatch = env["mismatch"]
             env["mismatch"] = ([table(m) for m in mismatch] if isinstance(mismatch, (list, tuple))
                                else table(mismatch))
+        if self.env.dm == "zernike":  # the paper's mirror: written as before the others existed
+            for k in ("dm",) + DM_FIELDS:
+                del env[k]
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
         agent = agents.get(self.agent)
