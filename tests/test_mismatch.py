@@ -265,3 +265,28 @@ def test_a_bank_round_trips_through_toml():
     assert again == cfg and again.env.mismatch == BANK
     with pytest.raises(ConfigError, match="a bank of 2 benches"):
         resolve(tomllib.loads(text), ["mismatch.defocus_error=0.1"])
+
+
+def test_a_policy_trained_on_a_bank_is_evaluated_on_it():
+    """The committed agent trained on randomised benches, evaluated on its bank: every screen on
+    its own bench (the residual through that bench's mirror); the Gymnasium env says which bench
+    an episode runs on."""
+    from pathlib import Path
+
+    import gymnasium as gym
+
+    import wavefront_rl
+    from wavefront_rl.runs.policy import evaluate_policy
+
+    run = Path(__file__).parent.parent / "results" / "agents" / "naf_randomized"
+    policy = wavefront_rl.load_policy(run)
+    bank = policy.env_params
+    assert isinstance(bank.mismatch, tuple) and len(bank.mismatch) == 64
+    r = evaluate_policy(policy, n_screens=8)
+    assert r["n_screens"] == 8 and r["strehl"]["mean"] > r["strehl_initial_mean"] + 0.3
+    assert abs(r["residual_wrapped_rms_nm"]["mean"] - r["residual_rms_nm"]["mean"]) < 1.0
+    small = bank.replace(mismatch=BANK)
+    env = gym.make("wavefront_rl/PhaseDiversity-v0", **{f: getattr(small, f) for f in small.field_names()})
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(small.n_actuators, np.float32))
+    assert info["bench"] in (0, 1) and isinstance(info["bench"], int)

@@ -155,7 +155,7 @@ def residual_rms_nm(aberration_nm, action, params: EnvParams, bench=None):
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
 
 
-def residual_wrapping(aberration_nm, action, params: EnvParams) -> dict:
+def residual_wrapping(aberration_nm, action, params: EnvParams, bench=None) -> dict:
     """:func:`~wavefront_rl.optics.instrument.phase_wrapping` of the residual after ``action``
     (clipped to [-1, 1]): ``{"rms_nm", "wrapped_rms_nm", "wrapped_fraction"}``.
 
@@ -170,7 +170,7 @@ def residual_wrapping(aberration_nm, action, params: EnvParams) -> dict:
         k = _nm_per_rad(params)
         return {"rms_nm": s["rms_rad"] * k, "wrapped_rms_nm": s["wrapped_rms_rad"] * k,
                 "wrapped_fraction": s["wrapped_fraction"]}
-    return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params))
+    return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params, bench))
 
 
 def observe(key, aberration_nm, action, params: EnvParams, snr=None, bench=None):
@@ -384,7 +384,8 @@ def step(key, state: EnvState, action, params: EnvParams):
 def _info(state: EnvState, strehls, params: EnvParams) -> dict[str, Any]:
     return {**strehls,
             "residual_rms_nm": residual_rms_nm(state.aberration_nm, state.dm_command, params,
-                                               state.bench)}
+                                               state.bench),
+            **({} if state.bench is None else {"bench": state.bench})}
 
 
 def validate_action(action, params: EnvParams) -> np.ndarray:

@@ -154,7 +154,7 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
             _, k_noise = jax.random.split(key)
             obs, state, info = self._fns["reset_to"](k_noise, c)
         self._state = state
-        info = {k: float(v) for k, v in info.items()}
+        info = {k: (int(v) if k == "bench" else float(v)) for k, v in info.items()}
         info["aberration_nm"] = np.asarray(state.aberration_nm)
         self._last_obs = np.asarray(obs)
         return self._last_obs, info
@@ -166,7 +166,7 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
         obs, self._state, reward, term, trunc, info = self._fns["step"](self._next_key(), self._state, a)
         self._last_obs = np.asarray(obs)
         return (self._last_obs, float(reward), bool(term), bool(trunc),
-                {k: float(v) for k, v in info.items()})
+                {k: (int(v) if k == "bench" else float(v)) for k, v in info.items()})
 
     def render(self):
         if self.render_mode != "rgb_array" or self._last_obs is None:

@@ -172,7 +172,8 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     }
     last = {k: np.asarray(infos[k])[-1] for k in ("strehl", "strehl_measured", "strehl_on_axis",
                                                   "strehl_peak", "residual_rms_nm")}
-    wrap = core.residual_wrapping(screens, infos["action"][-1], p)
+    bench = infos["bench"][-1] if "bench" in infos else None  # a bank's bench of each screen
+    wrap = core.residual_wrapping(screens, infos["action"][-1], p, bench)
     last["residual_wrapped_rms_nm"] = np.asarray(wrap["wrapped_rms_nm"])
     out["strehl_definition"] = p.strehl_definition
     for name, x in last.items():
