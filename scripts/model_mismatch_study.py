@@ -6,6 +6,7 @@ scratch with the same budgets.
     python scripts/model_mismatch_study.py zero_shot --only supervised --screens 50
     python scripts/model_mismatch_study.py contender pd_myopic --bench defocus_error=0.1 --bench sampling=2.1
     python scripts/model_mismatch_study.py finetune --bench defocus_error=0.1 --frames 1000,10000,35500
+    python scripts/model_mismatch_study.py longer_loops --run results/agents/finetuned/RUN --steps 8
 
 Results are written to results/model_mismatch/ (JSON, appended as each case finishes).
 """
@@ -32,7 +33,10 @@ def _bench_arg(text: str):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("stage", choices=("zero_shot", "contender", "finetune"))
+    ap.add_argument("stage", choices=("zero_shot", "contender", "finetune", "longer_loops"))
+    ap.add_argument("--run", action="append", default=[], type=Path,
+                    help="longer_loops: a fine-tuned run directory (repeat)")
+    ap.add_argument("--steps", type=int, default=8, help="longer_loops: closed-loop steps")
     ap.add_argument("contender", nargs="?", help="contender of the 'contender' stage (pd_myopic, ...)")
     ap.add_argument("--only", help="zero_shot: evaluate only this contender, keep the others' cases")
     ap.add_argument("--screens", type=int, default=50)
@@ -52,6 +56,8 @@ def main():
     elif args.stage == "contender":
         mm.zero_shot_on(RESULTS, OUT, args.contender, [_bench_arg(b) for b in args.bench],
                         args.pd_starts, args.screens)
+    elif args.stage == "longer_loops":
+        mm.longer_loops(RESULTS, OUT, args.run, args.steps, args.pd_starts, args.screens)
     else:
         mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
                           [int(f) for f in args.frames.split(",")], args.screens, args.seed,

@@ -76,3 +76,33 @@ def test_the_randomised_agent_trains_on_a_bank_with_the_true_strehl():
     assert len(cfg.env.mismatch) == 8 and cfg.env.reward_strehl == "noise_free"
     assert cfg.env.nominal() == cfg.env.replace(mismatch=None) and cfg.seeds == (0,)
     assert cfg.algo.total_timesteps == 10_000
+
+
+def test_longer_loops_score_each_step_on_the_fine_tuned_agents_bench(tmp_path, monkeypatch):
+    """longer_loops runs every contender and the fine-tuned agent on the run's own bench for
+    more steps than trained, one SR per step."""
+    from pathlib import Path
+
+    import jax
+
+    from wavefront_rl.agents import offpolicy
+    from wavefront_rl.env.params import EnvParams
+    from wavefront_rl.runs.policy import load_policies
+
+    naf = load_policies(Path("results") / model_mismatch.AGENT_RUNS["naf"])[0]
+    monkeypatch.setattr(model_mismatch, "contenders", lambda results, pd_starts: {
+        "ppo": (naf.act_fn, [naf.params], naf.env_params)})  # one cheap zero-shot contender
+    env = model_mismatch.bench(EnvParams(), "defocus_error", 0.1)
+    algo = model_mismatch.tuning_config(OffPolicyConfig(algorithm="naf"), 1000)
+    params = offpolicy.init_params(jax.random.PRNGKey(0), env.observation_size, env.n_actuators, algo)
+    run = model_mismatch.save_finetuned_run(
+        tmp_path / "run", params, algo, env, 0,
+        {"perturbation": "defocus_error", "magnitude": 0.1, "bench_frames": 1000})
+    out = model_mismatch.longer_loops(Path("results"), tmp_path, [run], episode_length=6,
+                                      n_screens=3, progress=False)
+    assert [c["contender"] for c in out["cases"]] == ["ppo", "naf_finetuned"]
+    for c in out["cases"]:
+        assert len(c["strehl_per_step"]) == 6 and c["bench_frames"] == 1000
+    # the pre-trained agent corrects; the untrained network does not
+    assert out["cases"][0]["strehl_mean"] > out["cases"][1]["strehl_mean"] + 0.3
+    assert json.loads((tmp_path / "longer_loops.json").read_text()) == out

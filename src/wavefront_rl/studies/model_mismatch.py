@@ -185,12 +185,15 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
 
 
 def _case(name: str, contender, perturbation: str, magnitude, screens, noise_key,
-          progress: bool) -> dict:
-    """One contender ``(act, params_list, trained env)`` on one bench: its scores and wall time."""
+          progress: bool, episode_length: Optional[int] = None) -> dict:
+    """One contender ``(act, params_list, trained env)`` on one bench: its scores and wall time
+    (``episode_length``: steps of the closed loop, default the trained ones)."""
     from ..runs.policy import evaluation_params
 
     act, params_list, trained = contender
     env = trained.nominal() if perturbation == "nominal" else bench(trained, perturbation, magnitude)
+    if episode_length is not None:
+        env = env.replace(episode_length=episode_length)
     t = time.perf_counter()
     r = evaluate(act, params_list, evaluation_params(env, trained), screens, noise_key)
     r.update(perturbation=perturbation, magnitude=magnitude, contender=name,
@@ -367,6 +370,37 @@ def analyse(sweep: Sweep, output, quick: bool) -> None:
         return
     zero_shot(results, where, pd_starts=4, n_screens=50)
     finetune_study(results, where, FINETUNE_BENCHES, FRAME_BUDGETS[:3], n_screens=50)
+
+
+def longer_loops(results: Path, output: Path, runs, episode_length: int = 8, pd_starts: int = 4,
+                 n_screens: Optional[int] = None, progress: bool = True,
+                 name: str = "longer_loops") -> dict:
+    """Each fine-tuned agent of ``runs`` (run directories of :func:`save_finetuned_run`: their
+    bench is their configuration's) and every zero-shot contender on that bench, for
+    ``episode_length`` steps of closed loop instead of the 4 the agents were trained for, on
+    the same screens and noise; written to ``output/NAME.json`` (``strehl_per_step``: the SR
+    after each step). It asks whether a contender is limited by the episode's length or by
+    what it can correct at all."""
+    from ..runs.policy import load_policy
+
+    found = contenders(Path(results), pd_starts)
+    nominal = found["ppo"][2]
+    screens = benchmark_screens(nominal)[:n_screens]
+    noise_key = benchmark_keys()[1]
+    out = {"n_screens": int(screens.shape[0]), "episode_length": episode_length, "cases": []}
+    path = Path(output) / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for run in runs:
+        policy = load_policy(run)
+        record = json.loads((Path(run) / "finetune.json").read_text())
+        tuned = {"naf_finetuned": (policy.act_fn, [policy.params], policy.env_params)}
+        for cname, contender in {**found, **tuned}.items():
+            r = _case(cname, contender, record["perturbation"], record["magnitude"], screens,
+                      noise_key, progress, episode_length)
+            r.update(run=str(run), bench_frames=record["bench_frames"])
+            out["cases"].append(r)
+            path.write_text(json.dumps(out, indent=1))
+    return out
 
 
 def zero_shot_on(results: Path, output: Path, contender: str, benches, pd_starts: int = 4,
