@@ -26,6 +26,9 @@ from .params import EnvParams
 
 BENCHMARK_SEED = 2024
 BENCHMARK_SIZE = 100
+#: The benchmark's extra entries with the actuator mirror (``dm="gaussian"``): the mean
+#: fitting-limit Strehl of the screens and the mean of each screen's SR over its limit's.
+LIMIT_COLUMNS = ("bench_fitting_limit_strehl_mean", "bench_strehl_fraction_of_limit_mean")
 
 
 def benchmark_keys(seed: int = BENCHMARK_SEED):
@@ -159,7 +162,15 @@ def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
         as scalars over every step and screen, ``clip_fraction_tiptilt`` and
         ``clip_fraction_higher``: the fraction of commands beyond ``|1|`` for tip/tilt and the
         other modes (NaN when the DM has no such mode).
+
+        With ``dm="gaussian"`` (:func:`_gaussian_diagnostics`) the same names, from the residual
+        map over the pupil: tip/tilt are its projections on Zernike Noll 2 and 3; on mirror
+        modes (``dm_n_controlled``) the first two, tip and tilt, are the tip/tilt commands; on
+        actuators no command is tip/tilt (``clip_fraction_tiptilt`` NaN) and
+        ``clip_fraction_higher`` counts every actuator's.
     """
+    if params.dm == "gaussian":
+        return _gaussian_diagnostics(screens, actions, params)
     residual = screens + core.dm_shape_nm(jnp.clip(actions[-1], -1.0, 1.0), params)
     tiptilt = residual[..., :2]
     beyond = jnp.abs(actions) > 1.0
@@ -171,6 +182,36 @@ def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
         * jnp.sqrt(jnp.sum(tiptilt ** 2, axis=-1)),
         "clip_fraction_tiptilt": beyond[..., :2].mean(),
         "clip_fraction_higher": beyond[..., 2:].mean() if params.n_actuators > 2 else nan,
+    }
+
+
+def _gaussian_diagnostics(screens, actions, params: EnvParams) -> dict:
+    """:func:`correction_diagnostics` of the actuator mirror, from the residual maps."""
+    maps = core.residual_nm(screens, actions[-1], params)  # (n, N, N) nm
+    inst = params.instrument
+    a = jnp.asarray(inst.aperture)
+    n = inst.n_pupil
+    nm_per_rad = params.wavelength_nm / (2 * np.pi)
+    z = jnp.asarray(inst.basis_rad_per_nm[:2].reshape(2, n, n) * nm_per_rad)  # nm per nm
+    # least-squares tip/tilt coefficients over the pupil (nm RMS, like Noll 2-3 of a screen)
+    zz = jnp.sum(a * z[:, None] * z[None], axis=(-2, -1))  # (2, 2)
+    zr = jnp.sum(a * maps[..., None, :, :] * z, axis=(-2, -1))  # (n, 2)
+    tiptilt = jnp.linalg.solve(zz, zr[..., None])[..., 0]
+    no_tiptilt = maps - jnp.einsum("...k,kij->...ij", tiptilt, z)
+    beyond = jnp.abs(actions) > 1.0
+    nan = jnp.float32(jnp.nan)
+    if params.dm_n_controlled is None:  # actuators: none is tip/tilt
+        clip_tt, clip_higher = nan, beyond.mean()
+    else:
+        clip_tt = beyond[..., :2].mean()
+        clip_higher = beyond[..., 2:].mean() if params.n_actuators > 2 else nan
+    return {
+        "residual_rms_nm": core.pupil_rms(maps, params),
+        "residual_rms_nm_no_tiptilt": core.pupil_rms(no_tiptilt, params),
+        "image_offset_px": 4.0 * params.pixels_per_lambda_over_d / params.wavelength_nm
+        * jnp.sqrt(jnp.sum(tiptilt ** 2, axis=-1)),
+        "clip_fraction_tiptilt": clip_tt,
+        "clip_fraction_higher": clip_higher,
     }
 
 
@@ -263,7 +304,12 @@ def benchmark_metrics(act, params: EnvParams, horizon: int | None = None) -> dic
         reset (index 0, before any correction) and after each step; and the means over screens
         of :func:`correction_diagnostics`: ``bench_residual_rms_nm``,
         ``bench_residual_rms_nm_no_tiptilt``, ``bench_image_offset_px``,
-        ``bench_clip_fraction_tiptilt``, ``bench_clip_fraction_higher``.
+        ``bench_clip_fraction_tiptilt``, ``bench_clip_fraction_higher``. With
+        ``dm="gaussian"`` also :data:`LIMIT_COLUMNS`: ``bench_fitting_limit_strehl_mean``, the
+        mean over screens of each screen's fitting-limit Strehl
+        (:func:`~wavefront_rl.env.core.fitting_limit_strehl`, same definition, noise-free),
+        and ``bench_strehl_fraction_of_limit_mean``, the mean of each screen's end SR over its
+        limit's.
     """
     if is_concrete(params.rms_nm, params.psd_exponent, params.tiptilt_cap_lambda_over_d):
         screens, noise_key = benchmark_constants(params)
@@ -282,6 +328,10 @@ def benchmark_metrics(act, params: EnvParams, horizon: int | None = None) -> dic
                                                     infos["strehl"].mean(axis=1)])
     diag = correction_diagnostics(screens, infos["action"], params)
     out.update({f"bench_{k}": jnp.mean(v) for k, v in diag.items()})
+    if params.dm == "gaussian":
+        limit = core.fitting_limit_strehl(screens, params)
+        out["bench_fitting_limit_strehl_mean"] = limit.mean()
+        out["bench_strehl_fraction_of_limit_mean"] = jnp.mean(infos["strehl"][-1] / limit)
     return out
 
 

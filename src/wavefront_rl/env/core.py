@@ -150,7 +150,7 @@ def residual_rms_nm(aberration_nm, action, params: EnvParams, bench=None):
     With ``dm="gaussian"``: the RMS of the residual map over the pupil, piston removed.
     """
     if params.dm == "gaussian":
-        return _pupil_rms(residual_nm(aberration_nm, action, params), params)
+        return pupil_rms(residual_nm(aberration_nm, action, params), params)
     res = residual_nm(aberration_nm, action, params, bench)
     return jnp.sqrt(jnp.sum(res * res, axis=-1))
 
@@ -464,7 +464,7 @@ def _nm_per_rad(params: EnvParams) -> float:
     return params.wavelength_nm / (2 * np.pi)
 
 
-def _pupil_rms(maps, params: EnvParams):
+def pupil_rms(maps, params: EnvParams):
     """RMS ``(...)`` over the pupil, about the mean there, of maps ``(..., N, N)``."""
     a = jnp.asarray(params.instrument.aperture)
     n = a.sum()
@@ -497,10 +497,32 @@ def _gaussian_perfect_action(aberration_nm, params: EnvParams):
     if params.dm_n_controlled is not None:
         return -(c @ jnp.asarray(optics.modal_projection[: params.dm_n_controlled]).T) / s
     box = jnp.minimum(1.0, jnp.float32(params.dm_stroke_nm) / s)  # the action's range, the stroke
-    x0 = jnp.clip(c @ jnp.asarray(optics.unconstrained).T / s, -box, box)
+    u = c @ jnp.asarray(optics.unconstrained).T / s
     h = jnp.asarray(optics.gram) * (s * s)
     b = (c @ jnp.asarray(optics.zernike_coupling).T) * s
-    return _dm.box_least_squares(h, b, box, x0, lipschitz=optics.gram_norm * s * s)
+    # the unconstrained solution is exact when no screen's command reaches the bound
+    return _dm.box_least_squares(h, b, box, jnp.clip(u, -box, box),
+                                 lipschitz=optics.gram_norm * s * s,
+                                 needed=jnp.any(jnp.abs(u) > box))
+
+
+def fitting_limit_strehl(aberration_nm, params: EnvParams):
+    """The noise-free Strehl ratio ``(...)`` of the fitting limit, in JAX (``dm="gaussian"``).
+
+    :func:`perfect_action` (clipped to [-1, 1]) applied to the aberrations ``(..., n_modes)``
+    nm, its in-focus image read under ``params.strehl_definition``: what the environment's
+    ``strehl`` of the best command is, the denominator of a result as a fraction of the limit.
+    It matches :func:`fitting_limit`'s ``strehl`` (host, ``lsq_linear``) to about 1e-3
+    (``tests/test_dm_env.py``). ``ValueError`` with ``dm="zernike"``.
+    """
+    if params.dm != "gaussian":
+        raise ValueError(f"fitting_limit_strehl needs dm='gaussian' (an actuator mirror), "
+                         f"got dm={params.dm!r}")
+    action = jnp.clip(perfect_action(aberration_nm, params), -1.0, 1.0)
+    clean = images_of_phase(params.instrument, _gaussian_phase(aberration_nm, action, params))
+    if params.strehl_definition == "on_axis":
+        return strehl_on_axis(clean)
+    return strehl_peak(clean)
 
 
 def fitting_limit(aberration_nm, params: EnvParams) -> dict:

@@ -538,7 +538,8 @@ def mirror_wavefront_nm(mirror: Mirror, command_nm):
     return w.reshape(batch + (mirror.n_pupil, mirror.n_pupil))
 
 
-def box_least_squares(hessian, linear, bound, x0, iterations: int = 300, lipschitz=None):
+def box_least_squares(hessian, linear, bound, x0, iterations: int = 300, lipschitz=None,
+                      needed=True):
     """Minimise ``x^T H x / 2 + b^T x`` over ``|x_i| <= bound`` (JAX, any leading batch axes).
 
     Accelerated projected gradient (FISTA, step ``1 / ||H||``), started from ``x0`` (for example
@@ -553,6 +554,11 @@ def box_least_squares(hessian, linear, bound, x0, iterations: int = 300, lipschi
     iterations : int
     lipschitz : float, optional
         ``||H||_2`` if known (computed otherwise).
+    needed : bool or bool scalar array
+        ``False``: no iteration, ``x0`` (clipped) is returned; for a caller that knows ``x0``
+        is already the solution (its unconstrained solution is within the bounds). A traced
+        flag stops the loop before its first iteration (under ``vmap`` the loop runs while
+        any member needs it), so the common unsaturated case costs nothing.
 
     Returns
     -------
@@ -571,7 +577,10 @@ def box_least_squares(hessian, linear, bound, x0, iterations: int = 300, lipschi
         return x_new, y_new, t_new
 
     x0 = proj(jnp.asarray(x0, jnp.float32))
-    x, _, _ = jax.lax.fori_loop(0, iterations, body, (x0, x0, jnp.float32(1.0)))
+    needed = jnp.asarray(needed, bool)
+    _, x, _, _ = jax.lax.while_loop(lambda c: (c[0] < iterations) & needed,
+                                    lambda c: (c[0] + 1, *body(c[0], c[1:])),
+                                    (jnp.int32(0), x0, x0, jnp.float32(1.0)))
     return x
 
 

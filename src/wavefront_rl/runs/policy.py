@@ -159,7 +159,10 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     median, 25 and 75 %) of these end-of-episode values, of ``residual_rms_nm`` and of
     ``residual_wrapped_rms_nm`` (the residual modulo one wavelength, what the images see), and
     under ``wrapping`` the :func:`~wavefront_rl.env.benchmark.wrapping_summary` of the end
-    states (wrapped ones, and ones that reach half a wave).
+    states (wrapped ones, and ones that reach half a wave). With ``dm="gaussian"`` also
+    ``fitting_limit_strehl`` (statistics of each screen's fitting-limit SR,
+    :func:`~wavefront_rl.env.core.fitting_limit_strehl`), ``strehl_fraction_of_limit`` (of each
+    screen's SR over its limit's) and ``fitting_limit_strehl_per_screen``.
     """
     p, screens, info0, infos = run_policy_episode(policy, env_params, n_screens, seed)
     sr = np.asarray(infos["strehl"])
@@ -178,4 +181,13 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     for name, x in last.items():
         out[name] = {k: float(v) for k, v in summary_stats(x).items()}
     out["wrapping"] = wrapping_summary(*classify_wrapping(wrap, p.wavelength_nm), last["strehl"])
+    if p.dm == "gaussian":  # the actuator mirror: results as a fraction of each screen's limit
+        limit = np.asarray(_fitting_limit_strehl(jnp.asarray(screens), p), np.float64)
+        out["fitting_limit_strehl"] = {k: float(v) for k, v in summary_stats(limit).items()}
+        out["strehl_fraction_of_limit"] = {k: float(v) for k, v in
+                                           summary_stats(last["strehl"] / limit).items()}
+        out["fitting_limit_strehl_per_screen"] = [float(x) for x in limit]
     return out
+
+
+_fitting_limit_strehl = jax.jit(core.fitting_limit_strehl, static_argnums=1)

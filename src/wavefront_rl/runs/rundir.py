@@ -34,7 +34,7 @@ import numpy as np
 
 from .. import agents
 from .._version import __version__
-from ..env.benchmark import summary_stats
+from ..env.benchmark import LIMIT_COLUMNS, summary_stats
 from .config import ConfigError, RunConfig, read_config_file, resolve
 
 #: The run's own columns of ``metrics.csv``, first in every run.
@@ -51,12 +51,17 @@ BENCH_COLUMNS = (
 )
 #: Metrics that are legitimately undefined for some configurations (no mode beyond tip/tilt);
 #: written as an empty field rather than NaN.
-OPTIONAL_COLUMNS = frozenset({"bench_clip_fraction_higher", "std_higher", "approx_kl_higher"})
+#: (``bench_clip_fraction_tiptilt``: an actuator mirror commanded on actuators has no tip/tilt
+#: command.)
+OPTIONAL_COLUMNS = frozenset({"bench_clip_fraction_higher", "bench_clip_fraction_tiptilt",
+                              "std_higher", "approx_kl_higher"})
 
 
 def csv_columns(cfg: RunConfig) -> tuple:
-    """The ``metrics.csv`` columns of a run: the run's, the benchmark's, then its agent's."""
-    return RUN_COLUMNS + BENCH_COLUMNS + agents.get(cfg.agent).metrics_columns
+    """The ``metrics.csv`` columns of a run: the run's, the benchmark's (with ``dm="gaussian"``
+    also :data:`~wavefront_rl.env.benchmark.LIMIT_COLUMNS`), then its agent's."""
+    limit = LIMIT_COLUMNS if cfg.env.dm == "gaussian" else ()
+    return RUN_COLUMNS + BENCH_COLUMNS + limit + agents.get(cfg.agent).metrics_columns
 
 
 def fingerprint(cfg: RunConfig) -> str:
@@ -217,9 +222,10 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
     rows = read_metrics(run_dir)
     last_update = max((int(r["update"]) for r in rows), default=0)
     final = [r for r in rows if int(r["update"]) == last_update]
-    per_seed = {r["seed"]: {k: float(r[k]) for k in ("bench_strehl_mean", "bench_strehl_median",
-                                                      "bench_strehl_p25", "bench_strehl_p75")}
-                for r in final}
+    keys = ("bench_strehl_mean", "bench_strehl_median", "bench_strehl_p25", "bench_strehl_p75")
+    if cfg.env.dm == "gaussian":
+        keys += LIMIT_COLUMNS
+    per_seed = {r["seed"]: {k: float(r[k]) for k in keys} for r in final}
     means = [v["bench_strehl_mean"] for v in per_seed.values()]
     summary = {
         "updates": last_update,
@@ -233,6 +239,7 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "strehl_definition": cfg.env.strehl_definition,
         "final_benchmark_strehl_per_seed": per_seed,
         "final_benchmark_strehl_across_seeds": float_stats(means) if means else None,
+        **(_limit_summary(per_seed) if cfg.env.dm == "gaussian" else {}),
         "seeds": list(cfg.seeds),
         "wavefront_rl_version": __version__,
         "code_version": code_version(),
@@ -245,6 +252,17 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
     # allow_nan=False: a non-finite number would make the file invalid JSON
     atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2, allow_nan=False).encode())
     return summary
+
+
+def _limit_summary(per_seed: dict) -> dict:
+    """The summary's entries of an actuator-mirror run: across seeds, the final benchmark SR as
+    a fraction of the fitting limit's (each screen's SR over its limit's, averaged), and the
+    limit's mean SR (the same for every seed: the benchmark's screens)."""
+    fractions = [v["bench_strehl_fraction_of_limit_mean"] for v in per_seed.values()]
+    limits = [v["bench_fitting_limit_strehl_mean"] for v in per_seed.values()]
+    return {"final_benchmark_fraction_of_limit_across_seeds":
+            float_stats(fractions) if fractions else None,
+            "benchmark_fitting_limit_strehl_mean": float(np.mean(limits)) if limits else None}
 
 
 def read_summary(run_dir) -> Optional[dict]:
