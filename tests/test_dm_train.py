@@ -111,3 +111,24 @@ def test_tiny_naf_trains_on_the_actuator_mirror(tmp_path):
     summary = train_run(cfg, tmp_path / "naf", progress=False)
     assert summary["updates"] == 3
     _check_run(tmp_path / "naf", "naf")
+
+
+@pytest.mark.slow
+def test_dm_scaling_quick_sweep(tmp_path):
+    """``wavefront-rl sweep dm_scaling --quick``: every mirror trains and the table is written
+    (about 100 s on the loaded 2-core machine)."""
+    from wavefront_rl.studies import dm_scaling
+
+    assert main(["sweep", "dm_scaling", "--quick", "--output", str(tmp_path), "--no-progress"]) == 0
+    with open(tmp_path / "sweeps" / "dm_scaling" / "scaling.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["run"] for r in rows] == list(dm_scaling.MIRRORS)
+    assert [int(r["commands"]) for r in rows] == [21, 60, 124, 484, 848]
+    limits = [float(r["fitting_limit_strehl_mean"]) for r in rows]
+    assert limits[0] == 1.0 and limits[1] == pytest.approx(LIMIT_8X8, abs=1e-3)
+    assert limits[1] < limits[2] < limits[3] < limits[4] < 1.0  # more actuators fit better
+    for r in rows:
+        assert int(r["timesteps"]) == 96
+        frac = float(r["fraction_of_limit_mean"])
+        assert 0 < frac < 1 and frac == pytest.approx(
+            float(r["strehl_mean"]) / float(r["fitting_limit_strehl_mean"]), rel=0.3)

@@ -175,10 +175,11 @@ def _named_sweeps() -> dict:
     """``{name: (Sweep, analyse)}``: the paper's sweeps and the project's own studies."""
     from .reproduction import catalogue
     from .reproduction.analyses import run_analyses
-    from .studies import model_mismatch
+    from .studies import dm_scaling, model_mismatch
 
     named = {name: (s, run_analyses) for name, s in catalogue.SWEEPS.items()}
     named[model_mismatch.SWEEP.name] = (model_mismatch.SWEEP, model_mismatch.analyse)
+    named[dm_scaling.SWEEP.name] = (dm_scaling.SWEEP, dm_scaling.analyse)
     return named
 
 

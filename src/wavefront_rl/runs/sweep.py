@@ -55,6 +55,8 @@ class SweepRun:
     total_steps: int = FULL_STEPS
     config: str = "reference"
     label: str = ""
+    #: The agent to train (``None``: the config's, else PPO), as ``wavefront-rl train --agent``.
+    agent: Optional[str] = None
 
     def resolve(self, seeds=None, total_steps=None, quick: Optional[QuickProfile] = None) -> RunConfig:
         """The run's :class:`RunConfig` (``quick``: under that quick profile)."""
@@ -62,7 +64,8 @@ class SweepRun:
         if quick:
             seeds, total_steps = seeds or quick.seeds, total_steps or quick.steps
         return resolve(read_config_file(self.config), overrides,
-                       seeds=list(seeds or self.seeds), total_steps=total_steps or self.total_steps)
+                       seeds=list(seeds or self.seeds), total_steps=total_steps or self.total_steps,
+                       agent=self.agent)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,8 +175,10 @@ def describe(sweep: Sweep) -> str:
     where = f" ({sweep.section})" if sweep.section else ""
     lines = [f"{sweep.name}{where}: {sweep.description}"]
     for r in sweep.runs:
+        agent = f"{r.agent.upper()} " if r.agent else ""
         lines.append(f"  {r.name:28s} seeds {','.join(map(str, r.seeds)):10s} "
-                     f"{r.total_steps / 1e6:g} M steps  {' '.join(r.overrides) or '(reference)'}")
+                     f"{r.total_steps / 1e6:g} M steps  {agent}"
+                     f"{' '.join(r.overrides) or '(reference)'}")
     if sweep.analyses:
         lines.append(f"  analyses: {', '.join(sweep.analyses)}")
     return "\n".join(lines)

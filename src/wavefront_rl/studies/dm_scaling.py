@@ -1,0 +1,128 @@
+"""How training scales with the mirror (issue 28, the project's own study).
+
+The ``dm_scaling`` sweep trains the NAF agent on the paper's ideal 21-mode Zernike mirror and on
+Gaussian actuator mirrors of 8 x 8, 12 x 12, 24 x 24 and 32 x 32 actuators
+(:mod:`wavefront_rl.optics.dm`), each with a detector that sees its control radius (32 pixels up
+to 12 x 12, 64 beyond) and a pupil sampled at >= 2.5 samples per pitch (36 samples up to
+12 x 12, 60 at 24 x 24, 80 at 32 x 32), on the paper's screens (21 Zernike modes, 125 nm, SNR
+100). :func:`analyse` writes ``OUTPUT/sweeps/dm_scaling/scaling.csv``: per mirror, the final
+benchmark SR, the fitting limit's, their ratio, and the steps and wall time to 90 % and 95 %
+of the limit (the Zernike mirror's limit is 1: it corrects the screens' every mode).
+
+``--quick`` trains each mirror for 3 updates of tiny networks (a smoke test of about a minute).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from ..runs.rundir import read_metrics, read_summary
+from ..runs.sweep import QuickProfile, Sweep, SweepRun
+
+#: ``name: (label, overrides)`` of each mirror of the sweep, smallest first.
+MIRRORS = {
+    "zernike_21": ("Zernike, 21 modes, 16 px", ()),
+    "actuators_8": ("8 x 8 actuators, 32 px",
+                    ("env.dm=gaussian", "env.dm_actuators_across=8", "env.detector_pixels=32")),
+    "actuators_12": ("12 x 12 actuators, 32 px",
+                     ("env.dm=gaussian", "env.dm_actuators_across=12", "env.detector_pixels=32")),
+    "actuators_24": ("24 x 24 actuators, 64 px",
+                     ("env.dm=gaussian", "env.dm_actuators_across=24", "env.n_pupil=60",
+                      "env.detector_pixels=64")),
+    "actuators_32": ("32 x 32 actuators, 64 px",
+                     ("env.dm=gaussian", "env.dm_actuators_across=32", "env.n_pupil=80",
+                      "env.detector_pixels=64")),
+}
+
+#: Steps per run of the full sweep: the issue's budget for the 12 x 12 target.
+STEPS = 2_000_000
+#: Fractions of the fitting limit whose first crossing :func:`analyse` reports.
+TARGETS = (0.90, 0.95)
+
+#: The quick profile: 3 updates of 4 steps of 8 environments, networks of 32 units.
+QUICK = QuickProfile(
+    overrides=("offpolicy.num_envs=8", "offpolicy.steps_per_update=4",
+               "offpolicy.gradient_steps=2", "offpolicy.minibatch_size=32",
+               "offpolicy.learning_starts=32", "offpolicy.buffer_size=1000",
+               "offpolicy.critic_hidden_sizes=[32]", "offpolicy.actor_hidden_sizes=[32]"),
+    steps=96, seeds=(0,))
+
+SWEEP = Sweep(
+    "dm_scaling", "beyond the paper",
+    "NAF on the ideal 21-mode mirror and on Gaussian actuator mirrors of 8 x 8 to 32 x 32 "
+    "actuators (60 to 848 commands), SNR 100, 2 M steps: SR, SR as a fraction of each "
+    "screen's fitting limit, steps and wall time to 90 % and 95 % of it (docs/actuator_dm.md).",
+    tuple(SweepRun(f"dm_scaling/{name}", overrides, seeds=(0,), total_steps=STEPS, agent="naf",
+                   label=label) for name, (label, overrides) in MIRRORS.items()),
+    analyses=("scaling",), quick=QUICK)
+
+#: Columns of ``scaling.csv``.
+COLUMNS = ("run", "label", "commands", "timesteps", "wall_s", "strehl_mean",
+           "fitting_limit_strehl_mean", "fraction_of_limit_mean",
+           "timesteps_to_90", "wall_s_to_90", "timesteps_to_95", "wall_s_to_95")
+
+
+def run_row(run_dir: Path, label: str = "") -> dict | None:
+    """One row of :data:`COLUMNS` from a run directory (``None`` without metrics).
+
+    The fraction of the limit is the mean over seeds of ``bench_strehl_fraction_of_limit_mean``
+    (with the Zernike mirror, whose limit is 1, the benchmark SR); ``timesteps_to_90`` and the
+    others: the first update at which that mean reaches the target (empty when never).
+    """
+    rows = read_metrics(run_dir)
+    if not rows:
+        return None
+    limited = "bench_strehl_fraction_of_limit_mean" in rows[0]
+    by_update: dict = {}
+    for r in rows:
+        by_update.setdefault(int(r["update"]), []).append(r)
+    updates = sorted(by_update)
+
+    def mean(u, key):
+        return float(np.mean([float(r[key]) for r in by_update[u]]))
+
+    frac_key = "bench_strehl_fraction_of_limit_mean" if limited else "bench_strehl_mean"
+    last = updates[-1]
+    out = {"run": Path(run_dir).name, "label": label,
+           "commands": _commands(run_dir),
+           "timesteps": int(by_update[last][0]["timesteps"]),
+           "wall_s": float(by_update[last][0]["wall_s"]),
+           "strehl_mean": mean(last, "bench_strehl_mean"),
+           "fitting_limit_strehl_mean": (mean(last, "bench_fitting_limit_strehl_mean")
+                                         if limited else 1.0),
+           "fraction_of_limit_mean": mean(last, frac_key)}
+    for target in TARGETS:
+        pct = round(100 * target)
+        hit = next((u for u in updates if mean(u, frac_key) >= target), None)
+        out[f"timesteps_to_{pct}"] = "" if hit is None else int(by_update[hit][0]["timesteps"])
+        out[f"wall_s_to_{pct}"] = "" if hit is None else float(by_update[hit][0]["wall_s"])
+    return out
+
+
+def _commands(run_dir: Path) -> int:
+    from ..runs.rundir import load_run_config
+
+    return int(load_run_config(Path(run_dir)).env.n_actuators)
+
+
+def analyse(sweep: Sweep, output, quick: bool) -> list[dict]:
+    """Write ``OUTPUT/sweeps/dm_scaling/scaling.csv`` (:data:`COLUMNS`, one row per trained
+    mirror) and return its rows; ``quick`` changes nothing but the runs it reads."""
+    output = Path(output)
+    rows = []
+    for run in sweep.runs:
+        if read_summary(output / run.name) is None:
+            continue
+        row = run_row(output / run.name, run.label)
+        if row is not None:
+            rows.append(row)
+    where = output / "sweeps" / sweep.name
+    where.mkdir(parents=True, exist_ok=True)
+    with open(where / "scaling.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
