@@ -118,6 +118,22 @@ def finetune_table(data: dict) -> str:
     return "\n".join(lines)
 
 
+def steps_table(data: dict, steps=(1, 2, 4, 5, 6, 8)) -> str:
+    """Markdown: the SR after each of ``steps`` closed-loop steps, per bench and contender, from
+    ``longer_loops.json`` (:func:`~wavefront_rl.studies.model_mismatch.longer_loops`)."""
+    steps = [k for k in steps if k <= data["episode_length"]]
+    lines = ["| bench | contender | " + " | ".join(f"step {k}" for k in steps) + " |",
+             "|---|---|" + "---|" * len(steps)]
+    for c in data["cases"]:
+        magnitude = "" if c["magnitude"] is None else f" {c['magnitude']}"
+        name = LABELS.get(c["contender"], c["contender"])
+        if c["contender"] == "naf_finetuned":
+            name = f"NAF fine-tuned ({c['bench_frames']:,} bench frames)"
+        cells = [f"{c['strehl_per_step'][k - 1]:.4f}" for k in steps]
+        lines.append(f"| {c['perturbation']}{magnitude} | {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot_zero_shot(data: dict, path) -> Path:
     """SR against magnitude, one panel per perturbation, the 0.99 line dashed."""
     import matplotlib
