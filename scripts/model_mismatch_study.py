@@ -7,6 +7,7 @@ scratch with the same budgets.
     python scripts/model_mismatch_study.py contender pd_myopic --bench defocus_error=0.1 --bench sampling=2.1
     python scripts/model_mismatch_study.py finetune --bench defocus_error=0.1 --frames 1000,10000,35500
     python scripts/model_mismatch_study.py longer_loops --run results/agents/finetuned/RUN --steps 8
+    python scripts/model_mismatch_study.py randomized --total-steps 1000000
 
 Results are written to results/model_mismatch/ (JSON, appended as each case finishes).
 """
@@ -33,10 +34,13 @@ def _bench_arg(text: str):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("stage", choices=("zero_shot", "contender", "finetune", "longer_loops"))
+    ap.add_argument("stage", choices=("zero_shot", "contender", "finetune", "longer_loops",
+                                      "randomized"))
     ap.add_argument("--run", action="append", default=[], type=Path,
                     help="longer_loops: a fine-tuned run directory (repeat)")
     ap.add_argument("--steps", type=int, default=8, help="longer_loops: closed-loop steps")
+    ap.add_argument("--total-steps", type=int, default=1_000_000,
+                    help="randomized: training steps of the agent on the randomised bank")
     ap.add_argument("contender", nargs="?", help="contender of the 'contender' stage (pd_myopic, ...)")
     ap.add_argument("--only", help="zero_shot: evaluate only this contender, keep the others' cases")
     ap.add_argument("--screens", type=int, default=50)
@@ -56,6 +60,13 @@ def main():
     elif args.stage == "contender":
         mm.zero_shot_on(RESULTS, OUT, args.contender, [_bench_arg(b) for b in args.bench],
                         args.pd_starts, args.screens)
+    elif args.stage == "randomized":  # NAF trained on a bank of randomised benches
+        from wavefront_rl.runs import rundir, trainer
+
+        cfg = mm.randomized_config(RESULTS, total_steps=args.total_steps)
+        out = RESULTS / mm.RANDOMIZED_RUN
+        rundir.prepare_run_dir(out, cfg)
+        trainer.train_run(cfg, out)
     elif args.stage == "longer_loops":
         mm.longer_loops(RESULTS, OUT, args.run, args.steps, args.pd_starts, args.screens)
     else:

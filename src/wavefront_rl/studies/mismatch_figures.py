@@ -134,6 +134,12 @@ def steps_table(data: dict, steps=(1, 2, 4, 5, 6, 8)) -> str:
     return "\n".join(lines)
 
 
+def _colour(contender: str) -> str:
+    """One colour per contender in every panel (matplotlib's cycle, in :data:`LABELS`' order)."""
+    names = list(LABELS) + [contender]
+    return f"C{names.index(contender) % 10}"
+
+
 def plot_zero_shot(data: dict, path) -> Path:
     """SR against magnitude, one panel per perturbation, the 0.99 line dashed."""
     import matplotlib
@@ -149,14 +155,19 @@ def plot_zero_shot(data: dict, path) -> Path:
     for ax, (pert, by) in zip(axes.flat, series.items()):
         for name, pts in by.items():
             pts = sorted(pts)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=LABELS.get(name, name))
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=LABELS.get(name, name),
+                    color=_colour(name))
         ax.axhline(0.99, color="red", ls="--", lw=1)
         ax.set_title(pert, fontsize=10)
         ax.set_ylabel("bench true SR")
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7, loc="lower left")
+    handles = {}
+    for ax in list(axes.flat)[:n]:  # every contender once, whichever panels it is in
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, h)
+    axes.flat[0].legend(handles.values(), handles.keys(), fontsize=7, loc="lower left")
     fig.suptitle(f"Zero-shot on a bench that is not the model ({data['n_screens']} benchmark screens)")
     fig.tight_layout()
     path = Path(path)
@@ -174,7 +185,11 @@ def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
     import matplotlib.pyplot as plt
 
     benches = list(dict.fromkeys((c["perturbation"], json.dumps(c["magnitude"])) for c in data["cases"]))
-    fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.4), dpi=110, squeeze=False)
+    cols = min(3, len(benches))
+    rows = math.ceil(len(benches) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.4 * rows), dpi=110, squeeze=False)
+    for ax in list(axes.flat)[len(benches):]:
+        ax.axis("off")
     for ax, (pert, mag) in zip(axes.flat, benches):
         for start, style in (("pretrained", "o-"), ("scratch", "s--")):
             pts = sorted((k[2], _mean(cases)) for k, cases in _by_seed(data).items()
