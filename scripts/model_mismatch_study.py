@@ -49,7 +49,8 @@ def main():
     ap.add_argument("--frames", default="1000,10000,35500")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scratch", action="store_true", help="also train from scratch on the bench")
-    ap.add_argument("--name", default="finetune", help="JSON file name of the results (finetune)")
+    ap.add_argument("--name", help="JSON file name of the results (finetune: finetune, "
+                    "longer_loops: longer_loops)")
     ap.add_argument("--save-runs", type=Path, help="finetune: also write each fine-tuned agent as "
                     "a run directory under this folder (e.g. results/agents/finetuned)")
     args = ap.parse_args()
@@ -68,11 +69,12 @@ def main():
         rundir.prepare_run_dir(out, cfg)
         trainer.train_run(cfg, out)
     elif args.stage == "longer_loops":
-        mm.longer_loops(RESULTS, OUT, args.run, args.steps, args.pd_starts, args.screens)
+        mm.longer_loops(RESULTS, OUT, args.run, args.steps, args.pd_starts, args.screens,
+                        name=args.name or "longer_loops")
     else:
         mm.finetune_study(RESULTS, OUT, [_bench_arg(b) for b in args.bench],
                           [int(f) for f in args.frames.split(",")], args.screens, args.seed,
-                          args.scratch, name=args.name, save_runs=args.save_runs)
+                          args.scratch, name=args.name or "finetune", save_runs=args.save_runs)
     print(f"done in {time.perf_counter() - t:.0f} s")
 
 

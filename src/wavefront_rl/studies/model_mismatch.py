@@ -302,7 +302,8 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
                 r.update(perturbation=name, magnitude=magnitude, frames=frames, seed=seed,
                          start=start, train_s=seconds)
                 if save_runs is not None and pretrained:
-                    label = name if magnitude is None else f"{name}_{magnitude}"
+                    label = "_".join([name] + [str(v) for v in np.ravel([magnitude])
+                                               if magnitude is not None])
                     run = Path(save_runs) / f"naf_finetuned-{label}-{frames}-seed{seed}"
                     record = {"pretrained": f"{AGENT_RUNS['naf']} seed 0", "bench_frames": frames,
                               "perturbation": name, "magnitude": magnitude,
