@@ -92,6 +92,11 @@ def _host(tree) -> dict[str, Any]:
     return {k: np.asarray(v) for k, v in tree.items()}
 
 
+def _host_info(info) -> dict[str, Any]:
+    """One environment's info as Python numbers: floats, and the bank's bench index an int."""
+    return {k: (int(v) if k == "bench" else float(v)) for k, v in info.items()}
+
+
 def _aberration_option(options: dict | None):
     """The ``aberration_nm`` reset option (or None); any other option is a ``ValueError``."""
     options = dict(options or {})
@@ -154,7 +159,7 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
             _, k_noise = jax.random.split(key)
             obs, state, info = self._fns["reset_to"](k_noise, c)
         self._state = state
-        info = {k: (int(v) if k == "bench" else float(v)) for k, v in info.items()}
+        info = _host_info(info)
         info["aberration_nm"] = np.asarray(state.aberration_nm)
         self._last_obs = np.asarray(obs)
         return self._last_obs, info
@@ -166,7 +171,7 @@ class PhaseDiversityEnv(_JaxKeyed, gym.Env):
         obs, self._state, reward, term, trunc, info = self._fns["step"](self._next_key(), self._state, a)
         self._last_obs = np.asarray(obs)
         return (self._last_obs, float(reward), bool(term), bool(trunc),
-                {k: (int(v) if k == "bench" else float(v)) for k, v in info.items()})
+                _host_info(info))
 
     def render(self):
         if self.render_mode != "rgb_array" or self._last_obs is None:

@@ -487,8 +487,8 @@ def make_bench_bank(inst: Instrument, mismatches: tuple, n_actuators: int) -> Be
     benches = [make_bench_optics(inst, m, n_actuators) for m in mismatches]
     n_wl = max(len(b.scales) for b in benches)
 
-    def spread(x):  # a bench's (L, ...) per-wavelength array over the bank's n_wl wavelengths
-        return x if len(x) == n_wl else np.repeat(x[:1], n_wl, axis=0) if len(x) == 1 else None
+    def spread(x):  # a bench's (L, ...) per-wavelength array, L = 1 or n_wl, over n_wl of them
+        return np.repeat(x, n_wl // len(x), axis=0)
 
     for b in benches:
         require(len(b.scales) in (1, n_wl), "mismatch",
@@ -512,27 +512,30 @@ def _gather(bank: BenchBank, index, name: str):
     return jnp.asarray(getattr(bank, name))[index]
 
 
-def bank_images(bank: BenchBank, index, coeffs_nm):
-    """:func:`bench_images` on bench ``index`` (int array, the batch shape of ``coeffs_nm``
-    less its last axis) of the bank."""
+def _bank_phase(bank: BenchBank, index, coeffs_nm):
+    """The phase ``(B, N, N)`` of ``coeffs_nm`` flattened over its batch shape, each entry's
+    bench index ``(B,)``, and the batch shape."""
     n = bank.aperture.shape[-1]
     phase = _phase(bank.basis_rad_per_nm, n, coeffs_nm)
     batch = phase.shape[:-2]
     idx = jnp.broadcast_to(jnp.asarray(index, jnp.int32), batch).reshape(-1)
+    return phase.reshape((-1, n, n)), idx, batch
+
+
+def bank_images(bank: BenchBank, index, coeffs_nm):
+    """:func:`bench_images` on bench ``index`` (int array, the batch shape of ``coeffs_nm``
+    less its last axis) of the bank."""
+    phase, idx, batch = _bank_phase(bank, index, coeffs_nm)
     arrays = [_gather(bank, idx, f) for f in ("aperture", "mft", "diversity_rad", "scales")]
-    out = jax.vmap(_images)(*arrays, phase.reshape((-1, n, n)))
+    out = jax.vmap(_images)(*arrays, phase)
     out = out * jnp.float32(bank.intensity_to_peak / bank.scales.shape[1])
     return out.reshape(batch + out.shape[-3:])
 
 
 def bank_strehl(bank: BenchBank, index, coeffs_nm):
     """:func:`bench_strehl` on bench ``index`` of the bank."""
-    n = bank.aperture.shape[-1]
-    phase = _phase(bank.basis_rad_per_nm, n, coeffs_nm)
-    batch = phase.shape[:-2]
-    idx = jnp.broadcast_to(jnp.asarray(index, jnp.int32), batch).reshape(-1)
-    out = jax.vmap(_strehl)(_gather(bank, idx, "aperture"), _gather(bank, idx, "scales"),
-                            phase.reshape((-1, n, n)))
+    phase, idx, batch = _bank_phase(bank, index, coeffs_nm)
+    out = jax.vmap(_strehl)(_gather(bank, idx, "aperture"), _gather(bank, idx, "scales"), phase)
     return out.reshape(batch)
 
 

@@ -126,14 +126,13 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     from ..runs.policy import load_policies
 
     out = {}
-    for name, run in AGENT_RUNS.items():
+    runs = dict(AGENT_RUNS)
+    if (results / RANDOMIZED_RUN / "policy.msgpack").is_file():  # optional: where committed
+        runs["naf_randomized"] = RANDOMIZED_RUN
+    for name, run in runs.items():
         policies = load_policies(results / run)
         out[name] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
                      policies[0].env_params)
-    if (results / RANDOMIZED_RUN / "policy.msgpack").is_file():
-        policies = load_policies(results / RANDOMIZED_RUN)
-        out["naf_randomized"] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
-                                 policies[0].env_params)
     nominal = out["ppo"][2]
     config = PhaseDiversityConfig(n_starts=pd_starts)
     out["pd"] = (_stateless(PhaseDiversity(nominal, config).policy()), [None], nominal)
