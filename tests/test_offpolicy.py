@@ -107,6 +107,72 @@ def test_critic_regresses_a_known_reward(algorithm):
         assert inside.mean() > 0.5 and err < 0.05, err
 
 
+def _coupled_precision(n):
+    """A coupled curvature like a mirror's actuators': the Gram matrix of 1-d Gaussians of
+    width 0.5 pitch (nearest-neighbour coupling 0.61), scaled to unit trace per coordinate."""
+    x = np.arange(n)
+    g = np.exp(-((x[:, None] - x[None, :]) ** 2) / 2.0)
+    return g / np.mean(np.diag(g))
+
+
+@pytest.mark.parametrize("precision", ["full", "low_rank"])
+def test_naf_precision_fits_a_coupled_curvature(precision):
+    """Reward ``-(a - W o)^T A (a - W o)`` with a coupled ``A``: NAF's full (and low-rank plus
+    diagonal) precision recovers ``A`` (Frobenius error < 15 % full, < 35 % low-rank), and
+    explains the reward better than the diagonal one, whose model cannot."""
+    n_obs, n_act = 6, 5
+    target = _coupled_precision(n_act)
+    w = jax.random.normal(jax.random.PRNGKey(1), (n_obs, n_act)) * 0.1
+
+    def data(key):
+        k1, k2 = jax.random.split(key)
+        o = jax.random.normal(k1, (256, n_obs))
+        a = jax.random.uniform(k2, (256, n_act), minval=-0.6, maxval=0.6)
+        d = a - o @ w
+        return o, a, -jnp.einsum("bi,ij,bj->b", d, jnp.asarray(target, jnp.float32), d)
+
+    def fitted(kind):
+        cfg = offpolicy.OffPolicyConfig(algorithm="naf", critic_hidden_sizes=(32, 32),
+                                        actor_hidden_sizes=(32, 32), n_critics=1,
+                                        obs_transform="identity", normalize_observations=False,
+                                        residual_actor=False, num_envs=8, total_timesteps=8000,
+                                        naf_precision=kind,
+                                        naf_precision_rank=2 if kind == "low_rank" else None)
+        params = offpolicy.init_params(jax.random.PRNGKey(0), n_obs, n_act, cfg)
+        sub = {"critic": params["critic"], "actor": params["actor"]}
+        loss = lambda p, o, a, r: offpolicy.critic_loss(p["critic"], o, a, r, cfg, p["actor"])[0]
+        sub = _fit(loss, sub, data, steps=1500)
+        o, a, r = data(jax.random.PRNGKey(99))
+        q = offpolicy.q_values(sub["critic"], o, a, cfg, sub["actor"]).mean(axis=0)
+        unexplained = float(np.var(np.asarray(q - r)) / np.var(np.asarray(r)))
+        return np.asarray(offpolicy.naf_precision_matrix(sub["critic"], cfg)), unexplained
+
+    p, unexplained = fitted(precision)
+    _, unexplained_diag = fitted("diagonal")
+    err = np.linalg.norm(p - target) / np.linalg.norm(target)
+    assert err < (0.15 if precision == "full" else 0.35), err
+    assert np.all(np.linalg.eigvalsh(p) > 0)
+    assert unexplained < 0.5 * unexplained_diag, (unexplained, unexplained_diag)
+
+
+def test_naf_precision_starts_at_the_identity_and_matches_its_matrix():
+    """Every kind starts at ``P ~ I`` (low-rank: ``I`` plus 1e-4-sized ``U U^T``), and the
+    advantage is ``-d^T P d`` with the matrix :func:`naf_precision_matrix` reports."""
+    d = jax.random.normal(jax.random.PRNGKey(5), (7, 4))
+    for kind in ("diagonal", "low_rank", "full"):
+        cfg = offpolicy.OffPolicyConfig(algorithm="naf", naf_precision=kind)
+        critic = offpolicy.init_precision(jax.random.PRNGKey(2), 4, cfg)
+        p0 = np.asarray(offpolicy.naf_precision_matrix(critic, cfg))
+        np.testing.assert_allclose(p0, np.eye(4), atol=1e-2)
+        # a precision away from the identity: random parameters of the same shapes
+        keys = iter(jax.random.split(jax.random.PRNGKey(8), 3))
+        critic = {k: 0.5 * jax.random.normal(next(keys), v.shape) for k, v in critic.items()}
+        p = np.asarray(offpolicy.naf_precision_matrix(critic, cfg))
+        adv = np.asarray(offpolicy.naf_advantage(critic, d, cfg))
+        np.testing.assert_allclose(adv, -np.einsum("bi,ij,bj->b", d, p, d), rtol=1e-5, atol=1e-6)
+        assert np.all(np.linalg.eigvalsh(p) > 0), kind
+
+
 def test_log_strehl_transform_inverts_the_reward():
     cfg = offpolicy.OffPolicyConfig(reward_transform="log_strehl")
     sr = jnp.array([1.0, 0.9, 0.5, 0.01])
@@ -212,6 +278,14 @@ def test_bad_offpolicy_hyperparameters_get_clear_errors():
         offpolicy.OffPolicyConfig(exploration_std_final=0.01, exploration_std_min=0.05)
     with pytest.raises(ValueError, match="exploration_std_min must be None for sac"):
         offpolicy.OffPolicyConfig(algorithm="sac", exploration_std_min=0.01)
+    with pytest.raises(ValueError, match="naf_precision must be None unless algorithm = 'naf'"):
+        offpolicy.OffPolicyConfig(algorithm="td3", naf_precision="full")
+    with pytest.raises(ValueError, match="naf_precision must be None or one of"):
+        offpolicy.OffPolicyConfig(algorithm="naf", naf_precision="dense")
+    with pytest.raises(ValueError, match="naf_precision_rank must be None unless naf_precision = 'low_rank'"):
+        offpolicy.OffPolicyConfig(algorithm="naf", naf_precision="full", naf_precision_rank=4)
+    with pytest.raises(ValueError, match=r"naf_precision_rank must be an integer in \[1, 4096\]"):
+        offpolicy.OffPolicyConfig(algorithm="naf", naf_precision="low_rank", naf_precision_rank=0)
     with pytest.raises(ValueError, match="buffer_size must be an integer >= num_envs = 100"):
         offpolicy.OffPolicyConfig(buffer_size=50)
     with pytest.raises(ValueError, match="learning_starts must be an integer in \\[0, buffer_size"):

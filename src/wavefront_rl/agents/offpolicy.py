@@ -82,6 +82,9 @@ ALGORITHMS = ("td3", "sac", "naf")
 REWARD_TRANSFORMS = ("identity", "log_strehl")
 OBS_TRANSFORMS = ("identity", "sqrt", "log")
 ENCODERS = ("mlp", "cnn")
+NAF_PRECISIONS = ("diagonal", "low_rank", "full")
+#: Rank of the low-rank part of NAF's ``"low_rank"`` precision when ``naf_precision_rank`` is None.
+DEFAULT_PRECISION_RANK = 8
 CRITIC_REDUCTIONS = ("mean", "min")
 LR_SCHEDULES = ("constant", "linear")
 #: OffPolicyConfig fields that are only numbers: traced, so members of one program may differ
@@ -194,6 +197,16 @@ class OffPolicyConfig(AgentConfigMethods):
     encoder : {"mlp", "cnn"}
         ``"cnn"``: two 3x3 convolutions (16 and 32 channels, the second with stride 2) over the
         two images before the MLP, for actor and critic alike. Default "mlp".
+    naf_precision : {None, "diagonal", "low_rank", "full"}
+        NAF: the precision ``P`` of its quadratic advantage ``-(a - mu)^T P (a - mu)``, learned
+        and constant over observations. ``"diagonal"`` (None, the default): ``diag(exp(l))``,
+        decoupled coordinates, exact for an ideal mirror on orthonormal modes.
+        ``"low_rank"``: ``diag(exp(l)) + U U^T``, ``U`` of ``naf_precision_rank`` columns.
+        ``"full"``: ``L L^T``, ``L`` lower triangular with a positive diagonal (``n_actions^2 / 2``
+        numbers). Coupled coordinates (the actuators of a mirror whose influence functions
+        overlap: the Strehl's curvature is their Gram matrix) need one of the last two.
+    naf_precision_rank : int or None
+        Columns of ``U`` for ``naf_precision = "low_rank"``; None: 8.
     total_timesteps : int
         Environment steps per seed. Default 1 000 000.
     """
@@ -225,6 +238,8 @@ class OffPolicyConfig(AgentConfigMethods):
     residual_actor: bool = True
     reward_transform: str = "log_strehl"
     encoder: str = "mlp"
+    naf_precision: Optional[str] = None
+    naf_precision_rank: Optional[int] = None
     total_timesteps: int = 1_000_000
 
     numeric_fields = NUMERIC_FIELDS  # class attributes (unannotated: not fields)
@@ -310,6 +325,16 @@ def _validate_config(c: OffPolicyConfig) -> None:
     for name in ("normalize_observations", "normalize_rewards", "residual_actor"):
         require(isinstance(getattr(c, name), bool), name, "a bool", getattr(c, name))
     require(c.encoder in ENCODERS, "encoder", f"one of {ENCODERS}", c.encoder)
+    if c.naf_precision is not None:
+        require(c.algorithm == "naf", "naf_precision", "None unless algorithm = 'naf'",
+                c.naf_precision)
+        require(c.naf_precision in NAF_PRECISIONS, "naf_precision",
+                f"None or one of {NAF_PRECISIONS}", c.naf_precision)
+    if c.naf_precision_rank is not None:
+        require(c.naf_precision == "low_rank", "naf_precision_rank",
+                "None unless naf_precision = 'low_rank'", c.naf_precision_rank)
+        require(is_int(c.naf_precision_rank) and 1 <= c.naf_precision_rank <= 4096,
+                "naf_precision_rank", "an integer in [1, 4096]", c.naf_precision_rank)
     require(c.reward_transform in REWARD_TRANSFORMS, "reward_transform",
             f"one of {REWARD_TRANSFORMS}", c.reward_transform)
     require(is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
@@ -500,9 +525,10 @@ def init_params(key, obs_size: int, n_actions: int, cfg: OffPolicyConfig) -> dic
     act = jnp.zeros((1, n_actions), jnp.float32)
     actor = _actor(cfg, n_actions).init(k_actor, obs)["params"]
     if cfg.algorithm == "naf":  # value networks V(o) (the critic on an empty action) + precision
+        k_critic, k_precision = jax.random.split(k_critic)
         critic = {"value": jax.vmap(lambda k: _critic(cfg, n_actions).init(k, obs, act[:, :0])["params"])(
                       jax.random.split(k_critic, cfg.n_critics)),
-                  "log_precision": jnp.zeros((n_actions,), jnp.float32)}
+                  **init_precision(k_precision, n_actions, cfg)}
     else:
         critic = jax.vmap(lambda k: _critic(cfg, n_actions).init(k, obs, act)["params"])(
             jax.random.split(k_critic, cfg.n_critics))
@@ -511,12 +537,58 @@ def init_params(key, obs_size: int, n_actions: int, cfg: OffPolicyConfig) -> dic
             "obs_norm": init_normalizer(obs_size), "reward_norm": init_normalizer(1)}
 
 
+def init_precision(key, n_actions: int, cfg: OffPolicyConfig) -> dict:
+    """NAF's precision parameters at the start: ``P = I`` for every ``cfg.naf_precision``.
+
+    ``"log_precision"`` (the diagonal's log) always; ``"low_rank"`` adds ``"precision_factor"``
+    ``U (n_actions, rank)``, small random entries (at ``U = 0`` the loss's gradient in ``U``
+    vanishes, so it would stay there) of RMS ``0.01`` (``U U^T`` about 1e-4 r); ``"full"`` adds
+    ``"precision_cholesky"``, the strictly lower triangle of ``L`` (zero: ``L = I``, the
+    diagonal being ``exp(log_precision / 2)``)."""
+    params = {"log_precision": jnp.zeros((n_actions,), jnp.float32)}
+    if cfg.naf_precision == "low_rank":
+        rank = cfg.naf_precision_rank or DEFAULT_PRECISION_RANK
+        params["precision_factor"] = 0.01 * jax.random.normal(key, (n_actions, rank), jnp.float32)
+    elif cfg.naf_precision == "full":
+        params["precision_cholesky"] = jnp.zeros((n_actions, n_actions), jnp.float32)
+    return params
+
+
+def naf_advantage(critic_params, delta, cfg: OffPolicyConfig):
+    """NAF's quadratic advantage ``-delta^T P delta`` of ``delta = a - mu`` ``(..., n)``, ``P``
+    of ``cfg.naf_precision`` (:func:`init_precision`); ``P`` is positive definite by
+    construction (a diagonal of exponentials plus a Gram matrix)."""
+    diag = jnp.exp(critic_params["log_precision"])
+    if cfg.naf_precision == "full":
+        # L = strictly-lower(C) + diag(sqrt(diag)): delta^T L L^T delta = |L^T delta|^2
+        lower = jnp.tril(critic_params["precision_cholesky"], -1) + jnp.diag(jnp.sqrt(diag))
+        return -jnp.sum((delta @ lower) ** 2, axis=-1)
+    adv = -jnp.sum(diag * delta**2, axis=-1)
+    if cfg.naf_precision == "low_rank":
+        adv = adv - jnp.sum((delta @ critic_params["precision_factor"]) ** 2, axis=-1)
+    return adv
+
+
+def naf_precision_matrix(critic_params, cfg: OffPolicyConfig):
+    """The precision ``P (n, n)`` itself (for diagnostics: its eigenvalues, its couplings)."""
+    diag = jnp.exp(critic_params["log_precision"])
+    if cfg.naf_precision == "full":
+        lower = jnp.tril(critic_params["precision_cholesky"], -1) + jnp.diag(jnp.sqrt(diag))
+        return lower @ lower.T
+    p = jnp.diag(diag)
+    if cfg.naf_precision == "low_rank":
+        u = critic_params["precision_factor"]
+        p = p + u @ u.T
+    return p
+
+
 def q_values(critic_params, x, action, cfg: OffPolicyConfig, actor_params=None, prev=None):
     """Every critic's ``Q`` of preprocessed observations ``x``: ``(n_critics, ...)``.
 
     NAF (``actor_params`` needed): ``Q(o, a) = V(o) - sum_i p_i (a_i - mu_i(o))^2``, the
-    quadratic advantage of Gu et al. (2016) with a learned diagonal precision ``p``, constant
-    over observations (an ideal DM on orthonormal modes has the same curvature everywhere).
+    quadratic advantage of Gu et al. (2016) with a learned precision, constant over observations
+    (an ideal DM has the same curvature everywhere): diagonal ``p`` by default, or low-rank plus
+    diagonal, or full (``cfg.naf_precision``, :func:`naf_advantage`).
 
     TD3 / SAC with ``cfg.residual_actor`` and ``prev`` given: the critic sees the change of
     command ``a - prev`` rather than ``a`` (what moves the residual wavefront, whatever the
@@ -529,8 +601,7 @@ def q_values(critic_params, x, action, cfg: OffPolicyConfig, actor_params=None, 
     v = jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action[..., :0]))(
         critic_params["value"])
     mu = actor_outputs(actor_params, x, prev, cfg)
-    adv = -jnp.sum(jnp.exp(critic_params["log_precision"]) * (action - mu) ** 2, axis=-1)
-    return v + adv
+    return v + naf_advantage(critic_params, action - mu, cfg)
 
 
 def reduce_q(q, cfg: OffPolicyConfig):
