@@ -306,3 +306,16 @@ def test_bad_n_controlled_and_errors():
         dm.make_mirror(36, 8, errors=dm.MirrorErrors(dead=(60,)))
     with pytest.raises(ValueError, match=r"^stuck must be values within the stroke"):
         dm.make_mirror(36, 8, stroke_nm=100.0, errors=dm.MirrorErrors(stuck=((0, 150.0),)))
+
+
+def test_zernike_fit_basis_refuses_modes_the_mirror_cannot_tell_apart():
+    """4 x 4 actuators (12 active) cannot hold 21 independent Zernike fits: a one-line error
+    naming n_modes; 5 modes are fine and unit RMS."""
+    with pytest.raises(ValueError) as e:
+        dm.make_zernike_fit_mirror(36, 4, n_modes=21)
+    msg = str(e.value)
+    assert msg.startswith("n_modes must be at most the Zernike modes this 4 x 4 mirror tells apart")
+    assert "\n" not in msg
+    m = dm.make_zernike_fit_mirror(36, 4, n_modes=5)
+    rms = np.sqrt(np.mean(m.modes[:, m.pupil] ** 2, axis=1))
+    np.testing.assert_allclose(rms, 1.0, atol=1e-12)

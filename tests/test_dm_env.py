@@ -122,6 +122,38 @@ def test_modal_control():
     np.testing.assert_allclose(shape - shape.mean(), mode, atol=1e-3)
 
 
+def test_zernike_fit_basis_reaches_the_whole_mirrors_limit_with_n_modes_commands():
+    """``dm_basis="zernike"``: the mirror's fits of Noll 2..22, orthonormal over the pupil, each
+    close to its Zernike (tip and tilt > 0.97 overlap at 8 x 8); on the environment's 21-mode
+    screens their 21 commands reach the 60 actuators' unconstrained fitting limit (the
+    correction lies in the fits' span), where 21 frequency-ordered modes leave far more."""
+    q = P.replace(dm_n_controlled=21, dm_basis="zernike")
+    m = q.mirror
+    assert q.n_actuators == 21 and m.mode_to_command.shape == (60, 21)
+    pupil = m.pupil
+    gram = m.modes[:, pupil] @ m.modes[:, pupil].T / pupil.sum()
+    np.testing.assert_allclose(gram, np.eye(21), atol=1e-10)
+    z = q.instrument.basis_rad_per_nm[:, pupil].astype(np.float64)
+    z = z - z.mean(axis=1, keepdims=True)
+    z = z / np.sqrt(np.mean(z**2, axis=1, keepdims=True))
+    overlap = np.sum(m.modes[:, pupil] * z, axis=1) / pupil.sum()
+    assert np.all(overlap[:2] > 0.97) and np.all(overlap > 0.5), overlap
+    # the commands make the modes: mirror_wavefront of mode_to_command's columns
+    shape = np.asarray(m.mode_to_command.T @ m.influence)[:, pupil]
+    np.testing.assert_allclose(shape - shape.mean(axis=1, keepdims=True), m.modes[:, pupil],
+                               atol=1e-9)
+    c = core.sample_screen(jax.random.PRNGKey(8), q, (4,))
+    fits = [core.fitting_limit(c[i], q) for i in range(4)]
+    whole = [core.fitting_limit(c[i], P) for i in range(4)]
+    freq = [core.fitting_limit(c[i], P.replace(dm_n_controlled=21)) for i in range(4)]
+    for f, w, g in zip(fits, whole, freq):
+        assert f["rms_nm"] == pytest.approx(w["rms_nm"], rel=1e-6)
+        assert g["rms_nm"] > 1.2 * w["rms_nm"]
+    strehl = jax.vmap(lambda s, x: core.step(jax.random.PRNGKey(9), core.reset_to(
+        jax.random.PRNGKey(10), s, q)[1], x, q)[5]["strehl"])(c, core.perfect_action(c, q))
+    np.testing.assert_allclose(np.asarray(strehl), [f["strehl"] for f in fits], atol=2e-4)
+
+
 def test_gymnasium_env():
     env = gym.make("wavefront_rl/PhaseDiversity-v0", dm="gaussian", dm_actuators_across=8,
                    detector_pixels=32)
@@ -171,6 +203,11 @@ def test_zernike_default_is_unchanged_and_configs_round_trip():
     (dict(n_actuators=30), "n_actuators", "the mirror's command length 60"),
     (dict(mismatch={"defocus_error": 0.1}), "mismatch", "None with dm='gaussian'"),
     (dict(dm="zernike", dm_n_controlled=10), "dm_n_controlled", "None with dm='zernike'"),
+    (dict(dm="zernike", dm_basis="zernike"), "dm_basis", "'frequency' (its default) with dm='zernike'"),
+    (dict(dm_basis="kl"), "dm_basis", "one of ('frequency', 'zernike')"),
+    (dict(dm_basis="zernike"), "dm_n_controlled", "an integer (the modes commanded) with dm_basis='zernike'"),
+    (dict(dm_basis="zernike", dm_n_controlled=22), "dm_n_controlled",
+     "None (actuators) or an integer in [1, 21]"),
 ])
 def test_bad_mirror_parameters_get_one_line_errors(changes, name, allowed):
     fields = dict(dm="gaussian", dm_actuators_across=8, detector_pixels=32)

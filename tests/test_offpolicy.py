@@ -71,13 +71,17 @@ def _fit(loss_fn, params, data_fn, steps=1000, lr=3e-3):
     return fit(params, jax.random.split(jax.random.PRNGKey(3), steps))
 
 
-@pytest.mark.parametrize("algorithm", [pytest.param("td3", marks=pytest.mark.slow), "naf"])
+@pytest.mark.parametrize("algorithm", [pytest.param("td3", marks=pytest.mark.slow), "naf",
+                                       "naf-shared"])
 def test_critic_regresses_a_known_reward(algorithm):
     """Reward ``-|a - W o|^2`` of random observations: the critic explains > 95 % of its variance
-    on fresh samples; NAF's actor (the centre of its quadratic) recovers ``W o``."""
+    on fresh samples; NAF's actor (the centre of its quadratic) recovers ``W o``, with its own
+    encoder per network and with the ``"shared"`` one (the actor's first layer feeds V)."""
     n_obs, n_act = 6, 3
     w = jax.random.normal(jax.random.PRNGKey(1), (n_obs, n_act)) * 0.15
-    cfg = offpolicy.OffPolicyConfig(algorithm=algorithm, critic_hidden_sizes=(32, 32),
+    algorithm, _, shared = algorithm.partition("-")
+    cfg = offpolicy.OffPolicyConfig(algorithm=algorithm, encoder=shared or "mlp",
+                                    critic_hidden_sizes=(32, 32),
                                     actor_hidden_sizes=(32, 32), n_critics=1, obs_transform="identity",
                                     normalize_observations=False, residual_actor=False, num_envs=8,
                                     total_timesteps=8000)
@@ -237,6 +241,29 @@ def test_offpolicy_resume_is_bitwise_identical(tmp_path, agent):
     assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
 
 
+def test_naf_with_shared_encoder_and_full_precision_trains_and_loads(tmp_path):
+    """The options for large mirrors through the CLI: a tiny NAF run with ``encoder=shared``
+    and ``naf_precision=full`` writes both updates, its checkpoint holds a full Cholesky
+    factor that moved from the identity, and its policy loads and acts."""
+    from wavefront_rl import load_policy
+    from wavefront_rl.runs.checkpoint import load_policy_params
+    from wavefront_rl.runs.rundir import load_run_config
+
+    out = tmp_path / "run"
+    assert main(["train", *TINY_OFF, "--agent", "naf", "--total-steps", "80", "--set",
+                 "encoder=shared", "--set", "naf_precision=full", "--output", str(out)]) == 0
+    rows = read_metrics(out)
+    assert len(rows) == 2 and all(np.isfinite(float(r["critic_loss"])) for r in rows)
+    critic = load_policy_params(out, load_run_config(out), everything=True)["critic"]
+    chol = np.asarray(critic["precision_cholesky"])
+    assert chol.shape[-2:] == (3, 3) and np.abs(np.tril(chol[0], -1)).max() > 0
+    # the value networks read the actor's first hidden layer (32 units), not the observation
+    assert np.asarray(critic["value"]["Dense_0"]["kernel"]).shape[-2] == 32
+    policy = load_policy(out)
+    cmd = policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3))
+    assert cmd.shape == (3,) and np.all(np.abs(cmd) <= 1)
+
+
 def test_exploration_ladder_gives_each_environment_its_own_noise():
     """exploration_std_min: stds geometric from exploration_std down to it, and the noise the
     environments actually get has those stds."""
@@ -278,6 +305,8 @@ def test_bad_offpolicy_hyperparameters_get_clear_errors():
         offpolicy.OffPolicyConfig(exploration_std_final=0.01, exploration_std_min=0.05)
     with pytest.raises(ValueError, match="exploration_std_min must be None for sac"):
         offpolicy.OffPolicyConfig(algorithm="sac", exploration_std_min=0.01)
+    with pytest.raises(ValueError, match="encoder must be 'mlp' or 'cnn' unless algorithm = 'naf'"):
+        offpolicy.OffPolicyConfig(algorithm="sac", encoder="shared")
     with pytest.raises(ValueError, match="naf_precision must be None unless algorithm = 'naf'"):
         offpolicy.OffPolicyConfig(algorithm="td3", naf_precision="full")
     with pytest.raises(ValueError, match="naf_precision must be None or one of"):

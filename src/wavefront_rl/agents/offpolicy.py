@@ -81,7 +81,7 @@ from ..env.params import EnvParams
 ALGORITHMS = ("td3", "sac", "naf")
 REWARD_TRANSFORMS = ("identity", "log_strehl")
 OBS_TRANSFORMS = ("identity", "sqrt", "log")
-ENCODERS = ("mlp", "cnn")
+ENCODERS = ("mlp", "cnn", "shared")
 NAF_PRECISIONS = ("diagonal", "low_rank", "full")
 #: Rank of the low-rank part of NAF's ``"low_rank"`` precision when ``naf_precision_rank`` is None.
 DEFAULT_PRECISION_RANK = 8
@@ -194,9 +194,13 @@ class OffPolicyConfig(AgentConfigMethods):
         inverse of the environment's reward, floored at 1e-3), which the Marechal
         approximation ``SR ~ exp(-phase variance)`` makes a quadratic function of the command:
         the shape NAF's critic assumes. Uses the reward only. Default "log_strehl".
-    encoder : {"mlp", "cnn"}
+    encoder : {"mlp", "cnn", "shared"}
         ``"cnn"``: two 3x3 convolutions (16 and 32 channels, the second with stride 2) over the
-        two images before the MLP, for actor and critic alike. Default "mlp".
+        two images before the MLP, for actor and critic alike. ``"shared"`` (NAF only): the
+        actor's first hidden layer is also the value networks' input (NAF's one network, as in
+        Gu et al. 2016), so the observation's largest matrix product, ``obs_size x 256``, is
+        done once instead of once per network: on large detectors the learner's cost
+        (benchmarks/encoder_speed.py). Default "mlp".
     naf_precision : {None, "diagonal", "low_rank", "full"}
         NAF: the precision ``P`` of its quadratic advantage ``-(a - mu)^T P (a - mu)``, learned
         and constant over observations. ``"diagonal"`` (None, the default): ``diag(exp(l))``,
@@ -325,6 +329,9 @@ def _validate_config(c: OffPolicyConfig) -> None:
     for name in ("normalize_observations", "normalize_rewards", "residual_actor"):
         require(isinstance(getattr(c, name), bool), name, "a bool", getattr(c, name))
     require(c.encoder in ENCODERS, "encoder", f"one of {ENCODERS}", c.encoder)
+    require(c.encoder != "shared" or c.algorithm == "naf", "encoder",
+            "'mlp' or 'cnn' unless algorithm = 'naf' ('shared' needs NAF's single loss)",
+            c.encoder)
     if c.naf_precision is not None:
         require(c.algorithm == "naf", "naf_precision", "None unless algorithm = 'naf'",
                 c.naf_precision)
@@ -431,7 +438,7 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        if self.kind == "mlp":
+        if self.kind in ("mlp", "shared"):  # "shared": the actor's first layer is the encoder
             return x
         n_img = _n_image(x.shape[-1], self.n_actions)
         m = int(round(math.sqrt(n_img // 2)))
@@ -452,16 +459,21 @@ class Actor(nn.Module):
     n_actions: int
     algorithm: str
     encoder: str
+    #: also return the first hidden layer's output, ``(features, out)`` (``encoder="shared"``)
+    with_features: bool = False
 
     @nn.compact
     def __call__(self, x):
         x = Encoder(self.encoder, self.n_actions)(x)
+        features = None
         for width in self.hidden_sizes:
             x = nn.relu(nn.Dense(width)(x))
+            features = x if features is None else features
         # a small last layer: the first commands are near zero (a flat mirror)
         small = nn.initializers.variance_scaling(1e-4, "fan_in", "uniform")
         if self.algorithm != "sac":  # TD3, NAF: the deterministic action before its tanh
-            return nn.Dense(self.n_actions, kernel_init=small)(x)
+            out = nn.Dense(self.n_actions, kernel_init=small)(x)
+            return (features, out) if self.with_features else out
         mean = nn.Dense(self.n_actions, kernel_init=small)(x)
         log_std = nn.Dense(self.n_actions, kernel_init=small,
                            bias_init=nn.initializers.constant(-2.0))(x)
@@ -487,8 +499,13 @@ class Critic(nn.Module):
         return nn.Dense(1)(x)[..., 0]
 
 
-def _actor(cfg: OffPolicyConfig, n_actions: int) -> Actor:
-    return Actor(cfg.actor_hidden_sizes, n_actions, cfg.algorithm, cfg.encoder)
+def _actor(cfg: OffPolicyConfig, n_actions: int, with_features: bool = False) -> Actor:
+    return Actor(cfg.actor_hidden_sizes, n_actions, cfg.algorithm, cfg.encoder, with_features)
+
+
+def _residual_base(prev, cfg: OffPolicyConfig):
+    return (0.0 if (prev is None or not cfg.residual_actor)
+            else jnp.arctanh(0.999 * jnp.clip(prev, -1.0, 1.0)))
 
 
 def actor_outputs(actor_params, x, prev, cfg: OffPolicyConfig):
@@ -500,8 +517,7 @@ def actor_outputs(actor_params, x, prev, cfg: OffPolicyConfig):
     so that keeping the command costs the network nothing and it only has to learn the
     correction from the images (``prev=None``: no residual)."""
     out = _actor(cfg, n_actions_of(actor_params)).apply({"params": actor_params}, x)
-    base = (0.0 if (prev is None or not cfg.residual_actor)
-            else jnp.arctanh(0.999 * jnp.clip(prev, -1.0, 1.0)))
+    base = _residual_base(prev, cfg)
     if cfg.algorithm == "sac":
         return out[0] + base, out[1]
     return jnp.tanh(out + base)
@@ -526,7 +542,10 @@ def init_params(key, obs_size: int, n_actions: int, cfg: OffPolicyConfig) -> dic
     actor = _actor(cfg, n_actions).init(k_actor, obs)["params"]
     if cfg.algorithm == "naf":  # value networks V(o) (the critic on an empty action) + precision
         k_critic, k_precision = jax.random.split(k_critic)
-        critic = {"value": jax.vmap(lambda k: _critic(cfg, n_actions).init(k, obs, act[:, :0])["params"])(
+        # "shared": the value networks read the actor's first hidden layer
+        v_in = (obs if cfg.encoder != "shared"
+                else jnp.zeros((1, cfg.actor_hidden_sizes[0]), jnp.float32))
+        critic = {"value": jax.vmap(lambda k: _critic(cfg, n_actions).init(k, v_in, act[:, :0])["params"])(
                       jax.random.split(k_critic, cfg.n_critics)),
                   **init_precision(k_precision, n_actions, cfg)}
     else:
@@ -598,9 +617,13 @@ def q_values(critic_params, x, action, cfg: OffPolicyConfig, actor_params=None, 
         a_in = action - prev if (cfg.residual_actor and prev is not None) else action
         return jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, a_in))(
             critic_params)
+    if cfg.encoder == "shared":  # one pass through the first layer for mu and every V
+        x, raw = _actor(cfg, n_actions, with_features=True).apply({"params": actor_params}, x)
+        mu = jnp.tanh(raw + _residual_base(prev, cfg))
+    else:
+        mu = actor_outputs(actor_params, x, prev, cfg)
     v = jax.vmap(lambda p: _critic(cfg, n_actions).apply({"params": p}, x, action[..., :0]))(
         critic_params["value"])
-    mu = actor_outputs(actor_params, x, prev, cfg)
     return v + naf_advantage(critic_params, action - mu, cfg)
 
 

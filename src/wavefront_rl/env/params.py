@@ -37,7 +37,7 @@ REWARD_STREHL = ("measured", "noise_free")
 #: (:mod:`wavefront_rl.optics.dm`).
 DM_KINDS = ("zernike", "gaussian")
 #: The fields that describe the actuator mirror (unused with ``dm="zernike"``).
-DM_FIELDS = ("dm_actuators_across", "dm_coupling", "dm_stroke_nm", "dm_n_controlled")
+DM_FIELDS = ("dm_actuators_across", "dm_coupling", "dm_stroke_nm", "dm_n_controlled", "dm_basis")
 
 #: Fields that are only numbers: traced (not compiled in) by the trainer, so a sweep over them
 #: is one program. ``None`` (``snr``, ``snr_max``, ``action_scale_nm``) is structural.
@@ -147,8 +147,16 @@ class EnvParams:
     dm_n_controlled : int or None
         ``None``: the action commands the active actuators directly. An integer in
         ``[1, n_active]``: the action is the coefficients (nm RMS per action unit) of the first
-        ``dm_n_controlled`` mirror modes, orthonormal over the pupil and ordered by spatial
-        frequency; the actuators' commands are clipped to the stroke.
+        ``dm_n_controlled`` mirror modes of ``dm_basis``, orthonormal over the pupil; the
+        actuators' commands are clipped to the stroke.
+    dm_basis : {"frequency", "zernike"}
+        The mirror modes the action commands with ``dm_n_controlled``. ``"frequency"``
+        (default): the mirror's own modes ordered by spatial frequency ("KL-like",
+        :func:`~wavefront_rl.optics.dm.make_mirror`), ``n_active`` of them. ``"zernike"``:
+        its least-squares fits of the Zernike modes Noll 2 .. ``n_modes + 1``, orthonormalised
+        in Noll order (:func:`~wavefront_rl.optics.dm.make_zernike_fit_mirror`), ``n_modes``
+        of them: for screens of those ``n_modes`` modes, all of them reach the whole mirror's
+        unconstrained fitting limit. Needs ``dm_n_controlled``.
     """
 
     n_modes: int = 21
@@ -175,6 +183,7 @@ class EnvParams:
     dm_coupling: float = _dm.DEFAULT_COUPLING
     dm_stroke_nm: float = _dm.DEFAULT_STROKE_NM
     dm_n_controlled: Optional[int] = None
+    dm_basis: str = "frequency"
 
     def __post_init__(self):
         to_python_scalars(self)
@@ -254,6 +263,10 @@ class EnvParams:
         """The cached actuator mirror (:func:`wavefront_rl.optics.dm.make_mirror`) of
         ``dm="gaussian"``; ``ValueError`` with the Zernike mirror."""
         require(self.dm == "gaussian", "dm", "'gaussian' for an actuator mirror", self.dm)
+        if self.dm_basis == "zernike":
+            return _dm.make_zernike_fit_mirror(self.n_pupil, self.dm_actuators_across,
+                                               float(self.dm_coupling), float(self.dm_stroke_nm),
+                                               self.n_modes)
         return _dm.make_mirror(self.n_pupil, self.dm_actuators_across, float(self.dm_coupling),
                                float(self.dm_stroke_nm))
 
@@ -402,7 +415,12 @@ def _validate_dm(p: EnvParams) -> None:
     if p.dm == "zernike":
         require(p.dm_n_controlled is None, "dm_n_controlled", "None with dm='zernike'",
                 p.dm_n_controlled)
+        require(p.dm_basis == "frequency", "dm_basis", "'frequency' (its default) with "
+                "dm='zernike'", p.dm_basis)
         return
+    require(p.dm_basis in _dm.MODE_BASES, "dm_basis", f"one of {_dm.MODE_BASES}", p.dm_basis)
+    require(p.dm_basis == "frequency" or p.dm_n_controlled is not None, "dm_n_controlled",
+            f"an integer (the modes commanded) with dm_basis={p.dm_basis!r}", p.dm_n_controlled)
     max_nm = MAX_WAVEFRONT_WAVES * p.wavelength_nm
     require(p.dm_stroke_nm <= max_nm, "dm_stroke_nm",
             f"a number in (0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)", p.dm_stroke_nm)

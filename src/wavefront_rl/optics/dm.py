@@ -66,7 +66,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from .instrument import circular_aperture
+from .instrument import circular_aperture, pupil_polar
+from .zernike import zernike_basis
 from .mft import pupil_coordinates
 
 #: Cross-talk at the nearest actuator of HCIPy's Gaussian influence functions
@@ -500,11 +501,69 @@ def make_mirror(n_pupil: int, actuators_across: int, coupling: float = DEFAULT_C
         mode_to_command=v, modes=modes, mode_frequency=freq)
 
 
+#: Modal bases of a mirror: its own modes ordered by spatial frequency (:func:`make_mirror`), or
+#: its least-squares fits of the Zernike modes, orthonormalised in Noll order
+#: (:func:`make_zernike_fit_mirror`).
+MODE_BASES = ("frequency", "zernike")
+#: Smallest ``R_kk`` (the RMS of Zernike k's fit left after removing the fits of the earlier
+#: ones) of :func:`make_zernike_fit_mirror`'s orthonormalisation: below it the mirror cannot
+#: tell the mode from the earlier ones and its unit-RMS command would be huge.
+MIN_ZERNIKE_FIT_RMS = 0.05
+
+
+@functools.lru_cache(maxsize=32)
+def make_zernike_fit_mirror(n_pupil: int, actuators_across: int, coupling: float = DEFAULT_COUPLING,
+                            stroke_nm: float = DEFAULT_STROKE_NM, n_modes: int = 21) -> Mirror:
+    """The nominal mirror of :func:`make_mirror` with a Zernike modal basis: its modes are the
+    mirror's least-squares fits of the Zernike modes Noll 2 .. ``n_modes + 1`` (the
+    instrument's aberration basis, :func:`~wavefront_rl.optics.zernike.zernike_basis` on the
+    pupil grid), orthonormalised over the pupil in Noll order (Gram-Schmidt, as a QR
+    factorisation): mode k is the part of Zernike k's fit orthogonal to the fits of the earlier
+    ones, unit RMS, with a positive overlap with it.
+
+    Why: an aberration in the span of those Zernike modes (the paper's screens) has its
+    least-squares correction in the span of their fits, so the first ``n_modes`` of these modes
+    reach the whole mirror's unconstrained fitting limit with ``n_modes`` commands, where the
+    frequency-ordered modes need nearly all of them (docs/actuator_dm.md). Benches use such a
+    Zernike control basis, built from the mirror's measured influence functions.
+
+    ``mode_to_command``: ``(n_active, n_modes)``; ``modes``: ``(n_modes, n_pupil^2)``;
+    ``mode_frequency``: each mode's RMS spatial frequency (cycles per D, from the influence
+    functions' analytic gradients). ``ValueError`` when a mode's fit is almost dependent on the
+    earlier ones (:data:`MIN_ZERNIKE_FIT_RMS`): fewer ``n_modes``, or more actuators.
+    """
+    require(is_int(n_modes) and n_modes >= 1, "n_modes", "an integer >= 1", n_modes)
+    base = make_mirror(n_pupil, actuators_across, coupling, stroke_nm)
+    pupil = base.pupil
+    n = pupil.sum()
+    f = _piston_removed(base.influence, pupil)  # nominal: no errors
+    xx, yy = pupil_polar(n_pupil)
+    z = _piston_removed(zernike_basis(n_modes, xx, yy).reshape(n_modes, -1), pupil)
+    u = np.linalg.solve(f @ f.T / n, f @ z.T / n)  # (n_active, n_modes): each Zernike's fit
+    q, r = np.linalg.qr((u.T @ f).T / np.sqrt(n))  # the fits' surfaces, orthonormalised
+    signs = np.sign(np.diag(r))
+    q, r = q * signs, r * signs[:, None]
+    weakest = int(np.argmin(np.diag(r)))
+    require(r[weakest, weakest] >= MIN_ZERNIKE_FIT_RMS, "n_modes",
+            f"at most the Zernike modes this {actuators_across} x {actuators_across} mirror "
+            f"tells apart (the fit of Noll {weakest + 2} keeps {r[weakest, weakest]:.2g} RMS "
+            f"outside the span of the earlier fits, below {MIN_ZERNIKE_FIT_RMS})", n_modes)
+    v = u @ np.linalg.inv(r)  # column k: the commands of unit-RMS mode k
+    full = np.zeros((n_modes, pupil.size))
+    full[:, pupil] = np.sqrt(n) * q.T
+    _, gradient = gaussian_influence(n_pupil, actuators_across, coupling, with_gradient=True)
+    grad = np.einsum("ak,dap->dkp", v, gradient[:, base.active][:, :, pupil])
+    freq = np.sqrt(np.mean(np.sum(grad**2, axis=0), axis=-1)) / (2 * np.pi)
+    return dataclasses.replace(base, mode_to_command=v, modes=full, mode_frequency=freq)
+
+
 def check_n_controlled(n_controlled, mirror: Mirror, name: str = "n_controlled") -> None:
     """``ValueError`` unless ``n_controlled`` is ``None`` (control the actuators) or an integer
-    in ``[1, n_active]`` (control that many mirror modes)."""
-    require(n_controlled is None or (is_int(n_controlled) and 1 <= n_controlled <= mirror.n_active),
-            name, f"None (actuators) or an integer in [1, {mirror.n_active}] (mirror modes; "
+    in ``[1, number of the mirror's modes]`` (control that many mirror modes: ``n_active`` of the
+    frequency-ordered ones, ``n_modes`` of the Zernike fits)."""
+    n_basis = mirror.mode_to_command.shape[1]
+    require(n_controlled is None or (is_int(n_controlled) and 1 <= n_controlled <= n_basis),
+            name, f"None (actuators) or an integer in [1, {n_basis}] (mirror modes; "
             f"{mirror.n_active} active actuators)", n_controlled)
 
 

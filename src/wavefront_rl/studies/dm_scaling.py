@@ -7,7 +7,9 @@ to 12 x 12, 64 beyond) and a pupil sampled at >= 2.5 samples per pitch (36 sampl
 12 x 12, 60 at 24 x 24, 80 at 32 x 32), on the paper's screens (21 Zernike modes, 125 nm, SNR
 100). :func:`analyse` writes ``OUTPUT/sweeps/dm_scaling/scaling.csv``: per mirror, the final
 benchmark SR, the fitting limit's, their ratio, and the steps and wall time to 90 % and 95 %
-of the limit (the Zernike mirror's limit is 1: it corrects the screens' every mode).
+of the limit (the Zernike mirror's limit is 1: it corrects the screens' every mode), and
+``scaling.png`` (:func:`plot_fraction_of_limit`: each mirror's learning curve, as SR and as a
+fraction of its limit).
 
 ``--quick`` trains each mirror for 3 updates of tiny networks (a smoke test of about a minute).
 """
@@ -125,4 +127,61 @@ def analyse(sweep: Sweep, output, quick: bool) -> list[dict]:
         writer = csv.DictWriter(f, COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
+    trained = {run.label: output / run.name for run in sweep.runs
+               if read_summary(output / run.name) is not None}
+    if trained:
+        plot_fraction_of_limit(trained, where / "scaling.png")
     return rows
+
+
+def learning_curve(run_dir: Path) -> dict:
+    """A run's benchmark curve, means over seeds per update: ``{"timesteps", "strehl",
+    "limit", "fraction"}`` arrays (the Zernike mirror, without limit columns: limit 1, fraction
+    = SR)."""
+    rows = read_metrics(run_dir)
+    by_step: dict = {}
+    for r in rows:
+        by_step.setdefault(int(r["timesteps"]), []).append(r)
+    steps = sorted(by_step)
+    mean = lambda key, default=None: np.array(
+        [np.mean([float(r[key]) if key in r else default for r in by_step[t]]) for t in steps])
+    limited = bool(rows) and "bench_fitting_limit_strehl_mean" in rows[0]
+    strehl = mean("bench_strehl_mean")
+    return {"timesteps": np.array(steps), "strehl": strehl,
+            "limit": mean("bench_fitting_limit_strehl_mean") if limited else np.ones_like(strehl),
+            "fraction": mean("bench_strehl_fraction_of_limit_mean") if limited else strehl}
+
+
+def plot_fraction_of_limit(runs: dict, path, title: str | None = None) -> Path:
+    """Learning curves of ``runs`` (``{label: run directory}``) in two panels: the mean
+    benchmark SR (the fitting limit's dashed, same colour) and SR as a fraction of the limit
+    (the 90 % and 95 % targets grey), against environment steps. Returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_sr, ax_frac) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120)
+    for i, (label, run_dir) in enumerate(runs.items()):
+        c = learning_curve(Path(run_dir))
+        colour = f"C{i}"
+        ax_sr.plot(c["timesteps"], c["strehl"], color=colour, lw=1.5, label=label)
+        ax_sr.plot(c["timesteps"], c["limit"], color=colour, lw=1, ls="--")
+        ax_frac.plot(c["timesteps"], c["fraction"], color=colour, lw=1.5, label=label)
+    for target in TARGETS:
+        ax_frac.axhline(target, color="0.5", lw=0.8, ls=":")
+    ax_sr.set_ylabel("mean benchmark SR (dashed: fitting limit)")
+    ax_frac.set_ylabel("mean SR / fitting-limit SR")
+    for ax in (ax_sr, ax_frac):
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    ax_frac.legend(loc="lower right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
