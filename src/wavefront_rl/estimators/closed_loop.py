@@ -9,12 +9,20 @@ estimate of the *residual* (aberration plus DM) on the controllable modes, nm RM
 ``act(obs) -> action`` that subtracts the estimate from the previous command, exactly as an
 integrator with unit gain would, so that an estimator runs through the same episode runner,
 benchmark screens and noise as the agent (:func:`wavefront_rl.env.benchmark.run_episode`).
+
+On the actuator mirror (``dm="gaussian"``) the residual is not a vector of Zernike
+coefficients: an estimator there returns the *aberration* from the images and the previous
+command (``estimate_aberration_nm(images_peak, previous_command) -> (n, n_modes)`` nm), and
+:func:`aberration_closed_loop_policy` commands the mirror's best correction of it
+(:func:`~wavefront_rl.env.core.perfect_action`), which on the Zernike mirror is the same law.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .._checks import is_real, require
+from ..env import core
 from ..env.params import EnvParams
 
 
@@ -47,12 +55,51 @@ def closed_loop_policy(estimate_residual_nm, params: EnvParams, gain: float = 1.
         Integrator gain; 1 applies the whole estimate at every step.
 
     The returned command may leave [-1, 1]; the environment clips it (and the benchmark's
-    clip-fraction diagnostics count it).
+    clip-fraction diagnostics count it). Zernike mirror only: ``ValueError`` naming ``dm``
+    with ``dm="gaussian"`` (:func:`aberration_closed_loop_policy` there).
     """
+    require(params.dm == "zernike", "dm", "'zernike' for closed_loop_policy (a residual on Zernike "
+            "modes; with dm='gaussian' use aberration_closed_loop_policy)", params.dm)
     scale = jnp.float32(params.resolved_action_scale_nm)
 
     def act(obs):
         estimate = estimate_residual_nm(images_from_observation(obs, params))
         return previous_command(obs, params) - jnp.float32(gain) * estimate / scale
+
+    return act
+
+
+def aberration_closed_loop_policy(estimate_aberration_nm, params: EnvParams, gain: float = 1.0):
+    """``act(obs)``: the best command for the aberration estimated from the images and the
+    previous command (traceable by JAX); for the actuator mirror (``dm="gaussian"``).
+
+    Parameters
+    ----------
+    estimate_aberration_nm : callable
+        ``(images (n, 2, M, M) in in-focus peak units, previous command (n, n_actuators) in
+        action units) -> (n, n_modes)`` nm, the pupil's aberration without the mirror
+        (:meth:`~wavefront_rl.estimators.phase_diversity.PhaseDiversity.estimate_aberration_nm`).
+    params : EnvParams
+        The environment the policy acts in: its mirror, stroke and action scale.
+    gain : float
+        In (0, 1]: the command moves this fraction of the way from the previous command to the
+        best one, ``prev + gain (best - prev)``; 1 (default) commands the best one.
+
+    Returns
+    -------
+    callable
+        ``act(obs (n, obs_size)) -> (n, n_actuators)`` action units:
+        :func:`~wavefront_rl.env.core.perfect_action` of the estimate (least squares over the
+        pupil within the stroke and [-1, 1] on actuators; the projection on the first
+        ``dm_n_controlled`` mirror modes, which may leave [-1, 1] and is then clipped by the
+        environment).
+    """
+    require(is_real(gain) and 0 < gain <= 1, "gain", "a number in (0, 1]", gain)
+
+    def act(obs):
+        prev = previous_command(obs, params)
+        best = core.perfect_action(estimate_aberration_nm(images_from_observation(obs, params), prev),
+                                   params)
+        return best if gain == 1 else prev + jnp.float32(gain) * (best - prev)
 
     return act

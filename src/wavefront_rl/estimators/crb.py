@@ -31,7 +31,7 @@ from .._checks import is_int, is_real, require
 from ..env.core import sample_screen
 from ..env.params import EnvParams
 from ..optics.noise import peak_photons
-from .phase_diversity import model_images
+from .phase_diversity import model_images, require_zernike_mirror
 
 
 def fisher_information(x_nm, params: EnvParams):
@@ -39,7 +39,9 @@ def fisher_information(x_nm, params: EnvParams):
 
     ``x_nm`` has shape ``(..., n_actuators)`` (the controllable residual, nm). ``params.snr``
     and ``params.read_noise_e`` set the photon budget; ``snr=None`` has no bound (ValueError).
+    Zernike mirror only (``ValueError`` naming ``dm`` with ``dm="gaussian"``).
     """
+    require_zernike_mirror(params, "the Cramer-Rao bound")
     if params.snr is None:
         raise ValueError("snr must be a number > 0 for a Cramer-Rao bound (noise-free images "
                          "carry unlimited information), got None")
@@ -87,6 +89,7 @@ def cramer_rao_bound(params: EnvParams, residual_rms_nm: float = 0.0, n_screens:
         ``sqrt(trace F^-1)``; ``strehl``: mean of the Marechal Strehl it allows (controllable
         modes only); ``residual_nm_p25`` / ``p75``; the inputs.
     """
+    require_zernike_mirror(params, "the Cramer-Rao bound")
     require(is_real(residual_rms_nm) and residual_rms_nm >= 0, "residual_rms_nm",
             "a finite number >= 0 (nm)", residual_rms_nm)
     require(is_int(n_screens) and n_screens >= 1, "n_screens", "an integer >= 1", n_screens)

@@ -24,7 +24,7 @@ from .._checks import is_real, require
 from ..env.params import EnvParams
 from ..optics.noise import peak_photons
 from .closed_loop import closed_loop_policy
-from .phase_diversity import model_images, validate_images
+from .phase_diversity import model_images, require_zernike_mirror, validate_images
 
 
 def pixel_variance_peak_units(images_peak, params: EnvParams):
@@ -77,6 +77,8 @@ class LinearPhaseDiversity:
         Instrument model and noise used to build the interaction matrix and the weights.
     regularization : float
         Tikhonov ``eps`` relative to the mean diagonal of ``J^T W J``; default 1e-3.
+
+    Zernike mirror only (``ValueError`` naming ``dm`` with ``dm="gaussian"``).
     """
 
     name = "linear"
@@ -85,6 +87,7 @@ class LinearPhaseDiversity:
     def __init__(self, env_params: EnvParams, regularization: float = 1e-3):
         require(is_real(regularization) and regularization >= 0, "regularization",
                 "a finite number >= 0", regularization)
+        require_zernike_mirror(env_params, "linear phase diversity")
         self.env_params = env_params
         self.regularization = float(regularization)
         self._r = jnp.asarray(reconstructor(env_params, self.regularization))

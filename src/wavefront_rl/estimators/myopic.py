@@ -30,7 +30,7 @@ from ..optics.mft import pupil_coordinates
 from ..optics.mismatch import _nominal_diversity_phase
 from ..optics.instrument import pupil_phase
 from .phase_diversity import (_UNIT_NM, PhaseDiversity, PhaseDiversityConfig, fit_phase_diversity,
-                              minimize, nll_of_model)
+                              minimize, nll_of_model, require_zernike_mirror)
 
 #: The instrument parameters fitted with the coefficients, in the order of ``theta``.
 INSTRUMENT_PARAMETERS = ("defocus_error", "log_sampling_ratio", "background")
@@ -99,11 +99,13 @@ def fit_myopic(images_peak, params: EnvParams, config: MyopicConfig = MyopicConf
 
 class MyopicPhaseDiversity(PhaseDiversity):
     """Myopic phase diversity as an estimator (see the module docstring); :meth:`policy`
-    closes the loop. Learns nothing from the environment (0 samples)."""
+    closes the loop. Learns nothing from the environment (0 samples). Zernike mirror only
+    (``ValueError`` naming ``dm`` with ``dm="gaussian"``)."""
 
     name = "pd_myopic"
 
     def __init__(self, env_params: EnvParams, config: MyopicConfig = MyopicConfig()):
+        require_zernike_mirror(env_params, "myopic phase diversity")
         super().__init__(env_params, config)
 
     def _estimate(self, images_peak):

@@ -45,6 +45,7 @@ from ..agents.networks import CNN, MLP
 from ..env import core
 from ..env.params import EnvParams
 from .closed_loop import closed_loop_policy, images_from_observation
+from .phase_diversity import require_zernike_mirror
 
 ARCHITECTURES = ("mlp", "cnn")
 INPUT_TRANSFORMS = ("none", "sqrt")
@@ -292,7 +293,9 @@ def train_supervised(env_params: EnvParams, config: SupervisedConfig = Supervise
     Returns
     -------
     SupervisedEstimator
+        Zernike mirror only (``ValueError`` naming ``dm`` with ``dm="gaussian"``).
     """
+    require_zernike_mirror(env_params, "the supervised estimator")
     k_init, k_data = jax.random.split(jax.random.PRNGKey(config.seed))
     params = _init_params(config, env_params, k_init)
     opt_state = _optimizer(config).init(params)

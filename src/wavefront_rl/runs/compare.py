@@ -14,6 +14,14 @@ the environment's). Methods:
   ``OUTPUT/supervised_<arch>/`` and reused when its configuration is the same);
 * ``oracle``: perfect correction of the controllable modes.
 
+With the actuator mirror (``env_changes={"dm": "gaussian", ...}`` or a run trained on it) the
+estimators are ``pd`` (phase diversity of the aberration with the mirror's shape in the model,
+then the mirror's best command for it) and ``oracle`` (the fitting limit's command); the others
+model the mirror as Zernike modes and are refused (one line). The Cramer-Rao bound is then
+left out, and ``comparison.json`` adds ``fitting_limit_strehl_mean``, the mean fitting-limit
+Strehl of the screens (:func:`~wavefront_rl.env.core.fitting_limit_strehl`), which
+``comparison.md`` states.
+
 Output (``OUTPUT/``): ``comparison.md`` and ``comparison.csv`` (one row per method),
 ``comparison.json`` (the same with per-step curves and the Cramer-Rao bound), ``per_step.png``
 (mean SR after each step), and with ``snr_sweep``: ``snr_sweep.csv`` and ``snr_sweep.png`` (end
@@ -42,6 +50,8 @@ from .policy import evaluation_params, load_policies
 from .rundir import check_output_dir, make_output_dir, read_summary
 
 ESTIMATORS = ("pd", "pd_myopic", "linear", "supervised", "supervised_cnn", "oracle")
+#: The estimators implemented for the actuator mirror (``dm="gaussian"``).
+MIRROR_ESTIMATORS = ("pd", "oracle")
 #: Columns of ``comparison.csv`` (SR: noise-free end-of-episode Strehl under the run's definition).
 COLUMNS = ("method", "snr", "n_screens", "sr_mean", "sr_median", "sr_p25", "sr_p75", "frac_sr_above_0.9",
            "frac_sr_above_0.99", "frac_sr_above_0.999", "residual_nm_mean", "residual_nm_median", "ms_per_correction_single",
@@ -93,7 +103,8 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
     if name == "linear":
         return Method("linear phase diversity", lambda q, s: _stateless(LinearPhaseDiversity(q).policy()), 0)
     if name == "oracle":
-        return Method("oracle (perfect controllable modes)", lambda q, s: _stateless(oracle_policy_for(s, q)), 0)
+        label = "oracle (fitting limit)" if p.dm == "gaussian" else "oracle (perfect controllable modes)"
+        return Method(label, lambda q, s: _stateless(oracle_policy_for(s, q)), 0)
     if name in ("supervised", "supervised_cnn"):
         from ..estimators.supervised import SupervisedConfig, SupervisedEstimator, train_supervised
 
@@ -218,6 +229,10 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
             p = p.replace(action_scale_nm=p.resolved_action_scale_nm)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    refused = [e for e in estimators if e not in MIRROR_ESTIMATORS]
+    if p.dm == "gaussian" and refused:
+        raise ConfigError(f"--estimators must be among {','.join(MIRROR_ESTIMATORS)} with dm='gaussian' "
+                          f"(the others model a Zernike mirror), got {refused[0]!r}")
     samples = {"mlp": supervised_samples, "cnn": supervised_cnn_samples or supervised_samples}
     make_output_dir(output)
     methods += [_estimator_method(e, p, output, samples, pd_config, progress) for e in estimators]
@@ -232,9 +247,12 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
         if progress:
             print(f"{m.name}: SR mean {rows[-1]['sr_mean']:.4f}, residual {rows[-1]['residual_nm_mean']:.2f} nm "
                   f"({time.perf_counter() - t:.0f} s)", flush=True)
-    bound = cramer_rao_bound(p, 0.0) if p.snr is not None else None
+    bound = cramer_rao_bound(p, 0.0) if p.snr is not None and p.dm != "gaussian" else None
     result = {"screens": screens_text, "env": {k: getattr(p, k) for k in p.field_names()}, "rows": rows,
               "per_step_mean_sr": curves, "cramer_rao_at_zero_residual": bound}
+    if p.dm == "gaussian":
+        result["fitting_limit_strehl_mean"] = float(jax.jit(
+            lambda s: core.fitting_limit_strehl(s, p))(screens).mean())
 
     sweep_rows = []
     for snr in snr_sweep:
@@ -244,7 +262,7 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
             sweep_rows.append(_row(m, q, r))
             if progress:
                 print(f"SNR {snr}: {m.name}: SR mean {sweep_rows[-1]['sr_mean']:.4f}", flush=True)
-        if snr is not None:
+        if snr is not None and q.dm != "gaussian":
             b = cramer_rao_bound(q, 0.0)
             sweep_rows.append({"method": "Cramer-Rao bound (next estimate, at zero residual)", "snr": snr,
                                "sr_mean": b["strehl"], "residual_nm_mean": b["residual_nm"]})
@@ -288,6 +306,9 @@ def write_outputs(result: dict, output: Path) -> None:
             _fmt(r["frac_sr_above_0.999"], 2), _fmt(r["residual_nm_mean"], 2),
             _fmt(r["ms_per_correction_single"], 2), _fmt(r["ms_per_correction_batched"], 3),
             _fmt(r["env_samples_to_learn"])]) + " |")
+    if result.get("fitting_limit_strehl_mean") is not None:
+        lines += ["", f"Fitting limit of the actuator mirror (its best command for each screen, "
+                      f"noise-free): mean SR {result['fitting_limit_strehl_mean']:.4f}."]
     b = result.get("cramer_rao_at_zero_residual")
     if b:
         lines += ["", f"Cramer-Rao bound at the corrected state (SNR {b['snr']}): residual "
