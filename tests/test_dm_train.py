@@ -123,7 +123,8 @@ def test_dm_scaling_quick_sweep(tmp_path):
     with open(tmp_path / "sweeps" / "dm_scaling" / "scaling.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [r["run"] for r in rows] == list(dm_scaling.MIRRORS)
-    assert [int(r["commands"]) for r in rows] == [21, 60, 124, 484, 848]
+    assert [int(r["commands"]) for r in rows] == [21] * 5  # 21 Zernike-fit modes of each mirror
+    assert (tmp_path / "sweeps" / "dm_scaling" / "scaling.png").stat().st_size > 10_000
     limits = [float(r["fitting_limit_strehl_mean"]) for r in rows]
     assert limits[0] == 1.0 and limits[1] == pytest.approx(LIMIT_8X8, abs=1e-3)
     assert limits[1] < limits[2] < limits[3] < limits[4] < 1.0  # more actuators fit better

@@ -246,3 +246,22 @@ def test_interrupted_sweep_stops_instead_of_training_on(tmp_path, monkeypatch):
     assert calls == [[32]]
     planned, _ = sweep_engine.plan(_early_sweep(), tmp_path)
     assert {p.status for p in planned} == {"new"}
+
+
+def test_rule_judges_the_fraction_of_the_fitting_limit_on_the_committed_mirror_runs():
+    """The dm_scaling rule reads ``bench_strehl_fraction_of_limit_mean`` where a run has it (the
+    actuator mirror) and the SR where it has no limit (the ideal mirror, limit 1): the 8 x 8
+    modal run (0.75 of its limit at 300 k steps) is not decided, a bad metric name is refused."""
+    from wavefront_rl.runs.early_stop import FRACTION_OF_LIMIT
+    from wavefront_rl.studies.dm_scaling import EARLY_STOP
+
+    ts, frac = curve(RESULTS / "agents" / "naf_dm8_modes40", FRACTION_OF_LIMIT)
+    _, sr = curve(RESULTS / "agents" / "naf_dm8_modes40")
+    assert len(ts) == 30 and 0.74 < frac[-1] < 0.76 and np.all(frac > sr)
+    assert EARLY_STOP.decide(ts, frac) is None
+    ok = EARLY_STOP.decide(ts, np.full(len(ts), 0.96))
+    assert ok["verdict"] == "OK" and ok["metric"] == FRACTION_OF_LIMIT
+    ts_z, frac_z = curve(RESULTS / "agents" / "naf_1M", FRACTION_OF_LIMIT)
+    np.testing.assert_array_equal(frac_z, curve(RESULTS / "agents" / "naf_1M")[1])
+    with pytest.raises(ValueError, match="metric must be a column of"):
+        curve(RESULTS / "agents" / "naf_1M", "bench_nothing")

@@ -30,6 +30,10 @@ import numpy as np
 
 from .rundir import atomic_write, load_json, read_metrics, read_summary
 
+#: The actuator mirror's metric: SR as a fraction of each screen's fitting limit. A run of the
+#: ideal Zernike mirror has no such column (it corrects every mode of its screens: its limit is
+#: 1), so there the fraction is read as its benchmark SR.
+FRACTION_OF_LIMIT = "bench_strehl_fraction_of_limit_mean"
 #: File recording a run's early verdict (JSON, see :func:`write_decision`).
 DECISION_FILE = "early_stop.json"
 
@@ -57,6 +61,10 @@ class EarlyStopRule:
         Updates averaged (default 3).
     chunk_steps : int
         Steps per seed between two checks (default 1 M).
+    metric : str
+        The ``metrics.csv`` column judged (default ``"bench_strehl_mean"``; the actuator
+        mirror's sweeps judge ``"bench_strehl_fraction_of_limit_mean"``, SR as a fraction of
+        each screen's fitting limit).
     """
 
     threshold: float = 0.95
@@ -67,6 +75,7 @@ class EarlyStopRule:
     min_margin: float = 0.03
     window: int = 3
     chunk_steps: int = 1_000_000
+    metric: str = "bench_strehl_mean"
 
     def __post_init__(self):
         if not 0.0 <= self.threshold <= 1.0:
@@ -125,16 +134,21 @@ class EarlyStopRule:
             return None
         return {"verdict": verdict, "timesteps": int(ts[-1]), "strehl_avg": avg,
                 "x_below": x_below, "ok_strehl": self.ok_strehl, "threshold": self.threshold,
-                "window": self.window}
+                "window": self.window, "metric": self.metric}
 
 
-def curve(run_dir) -> tuple[np.ndarray, np.ndarray]:
-    """``(timesteps, mean SR over seeds)`` per update of ``RUN_DIR/metrics.csv`` (updates
-    every seed has written)."""
+def curve(run_dir, metric: str = "bench_strehl_mean") -> tuple[np.ndarray, np.ndarray]:
+    """``(timesteps, mean of metric over seeds)`` per update of ``RUN_DIR/metrics.csv``
+    (updates every seed has written); ``metric`` a column of it (default the benchmark SR)."""
     by_update: dict = {}
     for r in read_metrics(Path(run_dir)):
+        if metric == FRACTION_OF_LIMIT and metric not in r and "bench_fitting_limit_strehl_mean" not in r:
+            metric = "bench_strehl_mean"  # the ideal mirror: its limit is 1 (module docstring)
+        if metric not in r:
+            raise ValueError(f"metric must be a column of {Path(run_dir) / 'metrics.csv'}, "
+                             f"got {metric!r}")
         by_update.setdefault(int(r["update"]), []).append(
-            (int(r["timesteps"]), float(r["bench_strehl_mean"])))
+            (int(r["timesteps"]), float(r[metric])))
     if not by_update:
         return np.zeros(0), np.zeros(0)
     n_seeds = max(len(v) for v in by_update.values())
@@ -162,7 +176,7 @@ def check_run(run_dir, rule: EarlyStopRule) -> Optional[dict]:
     done = read_decision(run_dir)
     if done is not None:
         return done
-    ts, sr = curve(run_dir)
+    ts, sr = curve(run_dir, rule.metric)
     decision = rule.decide(ts, sr)
     if decision is not None:
         write_decision(run_dir, decision)

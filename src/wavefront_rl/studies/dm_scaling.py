@@ -2,14 +2,17 @@
 
 The ``dm_scaling`` sweep trains the NAF agent on the paper's ideal 21-mode Zernike mirror and on
 Gaussian actuator mirrors of 8 x 8, 12 x 12, 24 x 24 and 32 x 32 actuators
-(:mod:`wavefront_rl.optics.dm`), each with a detector that sees its control radius (32 pixels up
-to 12 x 12, 64 beyond) and a pupil sampled at >= 2.5 samples per pitch (36 samples up to
+(:mod:`wavefront_rl.optics.dm`), each commanded on its 21 Zernike-fit modes
+(``dm_basis="zernike"``), with a detector that just sees its control radius (``2 N`` pixels at
+Nyquist: 16, 24, 48, 64) and a pupil sampled at >= 2.5 samples per pitch (36 samples up to
 12 x 12, 60 at 24 x 24, 80 at 32 x 32), on the paper's screens (21 Zernike modes, 125 nm, SNR
-100). :func:`analyse` writes ``OUTPUT/sweeps/dm_scaling/scaling.csv``: per mirror, the final
-benchmark SR, the fitting limit's, their ratio, and the steps and wall time to 90 % and 95 %
-of the limit (the Zernike mirror's limit is 1: it corrects the screens' every mode), and
-``scaling.png`` (:func:`plot_fraction_of_limit`: each mirror's learning curve, as SR and as a
-fraction of its limit).
+100), with a 2 M-step schedule; the early-stop rule (:data:`EARLY_STOP`) ends a run once it
+holds 95 % of its fitting limit. :func:`analyse` writes
+``OUTPUT/sweeps/dm_scaling/scaling.csv``: per mirror, the final benchmark SR, the fitting
+limit's, their ratio, and the steps and wall time to 90 % and 95 % of the limit (the Zernike
+mirror's limit is 1: it corrects the screens' every mode), and ``scaling.png``
+(:func:`plot_fraction_of_limit`: each mirror's learning curve, as SR and as a fraction of its
+limit).
 
 ``--quick`` trains each mirror for 3 updates of tiny networks (a smoke test of about a minute).
 """
@@ -21,28 +24,41 @@ from pathlib import Path
 
 import numpy as np
 
+from ..runs.early_stop import FRACTION_OF_LIMIT, EarlyStopRule
 from ..runs.rundir import read_metrics, read_summary
 from ..runs.sweep import QuickProfile, Sweep, SweepRun
 
+#: The actuator mirrors' control: the first 21 modes of the Zernike-fit basis, which on the
+#: paper's 21-mode screens reach the whole mirror's fitting limit (docs/actuator_dm.md): the
+#: agent learns 21 commands whatever the mirror's size, and the cost per step grows with the
+#: detector (``2 N`` pixels, the control radius at Nyquist) and the pupil (2.5 samples per
+#: pitch).
+_ZERNIKE_FIT = ("env.dm=gaussian", "env.dm_basis=zernike", "env.dm_n_controlled=21")
+
 #: ``name: (label, overrides)`` of each mirror of the sweep, smallest first.
 MIRRORS = {
-    "zernike_21": ("Zernike, 21 modes, 16 px", ()),
-    "actuators_8": ("8 x 8 actuators, 32 px",
-                    ("env.dm=gaussian", "env.dm_actuators_across=8", "env.detector_pixels=32")),
-    "actuators_12": ("12 x 12 actuators, 32 px",
-                     ("env.dm=gaussian", "env.dm_actuators_across=12", "env.detector_pixels=32")),
-    "actuators_24": ("24 x 24 actuators, 64 px",
-                     ("env.dm=gaussian", "env.dm_actuators_across=24", "env.n_pupil=60",
-                      "env.detector_pixels=64")),
-    "actuators_32": ("32 x 32 actuators, 64 px",
-                     ("env.dm=gaussian", "env.dm_actuators_across=32", "env.n_pupil=80",
-                      "env.detector_pixels=64")),
+    "zernike_21": ("ideal Zernike mirror, 21 modes, 16 px", ()),
+    "actuators_8": ("8 x 8 actuators (60), 16 px",
+                    _ZERNIKE_FIT + ("env.dm_actuators_across=8", "env.detector_pixels=16")),
+    "actuators_12": ("12 x 12 actuators (124), 24 px",
+                     _ZERNIKE_FIT + ("env.dm_actuators_across=12", "env.detector_pixels=24")),
+    "actuators_24": ("24 x 24 actuators (484), 48 px",
+                     _ZERNIKE_FIT + ("env.dm_actuators_across=24", "env.n_pupil=60",
+                                     "env.detector_pixels=48")),
+    "actuators_32": ("32 x 32 actuators (848), 64 px",
+                     _ZERNIKE_FIT + ("env.dm_actuators_across=32", "env.n_pupil=80",
+                                     "env.detector_pixels=64")),
 }
 
-#: Steps per run of the full sweep: the issue's budget for the 12 x 12 target.
+#: Steps per run of the full sweep: the issue's budget for the 12 x 12 target (every run's
+#: learning-rate schedule; the early-stop rule ends a run once it holds the target).
 STEPS = 2_000_000
 #: Fractions of the fitting limit whose first crossing :func:`analyse` reports.
 TARGETS = (0.90, 0.95)
+#: A run stops once its mean SR over the last 3 updates is at least 95 % of its fitting limit,
+#: checked every 50 k steps (its checkpoint stays: ``--no-early-stop`` resumes it to 2 M).
+EARLY_STOP = EarlyStopRule(threshold=0.95, ok_strehl=0.95, min_steps=0, window=3,
+                           chunk_steps=50_000, metric=FRACTION_OF_LIMIT)
 
 #: The quick profile: 3 updates of 4 steps of 8 environments, networks of 32 units.
 QUICK = QuickProfile(
@@ -55,11 +71,12 @@ QUICK = QuickProfile(
 SWEEP = Sweep(
     "dm_scaling", "beyond the paper",
     "NAF on the ideal 21-mode mirror and on Gaussian actuator mirrors of 8 x 8 to 32 x 32 "
-    "actuators (60 to 848 commands), SNR 100, 2 M steps: SR, SR as a fraction of each "
-    "screen's fitting limit, steps and wall time to 90 % and 95 % of it (docs/actuator_dm.md).",
+    "actuators (60 to 848), commanded on their 21 Zernike-fit modes, SNR 100, up to 2 M steps: "
+    "SR, SR as a fraction of each screen's fitting limit, steps and wall time to 90 % and 95 % "
+    "of it (docs/actuator_dm.md).",
     tuple(SweepRun(f"dm_scaling/{name}", overrides, seeds=(0,), total_steps=STEPS, agent="naf",
                    label=label) for name, (label, overrides) in MIRRORS.items()),
-    analyses=("scaling",), quick=QUICK)
+    analyses=("scaling",), early_stop=EARLY_STOP, quick=QUICK)
 
 #: Columns of ``scaling.csv``.
 COLUMNS = ("run", "label", "commands", "timesteps", "wall_s", "strehl_mean",
