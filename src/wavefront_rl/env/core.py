@@ -20,7 +20,11 @@ out-of-range values are clipped. With ``params.dm == "gaussian"`` (the actuator 
 its first ``dm_n_controlled`` mirror modes) in the same units, clipped, then clipped to the
 stroke (:func:`dm_command_nm`); the in-focus phase is the aberration's Zernike phase map plus
 the mirror's wavefront, and residuals are maps over the pupil (see "The actuator mirror"
-below). NaN checks live in the Gymnasium wrappers (a jit-compiled function cannot raise); see
+below). With ``params.dm_errors`` the bench's mirror (:attr:`EnvParams.bench_mirror`) has
+errors: the images, Strehl ratios, residuals and :func:`fitting_limit_strehl` are the
+erroneous mirror's, while the command of an action (:func:`dm_command_nm`),
+:func:`perfect_action` and :func:`dm_shape_nm` stay the nominal mirror's (the controller's
+model; :func:`bench_perfect_action` is the actual mirror's best command). NaN checks live in the Gymnasium wrappers (a jit-compiled function cannot raise); see
 :func:`validate_action`.
 
 Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
@@ -31,6 +35,7 @@ always lies in [-1, 0].
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -92,7 +97,8 @@ def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
 def dm_shape_nm(action, params: EnvParams):
     """DM shape on all ``n_modes`` modes (nm) of an action in [-1, 1] (zeros beyond n_actuators).
 
-    With ``dm="gaussian"``: the mirror's wavefront map ``(..., n_pupil, n_pupil)`` nm.
+    With ``dm="gaussian"``: the nominal mirror's wavefront map ``(..., n_pupil, n_pupil)`` nm
+    (the model's; the bench's, with ``dm_errors``, is :func:`applied_dm_shape_nm`).
     """
     if params.dm == "gaussian":
         return _dm.mirror_wavefront_nm(params.mirror, dm_command_nm(action, params))
@@ -102,27 +108,59 @@ def dm_shape_nm(action, params: EnvParams):
 
 
 def perfect_action(aberration_nm, params: EnvParams):
-    """The action that cancels the correctable part of an aberration (may exceed [-1, 1]).
+    """The action that cancels the correctable part of an aberration (may exceed [-1, 1]),
+    according to the *model* (the nominal mirror): what a controller that knew the aberration
+    exactly would command (the oracle, phase diversity's correction).
 
-    With ``dm="gaussian"`` on actuators: the fitting limit's command (least squares over the
-    pupil within the stroke and the action's range, :func:`_dm.box_least_squares`), within
-    [-1, 1]; on mirror modes: the aberration's coefficients on them (may exceed [-1, 1]).
+    With ``dm="gaussian"`` on actuators: the nominal mirror's fitting-limit command (least
+    squares over the pupil within the stroke and the action's range,
+    :func:`_dm.box_least_squares`), within [-1, 1]; on mirror modes: the aberration's
+    coefficients on them (may exceed [-1, 1]). With ``params.dm_errors`` the bench's mirror
+    differs and this command is not its best: see :func:`bench_perfect_action`.
     """
     if params.dm == "gaussian":
-        return _gaussian_perfect_action(aberration_nm, params)
+        return _gaussian_perfect_action(aberration_nm, params, params.mirror)
     return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
+
+
+def bench_perfect_action(aberration_nm, params: EnvParams):
+    """The best action ``(..., n_actuators)`` for aberrations ``(..., n_modes)`` nm on the
+    bench's *actual* mirror (``dm="gaussian"``; :attr:`EnvParams.bench_mirror`): the least
+    squares over the pupil of the erroneous mirror's wavefront (its influence functions and
+    gains, dead actuators flat, the stuck ones' wavefront included), within the stroke and
+    [-1, 1] on actuators; on mirror modes the least squares over the commands of the first
+    ``dm_n_controlled`` nominal modes (may exceed [-1, 1]). The action still goes through
+    the nominal mapping (:func:`dm_command_nm`): it is a command of the controller's.
+
+    :func:`perfect_action` itself when the mirror is nominal (``dm_errors`` ``None`` or
+    changing nothing). The denominator of "fraction of the fitting limit"
+    (:func:`fitting_limit_strehl`): the best any controller can do on this mirror (in RMS).
+    """
+    if params.dm != "gaussian":
+        raise ValueError(f"bench_perfect_action needs dm='gaussian' (an actuator mirror), "
+                         f"got dm={params.dm!r}")
+    mirror = params.bench_mirror
+    if mirror is params.mirror:
+        return perfect_action(aberration_nm, params)
+    return _gaussian_perfect_action(aberration_nm, params, mirror)
 
 
 def applied_dm_shape_nm(action, params: EnvParams, bench=None):
     """The mirror's actual shape (nm, all ``n_modes``) for ``action``: :func:`dm_shape_nm`,
     through the bench's gain and cross-talk errors when it has them (``params.mismatch``;
-    ``bench``: the bench's index when it is a bank, ``EnvState.bench``)."""
+    ``bench``: the bench's index when it is a bank, ``EnvState.bench``).
+
+    With ``dm="gaussian"``: the wavefront map ``(..., n_pupil, n_pupil)`` nm of the bench's
+    mirror (:attr:`EnvParams.bench_mirror`, with ``dm_errors``) for the nominal command
+    :func:`dm_command_nm` of ``action``, stuck actuators included; not masked by the pupil."""
+    if params.dm == "gaussian":  # the bench's mirror (dm_errors) of the nominal command
+        return _dm.mirror_wavefront_nm(params.bench_mirror, dm_command_nm(action, params))
     optics = params.bench_optics
     if optics is not None:
         action = bench_dm_command(optics, action)
     elif params.bench_bank is not None:
         action = bank_dm_command(params.bench_bank, _bench_index(bench), action)
-    return dm_shape_nm(action, params)  # (dm="gaussian" has no bench: its shape)
+    return dm_shape_nm(action, params)
 
 
 def _bench_index(bench):
@@ -486,21 +524,47 @@ def dm_command_nm(action, params: EnvParams):
 
 
 def _gaussian_phase(aberration_nm, action, params: EnvParams):
-    """In-focus pupil phase ``(..., N, N)`` rad: the aberration's Zernike phase plus the mirror's."""
-    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
+    """In-focus pupil phase ``(..., N, N)`` rad: the aberration's Zernike phase plus the bench's
+    mirror's (:attr:`EnvParams.bench_mirror`: the nominal one without ``dm_errors``) for the
+    nominal command of ``action``."""
+    optics = _dm.make_mirror_optics(params.instrument, params.bench_mirror)
     return _dm.mirror_phase(optics, aberration_nm, dm_command_nm(action, params))
 
 
-def _gaussian_perfect_action(aberration_nm, params: EnvParams):
-    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
+@functools.lru_cache(maxsize=32)
+def _modal_fit(inst, mirror: _dm.Mirror, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(matrix (k, n_modes), offset (k,))`` float32: the least-squares coefficients (nm) of
+    the first ``k`` nominal modes' commands on ``mirror`` (with errors) for a Zernike
+    aberration ``c`` nm, ``matrix @ c + offset`` (pseudo-inverse: a dead actuator can leave
+    the modes' responses dependent)."""
+    optics = _dm.make_mirror_optics(inst, mirror)
+    v = mirror.mode_to_command[:, :k]
+    h = v.T @ optics.gram.astype(np.float64) @ v
+    pinv = np.linalg.pinv(h, rcond=1e-10, hermitian=True)
+    matrix = -pinv @ v.T @ optics.zernike_coupling.astype(np.float64)
+    offset = -pinv @ v.T @ optics.offset_coupling.astype(np.float64)
+    return matrix.astype(np.float32), offset.astype(np.float32)
+
+
+def _gaussian_perfect_action(aberration_nm, params: EnvParams, mirror: _dm.Mirror):
+    """The least-squares action on ``mirror``: the nominal :attr:`EnvParams.mirror` (the model,
+    :func:`perfect_action`) or the bench's (:func:`bench_perfect_action`)."""
+    optics = _dm.make_mirror_optics(params.instrument, mirror)
     c = jnp.asarray(aberration_nm, jnp.float32)
     s = jnp.float32(params.resolved_action_scale_nm)
+    nominal = mirror is params.mirror
     if params.dm_n_controlled is not None:
-        return -(c @ jnp.asarray(optics.modal_projection[: params.dm_n_controlled]).T) / s
+        if nominal:
+            return -(c @ jnp.asarray(optics.modal_projection[: params.dm_n_controlled]).T) / s
+        matrix, offset = _modal_fit(params.instrument, mirror, params.dm_n_controlled)
+        return (c @ jnp.asarray(matrix).T + jnp.asarray(offset)) / s
     box = jnp.minimum(1.0, jnp.float32(params.dm_stroke_nm) / s)  # the action's range, the stroke
     u = c @ jnp.asarray(optics.unconstrained).T / s
     h = jnp.asarray(optics.gram) * (s * s)
     b = (c @ jnp.asarray(optics.zernike_coupling).T) * s
+    if not nominal and np.any(optics.offset_coupling):  # the stuck actuators' wavefront
+        u = u + jnp.asarray(optics.offset_unconstrained) / s
+        b = b + jnp.asarray(optics.offset_coupling) * s
     # the unconstrained solution is exact when no screen's command reaches the bound
     return _dm.box_least_squares(h, b, box, jnp.clip(u, -box, box),
                                  lipschitz=optics.gram_norm * s * s,
@@ -510,16 +574,35 @@ def _gaussian_perfect_action(aberration_nm, params: EnvParams):
 def fitting_limit_strehl(aberration_nm, params: EnvParams):
     """The noise-free Strehl ratio ``(...)`` of the fitting limit, in JAX (``dm="gaussian"``).
 
-    :func:`perfect_action` (clipped to [-1, 1]) applied to the aberrations ``(..., n_modes)``
-    nm, its in-focus image read under ``params.strehl_definition``: what the environment's
-    ``strehl`` of the best command is, the denominator of a result as a fraction of the limit.
-    It matches :func:`fitting_limit`'s ``strehl`` (host, ``lsq_linear``) to about 1e-3
-    (``tests/test_dm_env.py``). ``ValueError`` with ``dm="zernike"``.
+    :func:`bench_perfect_action` (clipped to [-1, 1]) applied to the aberrations
+    ``(..., n_modes)`` nm, its in-focus image on the bench read under
+    ``params.strehl_definition``: what the environment's ``strehl`` of the best command of the
+    *actual* mirror is (with ``dm_errors`` the erroneous one; without, :func:`perfect_action`),
+    the denominator of a result as a fraction of the limit. It matches :func:`fitting_limit`'s
+    ``strehl`` (host, ``lsq_linear``) to about 1e-3 (``tests/test_dm_env.py``). ``ValueError``
+    with ``dm="zernike"``.
     """
     if params.dm != "gaussian":
         raise ValueError(f"fitting_limit_strehl needs dm='gaussian' (an actuator mirror), "
                          f"got dm={params.dm!r}")
-    action = jnp.clip(perfect_action(aberration_nm, params), -1.0, 1.0)
+    return _bench_strehl_of(aberration_nm, bench_perfect_action(aberration_nm, params), params)
+
+
+def model_limit_strehl(aberration_nm, params: EnvParams):
+    """The noise-free Strehl ratio ``(...)`` on the bench of the *model's* best command
+    (:func:`perfect_action` of the nominal mirror, clipped to [-1, 1]; ``dm="gaussian"``): what
+    a controller that knew the aberration exactly but not the mirror's errors reaches (the
+    oracle). :func:`fitting_limit_strehl` without ``dm_errors``; at most about that with them
+    (it minimises the RMS on the nominal mirror, not on the actual one)."""
+    if params.dm != "gaussian":
+        raise ValueError(f"model_limit_strehl needs dm='gaussian' (an actuator mirror), "
+                         f"got dm={params.dm!r}")
+    return _bench_strehl_of(aberration_nm, perfect_action(aberration_nm, params), params)
+
+
+def _bench_strehl_of(aberration_nm, action, params: EnvParams):
+    """The environment's noise-free Strehl ``(...)`` of ``action`` (clipped) on the aberrations."""
+    action = jnp.clip(action, -1.0, 1.0)
     clean = images_of_phase(params.instrument, _gaussian_phase(aberration_nm, action, params))
     if params.strehl_definition == "on_axis":
         return strehl_on_axis(clean)
@@ -530,11 +613,13 @@ def fitting_limit(aberration_nm, params: EnvParams) -> dict:
     """The actuator mirror's fitting limit of one screen (host, float64; ``dm="gaussian"``).
 
     :func:`wavefront_rl.optics.dm.fitting_limit` of the screen's Zernike wavefront
-    ``(n_modes,)`` nm, on the controlled space (the actuators within their stroke, or the first
-    ``dm_n_controlled`` mirror modes), plus ``action``: that command in action units (before
-    the environment's clip to [-1, 1]). ``ValueError`` with ``dm="zernike"``.
+    ``(n_modes,)`` nm on the bench's actual mirror (:attr:`EnvParams.bench_mirror`: with
+    ``dm_errors`` the erroneous one), on the controlled space (the actuators within their
+    stroke, or the first ``dm_n_controlled`` nominal mirror modes), plus ``action``: that
+    command in action units (before the environment's clip to [-1, 1]). ``ValueError`` with
+    ``dm="zernike"``.
     """
-    mirror = params.mirror
+    mirror = params.bench_mirror
     c = np.asarray(validate_aberration(aberration_nm, params), np.float64)
     wavefront = c @ (params.instrument.basis_rad_per_nm.astype(np.float64) * _nm_per_rad(params))
     fit = _dm.fitting_limit(mirror, wavefront, params.wavelength_nm, params.dm_n_controlled)

@@ -21,6 +21,7 @@ hashed or passed as an argument: it is only closed over inside the trace that bu
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Optional
 
 import jax
@@ -126,7 +127,8 @@ class EnvParams:
         runs on one bench of it, drawn at reset (``EnvState.bench``), so that an agent trains
         on all of them at once (domain randomisation, see
         :func:`~wavefront_rl.optics.mismatch.randomized_benches`).
-        Structural: each mismatch is its own compiled program. Not yet with ``dm="gaussian"``.
+        Structural: each mismatch is its own compiled program. Not with ``dm="gaussian"``,
+        whose bench errors are ``dm_errors``.
     dm : {"zernike", "gaussian"}
         The deformable mirror. ``"zernike"`` (default, the paper's): an ideal corrector of the
         first ``n_actuators`` Zernike modes. ``"gaussian"``: ``dm_actuators_across`` squared
@@ -157,6 +159,19 @@ class EnvParams:
         in Noll order (:func:`~wavefront_rl.optics.dm.make_zernike_fit_mirror`), ``n_modes``
         of them: for screens of those ``n_modes`` modes, all of them reach the whole mirror's
         unconstrained fitting limit. Needs ``dm_n_controlled``.
+    dm_errors : MirrorErrors or None
+        ``None`` (default): the bench's actuator mirror is the nominal one. A
+        :class:`~wavefront_rl.optics.dm.MirrorErrors` (or a dict of its fields, a TOML table
+        ``[env.dm_errors]``; ``dm="gaussian"`` only): the *bench's* mirror has those errors
+        (per-actuator gains, dead and stuck actuators, misregistration), and everything the
+        controller knows stays nominal. The images, ``info["strehl"]``, the residual and
+        :func:`~wavefront_rl.env.core.fitting_limit_strehl` (the actual mirror's best) use the
+        erroneous mirror (:attr:`bench_mirror`); the action's mapping to commands, the mirror
+        modes, the active set, :attr:`resolved_action_scale_nm`,
+        :func:`~wavefront_rl.env.core.perfect_action` and phase diversity's model use the
+        nominal one (:attr:`mirror`). Errors that change nothing (``MirrorErrors()``) give the
+        nominal environment exactly. Structural: each value is its own compiled program
+        (``docs/actuator_dm.md``, "The mirror's errors on a bench").
     """
 
     n_modes: int = 21
@@ -184,10 +199,12 @@ class EnvParams:
     dm_stroke_nm: float = _dm.DEFAULT_STROKE_NM
     dm_n_controlled: Optional[int] = None
     dm_basis: str = "frequency"
+    dm_errors: Optional[_dm.MirrorErrors] = None
 
     def __post_init__(self):
         to_python_scalars(self)
         object.__setattr__(self, "mismatch", as_mismatch(self.mismatch))
+        object.__setattr__(self, "dm_errors", as_mirror_errors(self.dm_errors))
         if self.dm == "gaussian":
             _resolve_gaussian(self)
         validate(self)
@@ -271,6 +288,18 @@ class EnvParams:
                                float(self.dm_stroke_nm))
 
     @property
+    def bench_mirror(self) -> _dm.Mirror:
+        """The bench's actual mirror (``dm="gaussian"``): :attr:`mirror` itself when
+        ``dm_errors`` is ``None`` or changes nothing, else the mirror of
+        :func:`~wavefront_rl.optics.dm.make_mirror` with ``errors=dm_errors`` (its influence
+        functions, gains, stuck actuators' wavefront) carrying :attr:`mirror`'s modes (the
+        controller's calibration, of either ``dm_basis``). Cached."""
+        nominal = self.mirror
+        if self.dm_errors is None or self.dm_errors.is_nominal:
+            return nominal
+        return _bench_mirror(nominal, self.dm_errors)
+
+    @property
     def screen_modes(self) -> int:
         """Modes whose RMS is ``rms_nm`` in each screen: the first ``n_actuators`` (the Zernike
         mirror's correctable part) or, with ``dm="gaussian"``, all ``n_modes``."""
@@ -291,8 +320,11 @@ class EnvParams:
         return make_bench_bank(self.instrument, self.mismatch, self.n_actuators)
 
     def nominal(self) -> "EnvParams":
-        """The model that this record's bench differs from (itself when it has no mismatch)."""
-        return self if self.mismatch is None else self.replace(mismatch=None)
+        """The model that this record's bench differs from (itself when it has no mismatch
+        and no mirror errors, ``dm_errors``)."""
+        if self.mismatch is None and self.dm_errors is None:
+            return self
+        return self.replace(mismatch=None, dm_errors=None)
 
     @property
     def mode_bounds_nm(self):
@@ -409,10 +441,57 @@ def _resolve_gaussian(p: EnvParams) -> None:
     object.__setattr__(p, "n_actuators", length)
 
 
+def as_mirror_errors(value) -> Optional[_dm.MirrorErrors]:
+    """``dm_errors`` as a :class:`~wavefront_rl.optics.dm.MirrorErrors` or ``None``, from
+    itself or a dict of its fields (a TOML table: lists become tuples, integers of the float
+    fields floats, so that ``gain_rms = 0`` and ``0.0`` are one configuration). One-line
+    ``ValueError`` naming ``dm_errors`` or ``dm_errors.<field>``."""
+    if value is None or isinstance(value, _dm.MirrorErrors):
+        return value
+    if not isinstance(value, dict):
+        raise ValueError(f"dm_errors must be None, a MirrorErrors or a table of its fields "
+                         f"({', '.join(_dm.MirrorErrors.field_names())}), got {value!r}")
+    unknown = sorted(set(value) - set(_dm.MirrorErrors.field_names()))
+    if unknown:
+        raise ValueError(f"dm_errors has no field(s) {unknown}; fields: "
+                         f"{', '.join(_dm.MirrorErrors.field_names())}")
+    num = lambda v: float(v) if is_int(v) else v
+    fields = dict(value)
+    for name in ("gain_rms", "rotation_deg", "magnification"):
+        if name in fields:
+            fields[name] = num(fields[name])
+    if isinstance(fields.get("shift_pitch"), (list, tuple)):
+        fields["shift_pitch"] = tuple(num(v) for v in fields["shift_pitch"])
+    if isinstance(fields.get("stuck"), (list, tuple)):
+        fields["stuck"] = tuple(tuple(s[:1]) + tuple(num(v) for v in s[1:])
+                                if isinstance(s, (list, tuple)) else s for s in fields["stuck"])
+    for name in ("dead", "stuck", "shift_pitch"):
+        if name in fields and not isinstance(fields[name], (list, tuple)):
+            raise ValueError(f"dm_errors.{name} must be a list, got {fields[name]!r}")
+    if not all(isinstance(s, (list, tuple)) for s in fields.get("stuck", ())):
+        raise ValueError(f"dm_errors.stuck must be a list of [index, value_nm] pairs, "
+                         f"got {value['stuck']!r}")
+    try:
+        return _dm.MirrorErrors(**fields)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"dm_errors.{e}") from None
+
+
+@functools.lru_cache(maxsize=32)
+def _bench_mirror(nominal: _dm.Mirror, errors: _dm.MirrorErrors) -> _dm.Mirror:
+    """The erroneous mirror with the nominal one's modes (see :attr:`EnvParams.bench_mirror`)."""
+    actual = _dm.make_mirror(nominal.n_pupil, nominal.actuators_across, nominal.coupling,
+                             nominal.stroke_nm, errors)
+    return dataclasses.replace(actual, mode_to_command=nominal.mode_to_command,
+                               modes=nominal.modes, mode_frequency=nominal.mode_frequency)
+
+
 def _validate_dm(p: EnvParams) -> None:
     """The mirror's fields (``ValueError`` naming the first bad one and its range)."""
     require(p.dm in DM_KINDS, "dm", f"one of {DM_KINDS}", p.dm)
     if p.dm == "zernike":
+        require(p.dm_errors is None, "dm_errors", "None with dm='zernike' (the Zernike mirror's "
+                "errors are mismatch.dm_gain_rms and mismatch.dm_crosstalk_rms)", p.dm_errors)
         require(p.dm_n_controlled is None, "dm_n_controlled", "None with dm='zernike'",
                 p.dm_n_controlled)
         require(p.dm_basis == "frequency", "dm_basis", "'frequency' (its default) with "
@@ -430,5 +509,14 @@ def _validate_dm(p: EnvParams) -> None:
             f"at least pixels_per_lambda_over_d x dm_actuators_across = {need:g} with "
             f"dm='gaussian' (the control radius N/2 lambda/D on each side of the axis)",
             p.detector_pixels)
-    require(p.mismatch is None, "mismatch", "None with dm='gaussian' (a bench of the actuator "
-            "mirror is not implemented yet)", p.mismatch)
+    require(p.mismatch is None, "mismatch", "None with dm='gaussian' (the actuator mirror's "
+            "bench errors are dm_errors)", p.mismatch)
+    if p.dm_errors is not None:
+        e, n_active = p.dm_errors, p.mirror.n_active
+        for name, idx in (("dead", e.dead), ("stuck", tuple(s[0] for s in e.stuck))):
+            bad = [k for k in idx if k >= n_active]
+            require(not bad, f"dm_errors.{name}", f"indices among the {n_active} active "
+                    f"actuators of this mirror, in [0, {n_active})", bad[0] if bad else None)
+        bad = [s for s in e.stuck if abs(s[1]) > p.dm_stroke_nm]
+        require(not bad, "dm_errors.stuck", f"(index, value_nm) pairs with |value_nm| <= "
+                f"dm_stroke_nm = {p.dm_stroke_nm:g}", bad[0] if bad else None)

@@ -48,7 +48,9 @@ Errors a real mirror has (:class:`MirrorErrors`): per-actuator gain errors, dead
 (no response, flat), stuck actuators (no response, frozen at a value), and misregistration of
 the mirror on the pupil (shift, rotation, magnification). They are applied by rebuilding the
 influence functions; the active set and the modes stay those of the nominal mirror (the
-controller's calibration), so that a command means the same on both.
+controller's calibration), so that a command means the same on both. The environment's
+``EnvParams(dm_errors=...)`` puts such a mirror on the bench while the controller keeps the
+nominal one.
 
 The fitting limit (:func:`fitting_limit`): the best shape the mirror can make for a wavefront
 within its stroke, least squares over the pupil with piston free, its residual RMS and Strehl
@@ -212,7 +214,18 @@ class MirrorErrors:
 
     @property
     def misregistered(self) -> bool:
+        """Whether the mirror's image on the pupil is moved (shift, rotation or magnification)."""
         return self.shift_pitch != (0.0, 0.0) or self.rotation_deg != 0 or self.magnification != 0
+
+    @property
+    def is_nominal(self) -> bool:
+        """Whether these errors leave the mirror nominal: no gain error, no dead or stuck
+        actuator, no misregistration (the ``seed`` alone changes nothing)."""
+        return self.gain_rms == 0 and not self.dead and not self.stuck and not self.misregistered
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
 
 
 def _validate_errors(e: MirrorErrors) -> None:
@@ -675,6 +688,12 @@ class MirrorOptics:
     modal_projection : ndarray ``(n_active, n_modes)``
         ``M Z^T / n``, ``M`` the mirror modes: their coefficients (nm RMS) in a Zernike
         aberration.
+    offset_coupling : ndarray ``(n_active,)``
+        ``F o / n``, ``o`` the stuck actuators' piston-removed wavefront (nm) over the pupil:
+        its term in the least squares (zeros when no actuator is stuck).
+    offset_unconstrained : ndarray ``(n_active,)``
+        ``-gram^-1 offset_coupling`` on the live actuators (0 for dead and stuck ones): the
+        least-squares commands (nm) that correct the stuck actuators' wavefront.
     """
 
     mirror: Mirror
@@ -686,6 +705,8 @@ class MirrorOptics:
     zernike_coupling: np.ndarray
     unconstrained: np.ndarray
     modal_projection: np.ndarray
+    offset_coupling: np.ndarray
+    offset_unconstrained: np.ndarray
 
 
 @functools.lru_cache(maxsize=32)
@@ -705,6 +726,9 @@ def make_mirror_optics(inst, mirror: Mirror) -> MirrorOptics:
     live = mirror.gains != 0  # dead and stuck actuators: held at 0 by the fit
     unconstrained = np.zeros_like(coupling)
     unconstrained[live] = -np.linalg.solve(gram[np.ix_(live, live)], coupling[live])
+    offset_coupling = f @ _piston_removed(mirror.offset_nm, pupil) / n
+    offset_unconstrained = np.zeros(mirror.n_active)
+    offset_unconstrained[live] = -np.linalg.solve(gram[np.ix_(live, live)], offset_coupling[live])
     f32 = np.float32
     offset = None if not np.any(mirror.offset_nm) else (mirror.offset_nm * rad_per_nm).astype(f32)
     return MirrorOptics(
@@ -713,7 +737,9 @@ def make_mirror_optics(inst, mirror: Mirror) -> MirrorOptics:
                                          (mirror.influence * rad_per_nm).astype(f32)]),
         offset_rad=offset, gram=gram.astype(f32), gram_norm=float(np.linalg.eigvalsh(gram).max()),
         zernike_coupling=coupling.astype(f32), unconstrained=unconstrained.astype(f32),
-        modal_projection=(mirror.modes[:, pupil] @ z.T / n).astype(f32))
+        modal_projection=(mirror.modes[:, pupil] @ z.T / n).astype(f32),
+        offset_coupling=offset_coupling.astype(f32),
+        offset_unconstrained=offset_unconstrained.astype(f32))
 
 
 def mirror_phase(optics: MirrorOptics, coeffs_nm, command_nm):
@@ -749,8 +775,10 @@ def fitting_limit(mirror: Mirror, wavefront_nm, wavelength_nm: float,
     n_controlled : int or None
         ``None``: all active actuators, each within ``+-stroke_nm`` (bounded least squares,
         ``scipy.optimize.lsq_linear``, exact active set). An integer: only the first
-        ``n_controlled`` mirror modes (the orthogonal projection onto them; the commands are
-        then clipped to the stroke if they exceed it, and ``saturated`` counts them).
+        ``n_controlled`` mirror modes (the orthogonal projection onto them; on a mirror with
+        errors, whose modes are the nominal ones, the least squares over what those modes'
+        commands make of the actual mirror; the commands are then clipped to the stroke if
+        they exceed it, and ``saturated`` counts them).
 
     Returns
     -------
@@ -775,6 +803,14 @@ def fitting_limit(mirror: Mirror, wavefront_nm, wavelength_nm: float,
         sol = lsq_linear(a, -wp, bounds=(-s, s), method="bvls", tol=1e-12)
         command = np.zeros(mirror.n_active)
         command[live] = sol.x
+    elif mirror.errors is not None and not mirror.errors.is_nominal:
+        # the nominal modes' commands on the actual mirror: least squares over their responses
+        check_n_controlled(n_controlled, mirror)
+        v = mirror.mode_to_command[:, :n_controlled]
+        response = _piston_removed(v.T @ mirror.influence, pupil)  # (n_controlled, samples)
+        modal = np.linalg.lstsq(response.T, -wp, rcond=None)[0]
+        command = np.clip(v @ modal, -mirror.stroke_nm, mirror.stroke_nm)
+        out["modal_nm"] = modal
     else:
         check_n_controlled(n_controlled, mirror)
         modal = -(mirror.modes[:n_controlled][:, pupil] @ wp) / pupil.sum()

@@ -20,7 +20,9 @@ then the mirror's best command for it) and ``oracle`` (the fitting limit's comma
 model the mirror as Zernike modes and are refused (one line). The Cramer-Rao bound is then
 left out, and ``comparison.json`` adds ``fitting_limit_strehl_mean``, the mean fitting-limit
 Strehl of the screens (:func:`~wavefront_rl.env.core.fitting_limit_strehl`), which
-``comparison.md`` states.
+``comparison.md`` states. With the bench mirror's errors (``dm_errors``) both estimators keep
+the nominal mirror (pd's model, the oracle's command: :func:`~wavefront_rl.env.core.perfect_action`),
+and the fitting limit is the actual mirror's.
 
 Output (``OUTPUT/``): ``comparison.md`` and ``comparison.csv`` (one row per method),
 ``comparison.json`` (the same with per-step curves and the Cramer-Rao bound), ``per_step.png``
@@ -103,7 +105,9 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
     if name == "linear":
         return Method("linear phase diversity", lambda q, s: _stateless(LinearPhaseDiversity(q).policy()), 0)
     if name == "oracle":
-        label = "oracle (fitting limit)" if p.dm == "gaussian" else "oracle (perfect controllable modes)"
+        label = ("oracle (perfect controllable modes)" if p.dm != "gaussian"
+                 else "oracle (fitting limit)" if p.bench_mirror is p.mirror
+                 else "oracle (the nominal mirror's fitting-limit command)")  # dm_errors: the model's
         return Method(label, lambda q, s: _stateless(oracle_policy_for(s, q)), 0)
     if name in ("supervised", "supervised_cnn"):
         from ..estimators.supervised import SupervisedConfig, SupervisedEstimator, train_supervised

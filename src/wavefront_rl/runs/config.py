@@ -17,7 +17,9 @@ the other way round; an *override* of the other agent's section is an error.
 
 Overrides are ``key=value`` strings; ``key`` is a field name of ``[env]`` or of the agent's
 section, or ``env.key`` / ``ppo.key`` / ``offpolicy.key``, and ``value`` is read as TOML
-(``snr=none`` or ``snr=None`` means noise-free).
+(``snr=none`` or ``snr=None`` means noise-free). ``mismatch.X=...`` and ``dm_errors.X=...`` set
+one field of the ``[env.mismatch]`` or ``[env.dm_errors]`` table (``dm_errors.gain_rms=0.1``,
+``dm_errors.dead=[3, 17]``, ``dm_errors.stuck=[[5, 200.0]]``, ``dm_errors.shift_pitch=[0.25, 0]``).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import tomli_w
 
 from .. import agents
 from ..env.params import DM_FIELDS, EnvParams
+from ..optics.dm import MirrorErrors
 
 ENV_FIELDS = EnvParams.field_names()
 #: The agents a run can train, and the section of their hyperparameters.
@@ -97,6 +100,14 @@ class RunConfig:
             mismatch = env["mismatch"]
             env["mismatch"] = ([table(m) for m in mismatch] if isinstance(mismatch, (list, tuple))
                                else table(mismatch))
+        if self.env.dm_errors is None:  # the nominal mirror: written as before errors existed
+            del env["dm_errors"]
+        else:  # its fields that differ from their defaults (a new field keeps old fingerprints)
+            default = MirrorErrors()
+            lists = lambda v: [lists(x) for x in v] if isinstance(v, (list, tuple)) else v
+            env["dm_errors"] = {k: lists(getattr(self.env.dm_errors, k))
+                                for k in MirrorErrors.field_names()
+                                if getattr(self.env.dm_errors, k) != getattr(default, k)}
         if self.env.dm == "zernike":  # the paper's mirror: written as before the others existed
             for k in ("dm",) + DM_FIELDS:
                 del env[k]
@@ -152,6 +163,12 @@ def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, s
     section = None
     if key.startswith(("mismatch.", "env.mismatch.")):  # a field of the bench's errors
         return "env", "mismatch." + key.split("mismatch.", 1)[1], _toml_value(raw)
+    if key.startswith(("dm_errors.", "env.dm_errors.")):  # a field of the bench mirror's errors
+        field = key.split("dm_errors.", 1)[1]
+        if field not in MirrorErrors.field_names():
+            raise ConfigError(f"unknown parameter dm_errors.{field!s}; fields: "
+                              f"{', '.join(MirrorErrors.field_names())}")
+        return "env", "dm_errors." + field, _toml_value(raw)
     if "." in key:
         section, key = key.split(".", 1)
         if section not in SECTION_FIELDS:
@@ -213,6 +230,10 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
                                   f"{len(mismatch)} benches; set a bank's fields in its file")
             env["mismatch"] = {**(mismatch if isinstance(mismatch, dict) else {}),
                                key.split(".", 1)[1]: value}
+        elif key.startswith("dm_errors."):
+            errors = env.get("dm_errors")
+            env["dm_errors"] = {**(errors if isinstance(errors, dict) else {}),
+                                key.split(".", 1)[1]: value}
         else:
             (env if section == "env" else algo)[key] = value
     # TOML has no null: "none" (any case) in either section means an absent optional value
