@@ -1,8 +1,12 @@
 """Stop means stop: Ctrl-C and SIGTERM during a compiled update, with a real process and signal.
 
-The training program is compiled afresh (an empty JAX cache), so that the first update takes
-many seconds: before the trainer ran its updates in a worker thread, a signal there was only
-acted on once the whole update had returned.
+The training program is compiled afresh, so that the first update takes many seconds: before
+the trainer ran its updates in a worker thread, a signal there was only acted on once the whole
+update had returned. The children share a JAX cache that is new for each test session
+(:func:`signal_cache`), so that only the first compiles the few hundred small programs of the
+start-up; the training program itself is never served from it: the second-signal tests stop
+their children during its compilation (nothing is written), and the first-signal test, whose
+child does finish it, trains another program (:data:`FIRST_SIGNAL`, other shapes).
 """
 
 import json
@@ -17,6 +21,20 @@ import pytest
 
 QUICK = ["--config", "quick", "--set", "ppo.num_envs=64", "--set", "ppo.num_steps=25",
          "--set", "ppo.minibatch_size=400", "--total-steps", "16000"]
+#: The first-signal test's training: another number of environments, so another compiled
+#: program than :data:`QUICK`'s (which its finished update writes into the shared cache).
+FIRST_SIGNAL = [*QUICK, "--set", "ppo.num_envs=32"]
+
+
+@pytest.fixture(scope="session")
+def signal_cache(tmp_path_factory):
+    """The JAX cache of the children: empty at the start of each test session, shared by both
+    pytest-xdist workers (their base folders share a parent that is new for each session)."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return tmp_path_factory.mktemp("signal_cache")
+    path = tmp_path_factory.getbasetemp().parent / "signal_cache"
+    path.mkdir(exist_ok=True)
+    return path
 
 
 def _default_sigint():
@@ -26,9 +44,9 @@ def _default_sigint():
 class _Process:
     """``wavefront-rl train`` in a subprocess, its stderr read line by line with timestamps."""
 
-    def __init__(self, args, tmp_path):
-        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "empty_cache"),
-                   JAX_PLATFORMS="cpu")
+    def __init__(self, args, cache):
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu",
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
         # SIGINT back to its default in the child: a pytest-xdist worker ignores it, and a
         # process that inherits an ignored SIGINT rightly leaves it ignored
         self.proc = subprocess.Popen([sys.executable, "-m", "wavefront_rl.cli", "train", *args],
@@ -63,9 +81,9 @@ class _Process:
 
 @pytest.mark.slow  # a fresh compilation each: about 10 s
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_second_signal_during_a_compiled_update_stops_at_once(tmp_path, sig):
+def test_second_signal_during_a_compiled_update_stops_at_once(tmp_path, sig, signal_cache):
     out = tmp_path / "run"
-    p = _Process([*QUICK, "--output", str(out)], tmp_path)
+    p = _Process([*QUICK, "--output", str(out)], signal_cache)
     try:
         p.wait_for("compiling the training program", timeout=120)
         time.sleep(0.5)  # inside the first update's compilation now
@@ -90,9 +108,9 @@ def test_second_signal_during_a_compiled_update_stops_at_once(tmp_path, sig):
 
 
 @pytest.mark.slow  # a fresh compilation and one update: about 10 s
-def test_first_signal_stops_after_the_update_in_hand(tmp_path):
+def test_first_signal_stops_after_the_update_in_hand(tmp_path, signal_cache):
     out = tmp_path / "run"
-    p = _Process([*QUICK, "--output", str(out)], tmp_path)
+    p = _Process([*FIRST_SIGNAL, "--output", str(out)], signal_cache)
     try:
         p.wait_for("compiling the training program", timeout=120)
         time.sleep(0.5)
