@@ -140,6 +140,7 @@ def load_checkpoint(run_dir: Path, cfg: RunConfig, template):
     data = _read_checked(ckpt, meta.get("sha256"), "checkpoint.json")
     try:
         raw = flax.serialization.msgpack_restore(data)
+        data = None  # the file's bytes: an off-policy checkpoint is mostly its replay buffer (GBs)
         # Checkpoints written before the numeric parameters were traced have no "numbers", and
         # older ones lack those traced since (lr_schedule, total_timesteps): they are those of
         # the configuration.

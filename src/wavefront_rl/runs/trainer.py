@@ -157,8 +157,16 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     if resuming:
         if checkpoint_every is None:
             checkpoint_every = metas[0].get("checkpoint_every")
-        state = _concat_states(fresh, [load_checkpoint(d, cfg, run_slice(fresh, i))
-                                       for i, (cfg, d) in enumerate(runs)])
+        if len(runs) == 1:
+            # one run: its checkpoint is the whole state. Joining slices would hold the fresh
+            # state, its slice, the file's bytes, the restored arrays and their join at once,
+            # five copies of an off-policy replay buffer (3.4 GB each at 64 px: out of memory)
+            cfg, d = runs[0]
+            state = jax.tree.map(jax.numpy.asarray, load_checkpoint(d, cfg, fresh))
+        else:
+            state = _concat_states(fresh, [load_checkpoint(d, cfg, run_slice(fresh, i))
+                                           for i, (cfg, d) in enumerate(runs)])
+        del fresh
         done = int(np.asarray(state.update).max())
         rows_of = [[r for r in read_metrics(d) if int(r["update"]) <= done] for _, d in runs]
         wall0 = max((float(rows[-1]["wall_s"]) for rows in rows_of if rows), default=0.0)
