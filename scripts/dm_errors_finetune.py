@@ -11,7 +11,8 @@ screens, the usual 4-step episode, noise-free true Strehl ratios on the bench (m
 
 * **PD**: maximum-likelihood phase diversity with the nominal mirror as its model (32 starts);
 * **NAF zero-shot**: the run's policy as it is;
-* **NAF fine-tuned**: the run's policy (and fresh critic) trained on the bench for ``--frames``
+* **NAF fine-tuned**: the run's actor and critic (from its checkpoint when it is on this
+  machine, else the policy file's actor and a fresh critic) trained on the bench for ``--frames``
   frames through the Gymnasium environment, from the bench's own images and its measured
   reward only (``studies.model_mismatch.tuning_config``: exploration 0.03, 16 environments,
   linear learning-rate decay);
@@ -25,12 +26,12 @@ the bench's errors, policy.msgpack). Prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import time
 from pathlib import Path
 
-import flax.serialization
 import gymnasium as gym
 import jax
 import numpy as np
@@ -42,6 +43,7 @@ from wavefront_rl.env.benchmark import benchmark_keys, benchmark_screens, run_ep
 from wavefront_rl.env.params import EnvParams
 from wavefront_rl.estimators import PhaseDiversity, PhaseDiversityConfig
 from wavefront_rl.optics.dm import MirrorErrors
+from wavefront_rl.runs.checkpoint import load_policy_params
 from wavefront_rl.runs.rundir import load_run_config
 from wavefront_rl.studies.model_mismatch import save_finetuned_run, tuning_config
 
@@ -78,11 +80,17 @@ def main(argv=None):
     args = ap.parse_args(argv)
     run = Path(args.run)
     cfg = load_run_config(run)
-    raw = flax.serialization.msgpack_restore((run / "policy.msgpack").read_bytes())
-    pretrained = jax.tree.map(lambda x: np.asarray(x)[0], raw["params"])
+    # the checkpoint's parameters where it is on this machine (its critic too: fine-tuning from
+    # a fresh critic first moves the actor by that critic's errors, measured: 0.969 -> 0.949
+    # of the limit on the nominal mirror after 10 k frames), else the policy file's actor
+    everything = load_policy_params(run, cfg, everything=True)
+    pretrained = jax.tree.map(lambda x: np.asarray(x)[0], everything)
+    update = json.loads((run / "checkpoint.json").read_text())["update"] if (
+        run / "checkpoint.json").is_file() else "policy file"
+    source = "checkpoint (actor and critic)" if "critic" in pretrained else "policy file (actor)"
     algo = tuning_config(cfg.algo, args.frames)
     print(f"# {platform.node()}, {os.cpu_count()} cores, load average "
-          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}; {run} (update {raw['update']}), "
+          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}; {run} (update {update}, {source}), "
           f"{args.screens} screens, {args.frames} fine-tuning frames (seed {args.seed}), "
           f"PD {args.starts} starts")
     print("| bench mirror | limit SR | PD | NAF zero-shot | NAF fine-tuned | PD / limit | "
