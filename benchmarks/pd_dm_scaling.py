@@ -30,17 +30,22 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
+import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
-from wavefront_rl.env import core
-from wavefront_rl.env.benchmark import benchmark_keys, benchmark_screens, run_episode
-from wavefront_rl.env.params import EnvParams
-from wavefront_rl.estimators import PhaseDiversity, PhaseDiversityConfig
-from wavefront_rl.optics.instrument import strehl_exact
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from correction_time import seconds  # noqa: E402  (median seconds of a jitted call)
+
+from wavefront_rl.env import core  # noqa: E402
+from wavefront_rl.env.benchmark import benchmark_keys, benchmark_screens, run_episode  # noqa: E402
+from wavefront_rl.env.params import EnvParams  # noqa: E402
+from wavefront_rl.estimators import PhaseDiversity, PhaseDiversityConfig  # noqa: E402
+from wavefront_rl.optics.instrument import strehl_exact  # noqa: E402
 
 #: ``(label, EnvParams fields, big)``: the cases, in the order of the table.
 CASES = (
@@ -61,18 +66,6 @@ def limit_strehl(screens, p: EnvParams):
     return np.asarray(strehl_exact(p.instrument, screens.at[:, : p.n_actuators].set(0.0)))
 
 
-def ms_per_correction(act, obs, repeats: int) -> float:
-    """Median ms of a jitted ``act`` on one observation ``(1, obs_size)``, after compiling it."""
-    f = jax.jit(act)
-    jax.block_until_ready(f(obs))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(obs))
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
-
-
 def run_case(fields: dict, n_screens: int, config: PhaseDiversityConfig, repeats: int) -> dict:
     """One row of the table (see the module docstring)."""
     p = EnvParams(snr=100.0, **fields)
@@ -88,7 +81,7 @@ def run_case(fields: dict, n_screens: int, config: PhaseDiversityConfig, repeats
     return {"commands": p.n_actuators, "n_pupil": p.n_pupil, "screens": n_screens,
             "sr": float(sr.mean()), "limit": float(limit.mean()),
             "fraction": float(np.mean(sr / limit)), "fraction_min": float(np.min(sr / limit)),
-            "ms": ms_per_correction(act, obs, repeats), "episode_s": episode_s}
+            "ms": 1e3 * seconds(act, obs, repeats), "episode_s": episode_s}
 
 
 def main(argv=None):
