@@ -91,33 +91,21 @@ def run_row(run_dir: Path, label: str = "") -> dict | None:
     (with the Zernike mirror, whose limit is 1, the benchmark SR); ``timesteps_to_90`` and the
     others: the first update at which that mean reaches the target (empty when never).
     """
-    rows = read_metrics(run_dir)
-    if not rows:
+    c = learning_curve(run_dir)
+    if not len(c["timesteps"]):
         return None
-    limited = "bench_strehl_fraction_of_limit_mean" in rows[0]
-    by_update: dict = {}
-    for r in rows:
-        by_update.setdefault(int(r["update"]), []).append(r)
-    updates = sorted(by_update)
-
-    def mean(u, key):
-        return float(np.mean([float(r[key]) for r in by_update[u]]))
-
-    frac_key = "bench_strehl_fraction_of_limit_mean" if limited else "bench_strehl_mean"
-    last = updates[-1]
     out = {"run": Path(run_dir).name, "label": label,
            "commands": _commands(run_dir),
-           "timesteps": int(by_update[last][0]["timesteps"]),
-           "wall_s": float(by_update[last][0]["wall_s"]),
-           "strehl_mean": mean(last, "bench_strehl_mean"),
-           "fitting_limit_strehl_mean": (mean(last, "bench_fitting_limit_strehl_mean")
-                                         if limited else 1.0),
-           "fraction_of_limit_mean": mean(last, frac_key)}
+           "timesteps": int(c["timesteps"][-1]),
+           "wall_s": float(c["wall_s"][-1]),
+           "strehl_mean": float(c["strehl"][-1]),
+           "fitting_limit_strehl_mean": float(c["limit"][-1]),
+           "fraction_of_limit_mean": float(c["fraction"][-1])}
     for target in TARGETS:
         pct = round(100 * target)
-        hit = next((u for u in updates if mean(u, frac_key) >= target), None)
-        out[f"timesteps_to_{pct}"] = "" if hit is None else int(by_update[hit][0]["timesteps"])
-        out[f"wall_s_to_{pct}"] = "" if hit is None else float(by_update[hit][0]["wall_s"])
+        hit = np.flatnonzero(c["fraction"] >= target)
+        out[f"timesteps_to_{pct}"] = int(c["timesteps"][hit[0]]) if hit.size else ""
+        out[f"wall_s_to_{pct}"] = float(c["wall_s"][hit[0]]) if hit.size else ""
     return out
 
 
@@ -152,19 +140,20 @@ def analyse(sweep: Sweep, output, quick: bool) -> list[dict]:
 
 
 def learning_curve(run_dir: Path) -> dict:
-    """A run's benchmark curve, means over seeds per update: ``{"timesteps", "strehl",
-    "limit", "fraction"}`` arrays (the Zernike mirror, without limit columns: limit 1, fraction
-    = SR)."""
+    """A run's benchmark curve, means over seeds per update: ``{"timesteps", "wall_s",
+    "strehl", "limit", "fraction"}`` arrays (``wall_s``: the run's wall time when the update
+    was written; the Zernike mirror, without limit columns: limit 1, fraction = SR)."""
     rows = read_metrics(run_dir)
     by_step: dict = {}
     for r in rows:
         by_step.setdefault(int(r["timesteps"]), []).append(r)
     steps = sorted(by_step)
-    mean = lambda key, default=None: np.array(
-        [np.mean([float(r[key]) if key in r else default for r in by_step[t]]) for t in steps])
+    mean = lambda key: np.array([np.mean([float(r[key]) for r in by_step[t]]) for t in steps])
     limited = bool(rows) and "bench_fitting_limit_strehl_mean" in rows[0]
     strehl = mean("bench_strehl_mean")
-    return {"timesteps": np.array(steps), "strehl": strehl,
+    return {"timesteps": np.array(steps, int),
+            "wall_s": np.array([float(by_step[t][0]["wall_s"]) for t in steps]),
+            "strehl": strehl,
             "limit": mean("bench_fitting_limit_strehl_mean") if limited else np.ones_like(strehl),
             "fraction": mean("bench_strehl_fraction_of_limit_mean") if limited else strehl}
 
