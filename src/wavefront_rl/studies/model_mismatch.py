@@ -212,18 +212,28 @@ def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
     The agent learns only from the bench's observations and the reward it reads from them
     (``strehl_measured``), never from the true Strehl or coefficients. ``overrides``: changes to
     the run's off-policy configuration for the fine-tuning (default: see :func:`tuning_config`).
+
+    Pre-trained, it starts from the run's checkpoint where it is on this machine (the actor and
+    its critic), else from its policy file: the actor and observation statistics, with a fresh
+    critic (what ``train_gymnasium(seed=seed)`` starts with; the committed policy file keeps the
+    actor only).
     """
-    import flax.serialization
     import gymnasium as gym
 
     from ..agents import offpolicy
+    from ..runs.checkpoint import load_policy_params
     from ..runs.rundir import load_run_config
 
     run = Path(results) / AGENT_RUNS["naf"]
     cfg = load_run_config(run)
     algo = tuning_config(cfg.algo, frames, overrides)
-    raw = flax.serialization.msgpack_restore((run / "policy.msgpack").read_bytes())
-    initial = jax.tree.map(lambda x: np.asarray(x)[member], raw["params"]) if pretrained else None
+    initial = None
+    if pretrained:
+        given = jax.tree.map(lambda x: np.asarray(x)[member],
+                             load_policy_params(run, cfg, everything=True))
+        initial, _ = offpolicy.complete_params(given, bench_env.observation_size,
+                                               bench_env.n_actuators, algo, seed=seed,
+                                               what=f"{run} (seed number {member})")
     env_kwargs = {f: getattr(bench_env, f) for f in EnvParams.field_names()}
     env = gym.make("wavefront_rl/PhaseDiversity-v0", **env_kwargs)
     t = time.perf_counter()
