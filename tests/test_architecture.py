@@ -107,8 +107,10 @@ def test_the_library_never_imports_the_layers_on_top(layer):
                              "wavefront_rl.runs", "wavefront_rl.bench")),
     ("wavefront_rl.env", ("wavefront_rl.agents", "wavefront_rl.estimators", "wavefront_rl.runs",
                           "wavefront_rl.bench")),
+    ("wavefront_rl.networks", ("wavefront_rl.agents", "wavefront_rl.estimators", "wavefront_rl.runs",
+                               "wavefront_rl.bench")),
     ("wavefront_rl.agents", ("wavefront_rl.estimators", "wavefront_rl.runs", "wavefront_rl.bench")),
-    ("wavefront_rl.estimators", ("wavefront_rl.runs", "wavefront_rl.bench")),
+    ("wavefront_rl.estimators", ("wavefront_rl.agents", "wavefront_rl.runs", "wavefront_rl.bench")),
     ("wavefront_rl.runs", ("wavefront_rl.bench",)),
     ("wavefront_rl.bench", ("wavefront_rl.reproduction",)),
 ])

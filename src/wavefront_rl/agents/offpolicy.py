@@ -74,7 +74,7 @@ from . import replay
 from .common import (AgentConfigMethods, MemberStateMethods, gaussian_log_prob,
                      linear_schedule_flag, member_setup, split_seed_key, step_count,
                      train_loop, update_members, update_then_evaluate)
-from .networks import image_patches
+from ..networks import image_patches
 from ..env import core
 from ..env.params import EnvParams
 
@@ -445,7 +445,7 @@ class Encoder(nn.Module):
         img = x[..., :n_img].reshape(x.shape[:-1] + (2, m, m))
         img = jnp.moveaxis(img, -3, -1)  # channels last
         # two 3x3 convolutions (stride 1, then 2) as patches times a dense kernel: nn.Conv's
-        # gradient inside the training scan is about 40x slower on XLA:CPU (networks.py)
+        # gradient inside the training scan is about 40x slower on XLA:CPU (wavefront_rl/networks.py)
         img = nn.relu(nn.Dense(16)(image_patches(img, 1)))
         img = nn.relu(nn.Dense(32)(image_patches(img, 2)))
         return jnp.concatenate([img.reshape(x.shape[:-1] + (-1,)), x[..., n_img:]], axis=-1)

@@ -76,7 +76,7 @@ from .._checks import is_int, is_real, require, to_python_scalars
 from .common import (AgentConfigMethods, MemberStateMethods, gaussian_log_prob,
                      linear_schedule_flag, member_setup,
                      split_seed_key, step_count, train_loop, update_members, update_then_evaluate)
-from .networks import MLP, mlp_of
+from ..networks import MLP, mlp_of
 from ..env import core
 from ..env.params import EnvParams
 

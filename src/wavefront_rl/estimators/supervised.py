@@ -41,7 +41,7 @@ import optax
 from tqdm import tqdm
 
 from .._checks import is_int, is_real, require, to_python_scalars
-from ..agents.networks import CNN, MLP
+from ..networks import CNN, MLP
 from ..env import core
 from ..env.params import EnvParams
 from .closed_loop import closed_loop_policy, images_from_observation
