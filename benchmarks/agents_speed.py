@@ -34,7 +34,6 @@ import numpy as np
 
 from wavefront_rl.runs.config import read_config_file, resolve
 from wavefront_rl.runs.trainer import init_state
-from wavefront_rl import agents
 from wavefront_rl.runs.rundir import load_run_config, read_metrics
 
 
@@ -52,16 +51,16 @@ def steps_to(run_dir: Path, threshold: float):
 
 def measure(cfg, updates: int) -> dict:
     """Seconds per update of ``cfg`` (compiled first), median of ``updates`` timed ones."""
-    mod = agents.get(cfg.agent).module
+    agent = cfg.agent
     state = init_state(cfg)
     t0 = time.perf_counter()
-    state, m = mod.update(state)
+    state, m = agent.update(state)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(updates):
         t0 = time.perf_counter()
-        state, m = mod.update(state)
+        state, m = agent.update(state)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     per_update = statistics.median(times)
@@ -101,7 +100,7 @@ def main(argv=None):
     for label, cfg, run_dir in configs:
         r = measure(cfg, args.updates)
         measured[label] = (cfg, r, run_dir)
-        print(f"{label:34s} {cfg.agent:5s} {cfg.algo.batch_size:12d} {r['update_s']:9.3f} "
+        print(f"{label:34s} {cfg.agent.name:5s} {cfg.algo.batch_size:12d} {r['update_s']:9.3f} "
               f"{r['steps_per_s']:9.0f} {r['s_per_M_per_seed']:21.1f} {r['compile_s']:9.1f}",
               flush=True)
     if args.json:
@@ -109,7 +108,7 @@ def main(argv=None):
 
         by_agent: dict = {}
         for label, (cfg, r, run_dir) in measured.items():  # runs come first: they win
-            by_agent.setdefault(cfg.agent, {**r, "configuration": label, "seeds": args.seeds,
+            by_agent.setdefault(cfg.agent.name, {**r, "configuration": label, "seeds": args.seeds,
                                             "steps_per_s_per_seed": r["steps_per_s"] / args.seeds})
         args.json.write_text(json.dumps({"machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
                                          "jax": jax.__version__, "by_agent": by_agent}, indent=1))

@@ -33,7 +33,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents_speed import measure  # noqa: E402
 from dm_env_speed import stepper, time_window  # noqa: E402
 
-from wavefront_rl import agents  # noqa: E402
 from wavefront_rl.runs.config import read_config_file, resolve  # noqa: E402
 from wavefront_rl.studies.dm_scaling import MIRRORS  # noqa: E402
 
@@ -45,7 +44,7 @@ PPO_SMALL = ("ppo.num_envs=100", "ppo.num_steps=10", "ppo.minibatch_size=500")
 
 def memory_gb(cfg) -> float:
     """The agent's estimate of its largest arrays, GB, for one seed."""
-    items = agents.get(cfg.agent).memory_estimate(cfg.env, cfg.algo, 1)
+    items = cfg.agent.memory_estimate(cfg.env, cfg.algo, 1)
     return sum(n for n, _, _ in items) / 1e9
 
 

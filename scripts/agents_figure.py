@@ -74,16 +74,16 @@ def main(argv=None):
         cfg = load_run_config(run_dir)
         steps, mean, p25, p75, wall = curve(run_dir, args.seeds)
         n = min(args.seeds, len(cfg.seeds))
-        rate = speed.get(cfg.agent, {}).get("steps_per_s_per_seed")
+        rate = speed.get(cfg.agent.name, {}).get("steps_per_s_per_seed")
         seconds = steps / rate if rate else wall
-        label = f"{cfg.agent.upper()} ({run_dir.name}, {n} seeds)"
+        label = f"{cfg.agent.name.upper()} ({run_dir.name}, {n} seeds)"
         for ax, x in ((ax_s, steps), (ax_t, seconds), (zoom_s, steps), (zoom_t, seconds)):
             color = ax.plot(x, mean, lw=1.5, label=label)[0].get_color()
             ax.fill_between(x, p25, p75, alpha=0.25, color=color)
         reach = [first_reach(steps, mean, t) for t in THRESHOLDS]
         secs = ["-" if s is None else f"{(s / rate if rate else wall[list(steps).index(s)]):.0f}"
                 for s in reach]
-        lines.append(f"| {cfg.agent.upper()} ({run_dir}) | {n} | {steps[-1] / 1e6:.3g} M | "
+        lines.append(f"| {cfg.agent.name.upper()} ({run_dir}) | {n} | {steps[-1] / 1e6:.3g} M | "
                      f"{mean[-1]:.4f} ({p25[-1]:.4f}-{p75[-1]:.4f}) | "
                      + " / ".join("-" if s is None else f"{s / 1e6:.3g} M" for s in reach)
                      + " | " + " / ".join(secs) + " |")

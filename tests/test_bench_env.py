@@ -160,7 +160,7 @@ def test_train_through_the_bench_then_load_the_policy(bench_server, tmp_path, ca
     assert state["controller"] is None and not np.any(state["command_nm"])
     observer.close()
     policy = load_policy(out)
-    assert policy.agent == "naf" and policy.env_params.observation_size == 2 * 256 + 3
+    assert policy.agent.name == "naf" and policy.env_params.observation_size == 2 * 256 + 3
     assert policy(np.zeros((16, 16)), np.zeros((16, 16)), np.zeros(3)).shape == (3,)
 
 

@@ -270,8 +270,8 @@ def _train(args) -> int:
         config = args.config or "reference"
         cfg = resolve(read_config_file(config), args.overrides, seeds, args.total_steps, args.agent)
         name = Path(config).stem if config.endswith(".toml") else config
-        if cfg.agent != agents.DEFAULT_AGENT:
-            name = f"{name}-{cfg.agent}"
+        if not cfg.agent.predates_agents:  # a run of another agent than the paper's
+            name = f"{name}-{cfg.agent.name}"
         out = args.output or Path("runs") / name
         check_run_memory(cfg)  # before the run directory exists
         rundir.prepare_run_dir(out, cfg)
@@ -285,7 +285,7 @@ def _train(args) -> int:
 
 
 def _train_bench(args) -> int:
-    from .bench.train import (CHECKPOINT_FRAMES, gymnasium_trainer, initial_params_from,
+    from .bench.train import (CHECKPOINT_FRAMES, initial_params_from, require_gymnasium,
                               resume_on_bench, run_config_raw, train_on_bench)
 
     given = [name for name, v in (("--seeds", args.seeds), ("--stop-at-steps", args.stop_at_steps),
@@ -337,8 +337,8 @@ def _train_bench(args) -> int:
                 config = args.config or "reference"
                 raw, name = read_config_file(config), Path(config).stem
             cfg = resolve(raw, args.overrides, seeds, args.total_steps, args.agent)
-            gymnasium_trainer(cfg.agent)  # refuse an agent that cannot, before connecting
-            out = args.output or Path("runs") / f"{name}-{cfg.agent}-bench"
+            require_gymnasium(cfg.agent)  # refuse an agent that cannot, before connecting
+            out = args.output or Path("runs") / f"{name}-{cfg.agent.name}-bench"
             total = cfg.algo.total_timesteps
             r = train_on_bench(cfg, args.bench, out, timeout_s, on_update, initial=initial,
                                checkpoint_frames=args.checkpoint_frames or CHECKPOINT_FRAMES)

@@ -11,8 +11,10 @@ comparing agent names. An agent's module provides:
     :mod:`~wavefront_rl.agents.offpolicy` serves TD3, SAC and NAF).
 ``IMPLIED_FIELDS``
     ``Config`` fields set by the agent's name, not written in a run's configuration.
-``init(seeds, env_params, cfg, evaluate=None)`` and ``train(state, num_updates, callback)``
-    The batched train state of several members and the host loop over compiled updates.
+``init(seeds, env_params, cfg, evaluate=None)``, ``update(state)`` and ``train(state,
+num_updates, callback)``
+    The batched train state of several members, one compiled update of them all, and the host
+    loop over updates.
 ``policy_function(cfg)``
     ``act(params, obs) -> command`` of one member, the deterministic policy (hashable, what the
     benchmark and a loaded policy both run; the environment clips the command to ``[-1, 1]``).
@@ -35,42 +37,50 @@ total_steps, seed, callback, initial_params, *, resume_from, replay, checkpoint)
 ``checkpoint_dict(state)`` and ``from_checkpoint_dict(raw, obs_size, n_actions, cfg)`` (what
 its checkpoints hold, the replay buffer left out), ``complete_params(given, obs_size,
 n_actions, cfg, seed, what)`` (a policy file's parameters as a whole set to train from) and
-``fill_buffer`` / ``empty_buffer`` (:mod:`wavefront_rl.bench.train` uses them).
+``fill_buffer`` / ``empty_buffer``. Callers reach all of them through the :class:`Agent`'s
+methods of the same names (:mod:`wavefront_rl.bench.train` does), which refuse, in one line,
+an agent that cannot train so.
 
-Adding an agent means adding its module and one line to :data:`AGENTS`.
+Adding an agent means adding its module and one line to :data:`AGENTS` (with a function that
+imports the module: the registry itself imports no agent, nor flax or optax).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from types import ModuleType
+from typing import Callable
 
 
 @dataclasses.dataclass(frozen=True)
 class Agent:
     """One trainable agent: its name, the module that implements it, and its file formats.
 
-    ``section`` is the name of its hyperparameter table in a run's ``config.toml``; the
+    ``load`` imports and returns the implementing module (called on first use, so that the
+    registry stays cheap to import). ``section`` is the name of its hyperparameter table in a run's ``config.toml``; the
     formats are the strings written into its checkpoints and policy files (kept as runs have
     always written them, so that committed runs still load). ``gymnasium_checkpoint_format``:
     that of the checkpoints of a training frame by frame through the Gymnasium interface
     (``train_gymnasium_state``; ``wavefront-rl train --bench``), ``None`` for an agent that
-    cannot train so.
+    cannot train so. ``predates_agents``: the agent of the runs written before there were
+    several (the paper's PPO): a configuration that names no agent is its, and its
+    configurations are written without an ``agent`` key, so that those runs keep their
+    fingerprints.
     """
 
     name: str
-    module_name: str
+    load: Callable[[], ModuleType] = dataclasses.field(repr=False)
     section: str
     checkpoint_format: str
     policy_format: str
     summary: str
     gymnasium_checkpoint_format: str | None = None
+    predates_agents: bool = False
 
     @property
     def module(self) -> ModuleType:
         """The implementing module (imported on first use: the registry itself is light)."""
-        return importlib.import_module(self.module_name)
+        return self.load()
 
     @property
     def config_class(self) -> type:
@@ -97,6 +107,10 @@ class Agent:
     def init(self, seeds, env_params, cfg, evaluate=None):
         return self.module.init(seeds, env_params, cfg, evaluate=evaluate)
 
+    def update(self, state):
+        """One update of every member of ``state``: ``(state, metrics)``."""
+        return self.module.update(state)
+
     def train(self, state, num_updates=None, callback=None):
         return self.module.train(state, num_updates=num_updates, callback=callback)
 
@@ -115,25 +129,76 @@ class Agent:
     def memory_estimate(self, env_params, cfg, n_members: int) -> list:
         return self.module.memory_estimate(env_params, cfg, n_members)
 
+    # The Gymnasium half of the protocol: a training frame by frame (a testbed)
 
-_PPO = "wavefront_rl.agents.ppo"
-_OFFPOLICY = "wavefront_rl.agents.offpolicy"
+    @property
+    def trains_through_gymnasium(self) -> bool:
+        return self.gymnasium_checkpoint_format is not None
+
+    def _gymnasium_module(self) -> ModuleType:
+        """The module, if this agent trains through the Gymnasium interface; else the one-line
+        ``ValueError`` naming the agents that do."""
+        if not self.trains_through_gymnasium:
+            able = ", ".join(a.name for a in AGENTS.values() if a.trains_through_gymnasium)
+            raise ValueError(f"agent {self.name!r} does not train through the Gymnasium "
+                             f"interface (frame by frame); the agents that do: {able}")
+        return self.module
+
+    def train_gymnasium_state(self, env, cfg, total_steps=None, seed: int = 0, callback=None,
+                              initial_params=None, **resumable):
+        """A training frame by frame through the Gymnasium environment ``env``; returns its
+        final state (``resumable``: ``resume_from``, ``replay``, ``checkpoint``)."""
+        return self._gymnasium_module().train_gymnasium_state(
+            env, cfg, total_steps, seed, callback, initial_params, **resumable)
+
+    def checkpoint_dict(self, state) -> dict:
+        """What a checkpoint of a Gymnasium training's state holds (its buffer left out)."""
+        return self._gymnasium_module().checkpoint_dict(state)
+
+    def from_checkpoint_dict(self, raw: dict, obs_size: int, n_actions: int, cfg):
+        """The state of a :meth:`checkpoint_dict` read back (``ValueError`` if it does not fit)."""
+        return self._gymnasium_module().from_checkpoint_dict(raw, obs_size, n_actions, cfg)
+
+    def complete_params(self, given: dict, obs_size: int, n_actions: int, cfg, seed: int = 0,
+                        what: str = "the parameters") -> tuple:
+        """A file's parameters of one member as a whole set to train from, and the names of
+        the parts it lacked (made fresh)."""
+        return self._gymnasium_module().complete_params(given, obs_size, n_actions, cfg, seed,
+                                                        what)
+
+    def empty_buffer(self, obs_size: int, n_actions: int, cfg):
+        return self._gymnasium_module().empty_buffer(obs_size, n_actions, cfg)
+
+    def fill_buffer(self, buffer, transitions: dict):
+        return self._gymnasium_module().fill_buffer(buffer, transitions)
+
+
+def _ppo() -> ModuleType:
+    from . import ppo
+    return ppo
+
+
+def _offpolicy() -> ModuleType:
+    from . import offpolicy
+    return offpolicy
+
+
 _OFF_CKPT, _OFF_POLICY = "wavefront-rl/offpolicy-checkpoint/1", "wavefront-rl/offpolicy-policy/1"
 _OFF_GYM = "wavefront-rl/offpolicy-gymnasium-checkpoint/1"
 
 #: Every agent a run can train, by name.
 AGENTS: dict[str, Agent] = {a.name: a for a in (
-    Agent("ppo", _PPO, "ppo", "wavefront-rl/ppo-checkpoint/1", "wavefront-rl/ppo-policy/1",
-          "PPO as Stable-Baselines3 2.x, the paper's agent"),
-    Agent("td3", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+    Agent("ppo", _ppo, "ppo", "wavefront-rl/ppo-checkpoint/1", "wavefront-rl/ppo-policy/1",
+          "PPO as Stable-Baselines3 2.x, the paper's agent", predates_agents=True),
+    Agent("td3", _offpolicy, "offpolicy", _OFF_CKPT, _OFF_POLICY,
           "deterministic actor, critic ensemble (gamma = 0 TD3)", _OFF_GYM),
-    Agent("sac", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+    Agent("sac", _offpolicy, "offpolicy", _OFF_CKPT, _OFF_POLICY,
           "entropy-regularised actor, critic ensemble (gamma = 0 SAC)", _OFF_GYM),
-    Agent("naf", _OFFPOLICY, "offpolicy", _OFF_CKPT, _OFF_POLICY,
+    Agent("naf", _offpolicy, "offpolicy", _OFF_CKPT, _OFF_POLICY,
           "quadratic-advantage critic whose maximiser is the policy", _OFF_GYM),
 )}
-#: The agent of a configuration that names none (the paper's).
-DEFAULT_AGENT = "ppo"
+#: The agent of a configuration that names none (the paper's: the one that predates agents).
+DEFAULT_AGENT: Agent = next(a for a in AGENTS.values() if a.predates_agents)
 
 
 def names() -> tuple[str, ...]:

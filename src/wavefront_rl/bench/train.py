@@ -1,7 +1,7 @@
 """Training through a bench, one frame at a time (``wavefront-rl train --agent naf --bench ADDRESS``).
 
-An agent whose module provides ``train_gymnasium_state`` (the off-policy agents,
-:func:`wavefront_rl.agents.offpolicy.train_gymnasium_state`) trains on
+An agent that trains through the Gymnasium interface (the off-policy agents:
+:meth:`wavefront_rl.agents.Agent.train_gymnasium_state`) trains on
 :class:`~wavefront_rl.bench.gym_env.BenchEnv`. Where the bench can introduce aberrations (a
 simulated bench), every episode starts on a fresh screen drawn with the configuration's
 ``rms_nm`` and ``psd_exponent``.
@@ -92,15 +92,16 @@ METRICS_COLUMNS = ("iteration", "frames", "episodes", "log_frames", "wall_s", "r
 LAYOUT_FIELDS = ("detector_pixels", "n_actuators", "normalization")
 
 
-def gymnasium_trainer(agent: str) -> Callable:
-    """The agent's ``train_gymnasium_state``, or ``ConfigError`` naming the agents that have one."""
-    spec = agents.get(agent)
-    train = getattr(spec.module, "train_gymnasium_state", None)
-    if train is None or spec.gymnasium_checkpoint_format is None:
-        able = [n for n, a in agents.AGENTS.items() if a.gymnasium_checkpoint_format is not None]
-        raise ConfigError(f"agent {agent!r} cannot train through a bench (frame by frame); "
-                          f"--agent must be one of {', '.join(able)}")
-    return train
+def require_gymnasium(agent: agents.Agent) -> None:
+    """``ConfigError`` naming the agents that can, unless ``agent`` trains frame by frame
+    through the Gymnasium interface."""
+    if not agent.trains_through_gymnasium:
+        raise ConfigError(f"agent {agent.name!r} cannot train through a bench (frame by frame); "
+                          f"--agent must be one of {', '.join(_gymnasium_agents())}")
+
+
+def _gymnasium_agents() -> list:
+    return [n for n, a in agents.AGENTS.items() if a.trains_through_gymnasium]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,11 +142,9 @@ def initial_params_from(run: Path, seed_index: int = 0) -> InitialParams:
     """
     run = Path(run)
     cfg = load_run_config(run)
-    spec = agents.get(cfg.agent)
-    if spec.gymnasium_checkpoint_format is None:
-        able = [n for n, a in agents.AGENTS.items() if a.gymnasium_checkpoint_format is not None]
-        raise ConfigError(f"--init-from {run} is a {cfg.agent} run; a bench training starts only "
-                          f"from a run of {', '.join(able)}")
+    if not cfg.agent.trains_through_gymnasium:
+        raise ConfigError(f"--init-from {run} is a {cfg.agent.name} run; a bench training starts only "
+                          f"from a run of {', '.join(_gymnasium_agents())}")
     n = len(cfg.seeds)
     if not (isinstance(seed_index, int) and 0 <= seed_index < n):
         raise ConfigError(f"--init-seed-index must be an integer in [0, {n - 1}] (the seeds of "
@@ -200,7 +199,7 @@ def train_on_bench(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float
         training time), ``frames_per_s``, ``iterations``, ``log_frames`` and ``config``
         (the :class:`RunConfig` written, with the bench's layout).
     """
-    gymnasium_trainer(cfg.agent)
+    require_gymnasium(cfg.agent)
     if len(cfg.seeds) != 1:
         raise ConfigError(f"training through a bench takes one seed, got {list(cfg.seeds)}")
     _check_checkpoint_frames(checkpoint_frames)
@@ -228,15 +227,14 @@ def _initial(initial: InitialParams, cfg: RunConfig) -> dict:
     if bad:
         raise ConfigError(f"--init-from {initial.run}: {bad}")
     if initial.cfg.agent != cfg.agent:
-        raise ConfigError(f"--init-from {initial.run} is a {initial.cfg.agent} run; "
-                          f"--agent must be {initial.cfg.agent} (or left out)")
-    module = agents.get(cfg.agent).module
+        raise ConfigError(f"--init-from {initial.run} is a {initial.cfg.agent.name} run; "
+                          f"--agent must be {initial.cfg.agent.name} (or left out)")
     try:
-        full, fresh = module.complete_params(initial.params, cfg.env.observation_size,
-                                             cfg.env.n_actuators, cfg.algo, cfg.seeds[0],
-                                             f"--init-from {initial.run} (seed {initial.seed})")
+        full, fresh = cfg.agent.complete_params(initial.params, cfg.env.observation_size,
+                                                cfg.env.n_actuators, cfg.algo, cfg.seeds[0],
+                                                f"--init-from {initial.run} (seed {initial.seed})")
     except ValueError as e:
-        raise ConfigError(f"{e} (its [{agents.get(cfg.agent).section}] differs from this run's)") from None
+        raise ConfigError(f"{e} (its [{cfg.agent.section}] differs from this run's)") from None
     if fresh:
         print(f"--init-from {initial.run}: its policy file holds the actor only (with its "
               f"observation statistics); the {_listed(_parts(fresh))} start fresh",
@@ -265,12 +263,11 @@ def resume_on_bench(run_dir: Path, address: str, timeout_s: float = 1.0,
     """
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
-    gymnasium_trainer(cfg.agent)
+    require_gymnasium(cfg.agent)
     meta, raw = load_gymnasium_checkpoint(run_dir, cfg)
-    module = agents.get(cfg.agent).module
     try:
-        state = module.from_checkpoint_dict(raw, cfg.env.observation_size, cfg.env.n_actuators,
-                                            cfg.algo)
+        state = cfg.agent.from_checkpoint_dict(raw, cfg.env.observation_size,
+                                               cfg.env.n_actuators, cfg.algo)
         segments = [[int(a), int(b)] for a, b in meta["log_segments"]]
         wall0 = float(meta["wall_s"])
     except (KeyError, TypeError, ValueError) as e:
@@ -372,8 +369,8 @@ def _keep_metrics(run_dir: Path, iteration: int) -> None:
 def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_update,
            checkpoint_frames: int, start: _Start, client) -> dict:
     """The session of a bench run: connect, train, write rows and checkpoints (module docstring)."""
-    train = gymnasium_trainer(cfg.agent)
-    spec = agents.get(cfg.agent)
+    require_gymnasium(cfg.agent)
+    agent = cfg.agent
     total = cfg.algo.total_timesteps
     env = BenchEnv(address, episode_length=cfg.env.episode_length,
                    action_scale_nm=cfg.env.resolved_action_scale_nm,
@@ -396,7 +393,7 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
         return [list(s) for s in start.segments] + [[log_start, env.log.frames]]
 
     def save(state, iteration, segs) -> None:
-        blob = {**spec.module.checkpoint_dict(state), "update": np.array([iteration], np.int64)}
+        blob = {**agent.checkpoint_dict(state), "update": np.array([iteration], np.int64)}
         with _signals_held():  # checkpoint.msgpack and its checkpoint.json, both or neither
             save_gymnasium_checkpoint(run_dir, blob, cfg, frames=int(state.steps),
                                       episodes=int(state.episode), log=FRAME_LOG,
@@ -427,16 +424,16 @@ def _train(cfg: RunConfig, address: str, run_dir: Path, timeout_s: float, on_upd
                 or time.perf_counter() - done["saved_at"] >= CHECKPOINT_SECONDS):
             save(*done["state"])
 
-    print(f"{run_dir}: {cfg.agent.upper()} through {address}, DM action scale "
+    print(f"{run_dir}: {cfg.agent.name.upper()} through {address}, DM action scale "
           f"{cfg.env.resolved_action_scale_nm:.4g} nm per unit, Strehl {cfg.env.strehl_definition}, "
           f"from frame {frames0:,} of {total:,} (frame log {env.log.path.name}: "
           f"{log_start:,} frames)", file=sys.stderr, flush=True)
     try:
         with env, env.bench.on_signals():
             try:
-                final = train(env, cfg.algo, total, cfg.seeds[0], on_iteration,
-                              start.initial, resume_from=start.state, replay=start.replay,
-                              checkpoint=on_state)
+                final = agent.train_gymnasium_state(
+                    env, cfg.algo, total, cfg.seeds[0], on_iteration, start.initial,
+                    resume_from=start.state, replay=start.replay, checkpoint=on_state)
             except BaseException:
                 last = done["state"]
                 if last is not None and last[1] > done["saved_iteration"]:

@@ -27,7 +27,6 @@ import flax.serialization
 import jax
 import numpy as np
 
-from .. import agents
 from .._version import __version__
 from .config import ConfigError, RunConfig
 from .rundir import atomic_write, file_fingerprint, fingerprint
@@ -43,7 +42,7 @@ def save_checkpoint(run_dir: Path, state, cfg: RunConfig,
     """Write the train state atomically, then its description (``checkpoint.json``)."""
     extra = {} if checkpoint_every is None else {"checkpoint_every": checkpoint_every}
     _write_checkpoint(run_dir, flax.serialization.to_bytes(state), cfg,
-                      agents.get(cfg.agent).checkpoint_format, int(np.asarray(state.update).max()),
+                      cfg.agent.checkpoint_format, int(np.asarray(state.update).max()),
                       extra)
 
 
@@ -73,9 +72,9 @@ def save_gymnasium_checkpoint(run_dir: Path, blob: dict, cfg: RunConfig, **extra
     **extra
         Entries of ``checkpoint.json`` beside the usual ones (JSON values).
     """
-    fmt = agents.get(cfg.agent).gymnasium_checkpoint_format
+    fmt = cfg.agent.gymnasium_checkpoint_format
     if fmt is None:
-        raise ConfigError(f"agent {cfg.agent!r} does not train through the Gymnasium interface")
+        raise ConfigError(f"agent {cfg.agent.name!r} does not train through the Gymnasium interface")
     _write_checkpoint(run_dir, flax.serialization.to_bytes(blob), cfg, fmt,
                       int(np.asarray(blob["update"]).max()), extra)
 
@@ -85,7 +84,7 @@ def load_gymnasium_checkpoint(run_dir: Path, cfg: RunConfig) -> tuple[dict, dict
     ``checkpoint.json`` and the restored state dict of its ``checkpoint.msgpack``, whose
     SHA-256 is checked first; :class:`ConfigError` (one line) if either is missing, corrupt,
     damaged or of another run."""
-    fmt = agents.get(cfg.agent).gymnasium_checkpoint_format
+    fmt = cfg.agent.gymnasium_checkpoint_format
     meta = read_checkpoint_meta(run_dir, cfg, formats=(fmt,))
     ckpt = run_dir / "checkpoint.msgpack"
     data = _read_checked(ckpt, meta.get("sha256"), "checkpoint.json")
@@ -103,7 +102,7 @@ def read_checkpoint_meta(run_dir: Path, cfg: RunConfig, formats: tuple | None = 
     """``checkpoint.json`` of a run, checked against the run; :class:`ConfigError` if it is
     missing, corrupt, foreign or written by another configuration. ``formats``: the formats
     accepted (default: the agent's train-state checkpoint, what ``--resume`` continues)."""
-    agent = agents.get(cfg.agent)
+    agent = cfg.agent
     formats = (agent.checkpoint_format,) if formats is None else formats
     meta_path, ckpt = run_dir / "checkpoint.json", run_dir / "checkpoint.msgpack"
     if not ckpt.is_file() or not meta_path.is_file():
@@ -120,7 +119,7 @@ def read_checkpoint_meta(run_dir: Path, cfg: RunConfig, formats: tuple | None = 
         if fmt is not None and fmt == agent.checkpoint_format:
             raise ConfigError(f"{ckpt} is the checkpoint of a training in simulation, not through "
                               f"a bench: resume it without --bench")
-        raise ConfigError(f"{ckpt} is not a wavefront-rl {cfg.agent.upper()} checkpoint "
+        raise ConfigError(f"{ckpt} is not a wavefront-rl {cfg.agent.name.upper()} checkpoint "
                           f"(format {fmt!r})")
     # A checkpoint belongs to the config.toml beside it: the fingerprint is that of the file as
     # the run wrote it, which also holds for runs written by an older version of to_toml.
@@ -199,7 +198,7 @@ def save_policy(run_dir: Path, state, cfg: RunConfig) -> None:
     ``acting_params``, float32) with the update and config fingerprint, a fraction of the
     checkpoint's size (what a committed result keeps; :func:`load_policy_params` reads it when
     there is no checkpoint), then its checksum ``policy.sha256``."""
-    agent = agents.get(cfg.agent)
+    agent = cfg.agent
     params = jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(np.asarray(x).dtype, np.floating)
                           else np.asarray(x), agent.acting_params(state.params))
     blob = {"format": agent.policy_format, "update": int(np.asarray(state.update).max()),
@@ -221,7 +220,7 @@ def load_policy_params(run_dir: Path, cfg: RunConfig, everything: bool = False):
     checkpoint (all of them, the critic too, where the policy file may keep only what acting
     needs), to start another training from them.
     """
-    agent = agents.get(cfg.agent)
+    agent = cfg.agent
     ckpt, policy = run_dir / "checkpoint.msgpack", run_dir / "policy.msgpack"
     formats = tuple(f for f in (agent.checkpoint_format, agent.gymnasium_checkpoint_format) if f)
     ckpt_meta = read_checkpoint_meta(run_dir, cfg, formats) if ckpt.is_file() else None

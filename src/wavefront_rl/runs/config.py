@@ -25,6 +25,7 @@ one field of the ``[env.mismatch]`` or ``[env.dm_errors]`` table (``dm_errors.ga
 from __future__ import annotations
 
 import dataclasses
+import functools
 import tomllib
 import typing
 from importlib import resources
@@ -38,11 +39,6 @@ from ..env.params import DM_FIELDS, EnvParams
 from ..optics.dm import MirrorErrors
 
 ENV_FIELDS = EnvParams.field_names()
-#: The agents a run can train, and the section of their hyperparameters.
-AGENTS = {name: agent.section for name, agent in agents.AGENTS.items()}
-#: The agent whose hyperparameters each section holds (the first agent naming it).
-_SECTION_AGENT = {a.section: a for a in reversed(list(agents.AGENTS.values()))}
-SECTION_FIELDS = {"env": ENV_FIELDS, **{sec: a.config_fields for sec, a in _SECTION_AGENT.items()}}
 
 
 def _float_fields(cls) -> frozenset[str]:
@@ -62,10 +58,28 @@ def _tuple_fields(cls) -> tuple[str, ...]:
                  if typing.get_origin(hint) is tuple)
 
 
-FLOAT_FIELDS = {"env": _float_fields(EnvParams),
-                **{sec: _float_fields(a.config_class) for sec, a in _SECTION_AGENT.items()}}
-#: Fields holding tuples of integers (TOML lists).
-TUPLE_FIELDS = {sec: _tuple_fields(a.config_class) for sec, a in _SECTION_AGENT.items()}
+@functools.cache
+def _field_tables() -> dict[str, dict]:
+    """The fields of every section, built when first needed: they come from the agents'
+    ``Config`` classes, whose modules (flax, optax) importing this module must not load."""
+    # the agent whose hyperparameters each section holds (the first agent naming it)
+    by_section = {a.section: a for a in reversed(list(agents.AGENTS.values()))}
+    return {
+        "section_fields": {"env": ENV_FIELDS,
+                           **{sec: a.config_fields for sec, a in by_section.items()}},
+        "float_fields": {"env": _float_fields(EnvParams),
+                         **{sec: _float_fields(a.config_class) for sec, a in by_section.items()}},
+        # fields holding tuples of integers (TOML lists)
+        "tuple_fields": {sec: _tuple_fields(a.config_class) for sec, a in by_section.items()},
+    }
+
+
+def __getattr__(name: str):
+    """``SECTION_FIELDS`` (the fields each section may set), ``FLOAT_FIELDS`` (those read as
+    floats) and ``TUPLE_FIELDS`` (those read as tuples), by section: :func:`_field_tables`."""
+    if name in ("SECTION_FIELDS", "FLOAT_FIELDS", "TUPLE_FIELDS"):
+        return _field_tables()[name.lower()]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ConfigError(ValueError):
@@ -76,18 +90,21 @@ class ConfigError(ValueError):
 class RunConfig:
     """A fully resolved run: seeds, environment, agent and its hyperparameters.
 
-    ``agent`` names an agent of :data:`wavefront_rl.agents.AGENTS`; ``algo`` holds its
+    ``agent`` is an :class:`~wavefront_rl.agents.Agent` of :data:`wavefront_rl.agents.AGENTS`
+    (given by its name, it is looked up; a file holds its name); ``algo`` holds its
     hyperparameters (its ``Config``; default: the agent's defaults).
     """
 
     seeds: tuple[int, ...]
     env: EnvParams
-    agent: str = agents.DEFAULT_AGENT
+    agent: agents.Agent = agents.DEFAULT_AGENT
     algo: Any = None
 
     def __post_init__(self):
+        if isinstance(self.agent, str):
+            object.__setattr__(self, "agent", agents.get(self.agent))
         if self.algo is None:
-            object.__setattr__(self, "algo", agents.get(self.agent).make_config())
+            object.__setattr__(self, "algo", self.agent.make_config())
 
     def to_dict(self) -> dict[str, Any]:
         # TOML has no null: an absent optional value is written as the string "none"
@@ -113,13 +130,13 @@ class RunConfig:
                 del env[k]
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs
-        agent = agents.get(self.agent)
+        agent = self.agent
         algo = {k: (list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self.algo).items()
                 if v is not None and k not in agent.implied_fields}
-        if self.agent == agents.DEFAULT_AGENT:  # written as before agents were added: same fingerprints
+        if agent.predates_agents:  # written as before agents were added: same fingerprints
             return {"seeds": list(self.seeds), "env": env, agent.section: algo}
-        return {"seeds": list(self.seeds), "agent": self.agent, "env": env, agent.section: algo}
+        return {"seeds": list(self.seeds), "agent": agent.name, "env": env, agent.section: algo}
 
     def to_toml(self) -> str:
         header = ("# Fully resolved wavefront-rl run configuration (absent optional keys are None;\n"
@@ -152,14 +169,16 @@ def read_config_file(name_or_path: str) -> dict[str, Any]:
         raise ConfigError(f"config {name_or_path!r} is not valid TOML: {e}") from None
 
 
-def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, str, Any]:
+def parse_override(item: str, agent: str = agents.DEFAULT_AGENT.name) -> tuple[str, str, Any]:
     """``"snr=30"`` -> ``("env", "snr", 30)``; raises :class:`ConfigError` naming the problem.
 
-    A bare key is looked up in ``[env]``, then in the section of ``agent``'s hyperparameters."""
+    A bare key is looked up in ``[env]``, then in the section of the hyperparameters of the
+    agent named ``agent`` (an unknown name: the default agent's)."""
     if "=" not in item:
         raise ConfigError(f"override {item!r} must look like key=value")
     key, raw = (s.strip() for s in item.split("=", 1))
-    own = AGENTS.get(agent, AGENTS[agents.DEFAULT_AGENT])
+    own = agents.AGENTS.get(agent, agents.DEFAULT_AGENT).section
+    section_fields = _field_tables()["section_fields"]
     section = None
     if key.startswith(("mismatch.", "env.mismatch.")):  # a field of the bench's errors
         return "env", "mismatch." + key.split("mismatch.", 1)[1], _toml_value(raw)
@@ -171,23 +190,23 @@ def parse_override(item: str, agent: str = agents.DEFAULT_AGENT) -> tuple[str, s
         return "env", "dm_errors." + field, _toml_value(raw)
     if "." in key:
         section, key = key.split(".", 1)
-        if section not in SECTION_FIELDS:
+        if section not in section_fields:
             raise ConfigError(f"override section {section!r} must be one of "
-                              f"{', '.join(SECTION_FIELDS)}")
+                              f"{', '.join(section_fields)}")
         if section != "env" and section != own:
             raise ConfigError(f"[{section}] parameters do not apply to agent {agent!r} "
                               f"(its section is [{own}])")
     if section is None:
-        section = "env" if key in ENV_FIELDS else own if key in SECTION_FIELDS[own] else None
-    allowed = SECTION_FIELDS[section] if section else ()
+        section = "env" if key in ENV_FIELDS else own if key in section_fields[own] else None
+    allowed = section_fields[section] if section else ()
     if section is None or key not in allowed:
         import difflib
 
         other = own if section == "env" else "env"
-        if section is not None and key in SECTION_FIELDS[other]:
+        if section is not None and key in section_fields[other]:
             raise ConfigError(f"{key!r} is a [{other}] parameter, not [{section}]: "
                               f"write {other}.{key}=... or just {key}=...")
-        close = difflib.get_close_matches(key, ENV_FIELDS + SECTION_FIELDS[own], n=1)
+        close = difflib.get_close_matches(key, ENV_FIELDS + section_fields[own], n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ConfigError(f"unknown parameter {key!r}{hint}")
     return section, key, _toml_value(raw)
@@ -211,14 +230,18 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
     if unknown:
         raise ConfigError(f"unknown config key(s) {unknown}; allowed: seeds, agent, [env], "
                           + ", ".join(f"[{s}]" for s in agents.sections()))
-    agent = raw.get("agent", agents.DEFAULT_AGENT) if agent is None else agent
-    if agent not in AGENTS:
-        raise ConfigError(f"agent must be one of {', '.join(AGENTS)}, got {agent!r}")
-    own = AGENTS[agent]
+    agent = raw.get("agent", agents.DEFAULT_AGENT.name) if agent is None else agent
+    if agent not in agents.AGENTS:
+        raise ConfigError(f"agent must be one of {', '.join(agents.AGENTS)}, got {agent!r}")
+    spec = agents.AGENTS[agent]
+    own = spec.section
+    tables = _field_tables()
+    section_fields, float_fields, tuple_fields = (tables[k] for k in (
+        "section_fields", "float_fields", "tuple_fields"))
     env = dict(raw.get("env", {}))
     algo = dict(raw.get(own, {}))
     for section, fields in (("env", env), (own, algo)):
-        bad = sorted(set(fields) - set(SECTION_FIELDS[section]))
+        bad = sorted(set(fields) - set(section_fields[section]))
         if bad:
             raise ConfigError(f"unknown [{section}] parameter(s) {bad}")
     for item in overrides:
@@ -241,7 +264,7 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
                  for d in (env, algo))
     if total_steps is not None:
         algo["total_timesteps"] = total_steps
-    for name in TUPLE_FIELDS[own]:
+    for name in tuple_fields[own]:
         if name in algo:
             h = algo[name]
             if not isinstance(h, (list, tuple)) or not h or not all(
@@ -250,7 +273,7 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
                                   f"[64, 64], got {h!r}")
             algo[name] = tuple(h)
     for section, d in (("env", env), (own, algo)):
-        for k in FLOAT_FIELDS[section]:
+        for k in float_fields[section]:
             if isinstance(d.get(k), int) and not isinstance(d.get(k), bool):
                 d[k] = float(d[k])
     seeds = list(raw.get("seeds", [0]) if seeds is None else seeds)
@@ -263,6 +286,6 @@ def resolve(raw: dict[str, Any], overrides: list[str] = (), seeds=None,
         # or psd_exponent later cannot silently change it, and config.toml shows it.
         if env_params.action_scale_nm is None:
             env_params = env_params.replace(action_scale_nm=env_params.resolved_action_scale_nm)
-        return RunConfig(tuple(seeds), env_params, agent, agents.get(agent).make_config(**algo))
+        return RunConfig(tuple(seeds), env_params, spec, spec.make_config(**algo))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -50,6 +50,4 @@ def check_memory(agent, envs: list, cfg, available: int | None = None) -> None:
 
 def check_run_memory(cfg) -> None:
     """:func:`check_memory` of one run configuration (a :class:`~wavefront_rl.runs.config.RunConfig`)."""
-    from .. import agents
-
-    check_memory(agents.get(cfg.agent), [cfg.env] * len(cfg.seeds), cfg.algo)
+    check_memory(cfg.agent, [cfg.env] * len(cfg.seeds), cfg.algo)

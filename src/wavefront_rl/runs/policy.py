@@ -29,13 +29,13 @@ from .config import ConfigError
 class Policy:
     """A trained deterministic policy and the parameters it was trained on.
 
-    ``agent``: the agent's name (:data:`wavefront_rl.agents.AGENTS`); ``agent_config`` its
-    hyperparameters (default: the agent's defaults).
+    ``agent``: the :class:`~wavefront_rl.agents.Agent` (:data:`wavefront_rl.agents.AGENTS`);
+    ``agent_config`` its hyperparameters (default: the agent's defaults).
     """
 
     def __init__(self, params, env_params: EnvParams, seed: int | None = None,
-                 agent: str = agents.DEFAULT_AGENT, agent_config=None):
-        spec = agents.get(agent)
+                 agent: agents.Agent = agents.DEFAULT_AGENT, agent_config=None):
+        spec = agent
         agent_config = spec.make_config() if agent_config is None else agent_config
         self.params = params
         self.env_params = env_params

@@ -32,7 +32,6 @@ from typing import Optional
 import jax
 import numpy as np
 
-from .. import agents
 from .._version import __version__
 from ..env.benchmark import LIMIT_COLUMNS, summary_stats
 from .config import ConfigError, RunConfig, read_config_file, resolve
@@ -61,7 +60,7 @@ def csv_columns(cfg: RunConfig) -> tuple:
     """The ``metrics.csv`` columns of a run: the run's, the benchmark's (with ``dm="gaussian"``
     also :data:`~wavefront_rl.env.benchmark.LIMIT_COLUMNS`), then its agent's."""
     limit = LIMIT_COLUMNS if cfg.env.dm == "gaussian" else ()
-    return RUN_COLUMNS + BENCH_COLUMNS + limit + agents.get(cfg.agent).metrics_columns
+    return RUN_COLUMNS + BENCH_COLUMNS + limit + cfg.agent.metrics_columns
 
 
 def fingerprint(cfg: RunConfig) -> str:
@@ -232,7 +231,7 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "timesteps": int(final[0]["timesteps"]) if final else 0,
         "total_timesteps": cfg.algo.total_timesteps,
         "complete": last_update >= cfg.algo.num_updates,
-        "agent": cfg.agent,
+        "agent": cfg.agent.name,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "action_scale_nm": cfg.env.resolved_action_scale_nm,

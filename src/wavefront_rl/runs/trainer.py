@@ -29,7 +29,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .. import agents
 from ..env.benchmark import benchmark_evaluator
 from .checkpoint import CHECKPOINT_SECONDS, load_checkpoint, read_checkpoint_meta, save_checkpoint, save_policy
 from .config import ConfigError, RunConfig
@@ -46,7 +45,7 @@ class StoppedNow(KeyboardInterrupt):
 
 def init_state(cfg: RunConfig):
     """A fresh train state of a run, scored on the benchmark after every update."""
-    agent = agents.get(cfg.agent)
+    agent = cfg.agent
     return agent.init(list(cfg.seeds), cfg.env, cfg.algo,
                       evaluate=benchmark_evaluator(agent.policy_function(cfg.algo), cfg.env.canonical()))
 
@@ -132,7 +131,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
             raise ConfigError("TensorBoard logging needs tensorboardX: "
                               "pip install 'wavefront-rl[tensorboard]'") from None
     cfg0 = runs[0][0]
-    algo, agent, columns = cfg0.algo, agents.get(cfg0.agent), csv_columns(cfg0)
+    algo, agent, columns = cfg0.algo, cfg0.agent, csv_columns(cfg0)
     seeds = [s for cfg, _ in runs for s in cfg.seeds]
     bounds = np.cumsum([0] + [len(cfg.seeds) for cfg, _ in runs])
     check_memory(agent, [cfg.env for cfg, _ in runs for _ in cfg.seeds], algo)
@@ -188,7 +187,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
             raise ConfigError(f"cannot write {d / 'metrics.csv'}: {e.strerror or e}") from None
     total = algo.num_updates
     for cfg, d in runs:
-        print(f"{d}: {cfg.agent.upper()}, {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
+        print(f"{d}: {cfg.agent.name.upper()}, {len(cfg.seeds)} seed(s), DM action scale {cfg.env.resolved_action_scale_nm:.4g} nm "
               f"per unit, Strehl {cfg.env.strehl_definition}, from update {done} of {total}", file=sys.stderr)
     if len(runs) > 1:
         print(f"{len(runs)} runs ({len(seeds)} members) in one program; traced numbers that differ: "

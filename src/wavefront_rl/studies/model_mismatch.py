@@ -8,7 +8,7 @@ on the same screens and noise:
   (:class:`~wavefront_rl.estimators.PhaseDiversity`);
 * ``ppo``, ``naf``: agents trained on the nominal model, zero-shot;
 * ``naf_finetuned``: the NAF agent fine-tuned on the bench through the Gymnasium interface a
-  testbed uses (:func:`~wavefront_rl.agents.offpolicy.train_gymnasium`), from the bench's
+  testbed uses (:meth:`~wavefront_rl.agents.Agent.train_gymnasium_state`), from the bench's
   images and the Strehl estimate read from its in-focus image only (``strehl_measured``: the
   optical-axis pixel over the *model's* unaberrated peak, what a bench can compute; its
   calibration errs with the bench, most under an axis offset or a pupil change);
@@ -216,7 +216,6 @@ def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
     import flax.serialization
     import gymnasium as gym
 
-    from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
     run = Path(results) / AGENT_RUNS["naf"]
@@ -227,8 +226,8 @@ def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
     env_kwargs = {f: getattr(bench_env, f) for f in EnvParams.field_names()}
     env = gym.make("wavefront_rl/PhaseDiversity-v0", **env_kwargs)
     t = time.perf_counter()
-    params = offpolicy.train_gymnasium(env, algo, total_steps=frames, seed=seed,
-                                       initial_params=initial)
+    params = cfg.agent.train_gymnasium_state(env, algo, total_steps=frames, seed=seed,
+                                             initial_params=initial).params
     return params, algo, time.perf_counter() - t
 
 
@@ -277,10 +276,10 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
     ``output/NAME.json``, case by case (a case already there is not trained again).
     ``save_runs``: also write each agent fine-tuned here as a run directory
     ``save_runs/naf_finetuned-BENCH-FRAMES-seedSEED`` (:func:`save_finetuned_run`)."""
-    from ..agents import offpolicy
     from ..runs.rundir import load_run_config
 
-    nominal = load_run_config(Path(results) / AGENT_RUNS["naf"]).env
+    pretrained_run = load_run_config(Path(results) / AGENT_RUNS["naf"])
+    nominal = pretrained_run.env
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
     path = Path(output) / f"{name}.json"
@@ -297,7 +296,7 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
                 if (name, json.dumps(magnitude), frames, start, seed) in done:
                     continue
                 params, algo, seconds = fine_tune(results, env, frames, seed, pretrained)
-                r = evaluate(offpolicy.policy_function(algo), [params], env, screens, noise_key)
+                r = evaluate(pretrained_run.agent.policy_function(algo), [params], env, screens, noise_key)
                 r.update(perturbation=name, magnitude=magnitude, frames=frames, seed=seed,
                          start=start, train_s=seconds)
                 if save_runs is not None and pretrained:
