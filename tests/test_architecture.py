@@ -137,12 +137,13 @@ def _agent_name_comparisons(path: Path) -> list:
     return found
 
 
-def test_no_agent_name_branch_outside_agents():
+def test_no_agent_name_branch_outside_agents(tmp_path):
     """Outside ``agents/`` an agent is reached through ``agents.get(name)``, never by comparing
-    its name (the reader does find such comparisons: inside agents/ there are some)."""
+    its name (the reader does find such comparisons: a planted one)."""
+    planted = tmp_path / "planted.py"
+    planted.write_text('ok = cfg.algorithm == "naf"\nif name in ("td3", "sac"):\n    pass\n')
+    assert _agent_name_comparisons(planted) == [1, 2]
     modules = _modules()
-    inside = [p for n, p in modules.items() if n.startswith("wavefront_rl.agents")]
-    assert any(_agent_name_comparisons(p) for p in inside)
     outside = {n: _agent_name_comparisons(p) for n, p in modules.items()
                if not n.startswith("wavefront_rl.agents")}
     assert {n: lines for n, lines in outside.items() if lines} == {}

@@ -279,7 +279,7 @@ def test_exploration_ladder_gives_each_environment_its_own_noise():
     x = jnp.zeros((5, obs_size))
     prev = jnp.zeros((5, n_act))
     mu = offpolicy.actor_outputs(params["actor"], x, prev, cfg)
-    draw = jax.vmap(lambda k: offpolicy._explore(params, x, prev, k, cfg, jnp.asarray(ladder))[0])
+    draw = jax.vmap(lambda k: offpolicy.explore(params, x, prev, k, cfg, jnp.asarray(ladder))[0])
     actions = draw(jax.random.split(jax.random.PRNGKey(1), 400))   # (400, 5, 21)
     measured = np.asarray(jnp.std(actions - mu, axis=(0, 2)))
     np.testing.assert_allclose(measured, ladder, rtol=0.05)
