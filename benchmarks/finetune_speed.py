@@ -29,7 +29,7 @@ def main():
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--results", type=Path, default=Path("results"))
     args = ap.parse_args()
-    env = mm.bench(load_run_config(args.results / mm.AGENT_RUNS["naf"]).env, "defocus_error", 0.1)
+    env = mm.bench(load_run_config(args.results / mm.PRETRAINED_RUN).env, "defocus_error", 0.1)
     t = time.perf_counter()
     mm.fine_tune(args.results, env, 2000)
     warm = time.perf_counter() - t

@@ -406,7 +406,7 @@ def test_the_agent_name_checker_passes_registry_lookups():
 def test_the_agent_names_and_config_classes_come_from_the_registry():
     """Every registered agent is checked for, and each agent module's configuration class is
     found (``Config`` bound to a class of its module)."""
-    assert AGENT_NAMES == set(agents.names()) and agents.DEFAULT_AGENT in AGENT_NAMES
+    assert AGENT_NAMES == set(agents.names()) and agents.DEFAULT_AGENT.name in AGENT_NAMES
     for module, classes in _agent_config_classes().items():
         assert classes - {"Config"}, module
 

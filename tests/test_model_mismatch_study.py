@@ -89,7 +89,7 @@ def test_longer_loops_score_each_step_on_the_fine_tuned_agents_bench(tmp_path, m
     from wavefront_rl.env.params import EnvParams
     from wavefront_rl.runs.policy import load_policies
 
-    naf = load_policies(Path("results") / model_mismatch.AGENT_RUNS["naf"])[0]
+    naf = load_policies(Path("results") / model_mismatch.PRETRAINED_RUN)[0]
     monkeypatch.setattr(model_mismatch, "contenders", lambda results, pd_starts: {
         "ppo": (naf.act_fn, [naf.params], naf.env_params)})  # one cheap zero-shot contender
     env = model_mismatch.bench(EnvParams(), "defocus_error", 0.1)

@@ -13,11 +13,17 @@ import math
 from pathlib import Path
 from typing import Optional
 
-#: How each contender is named in the figures and tables.
+#: How each contender that is not a committed agent run is named in the figures and tables; the
+#: zero-shot agents are named by their agent (:func:`contender_label`).
 LABELS = {"pd": "phase diversity (nominal model)", "pd_myopic": "myopic phase diversity",
           "supervised": "supervised (nominal, closed-loop states)",
-          "ppo": "PPO (nominal, zero-shot)", "naf": "NAF (nominal, zero-shot)",
           "naf_randomized": "NAF (randomised benches, zero-shot)"}
+
+
+def contender_label(contender: str) -> str:
+    """A contender's name in the figures and tables: :data:`LABELS`, or for the zero-shot
+    agents (named by their agent in the study's files) ``"NAME (nominal, zero-shot)"``."""
+    return LABELS.get(contender, f"{contender.upper()} (nominal, zero-shot)")
 
 
 #: The zero-shot contenders drawn as horizontal lines on the fine-tuning figure.
@@ -71,7 +77,7 @@ def below(points: list, nominal: float, threshold: float = 0.99) -> Optional[flo
 def zero_shot_table(data: dict) -> str:
     """Markdown: SR (residual nm) of every contender on every bench."""
     contenders = list(dict.fromkeys(c["contender"] for c in data["cases"]))
-    lines = ["| bench | magnitude | " + " | ".join(LABELS.get(c, c) for c in contenders) + " |",
+    lines = ["| bench | magnitude | " + " | ".join(contender_label(c) for c in contenders) + " |",
              "|---|---|" + "---|" * len(contenders)]
     rows: dict = {}
     for c in data["cases"]:
@@ -126,7 +132,7 @@ def steps_table(data: dict, steps=(1, 2, 4, 5, 6, 8)) -> str:
              "|---|---|" + "---|" * len(steps)]
     for c in data["cases"]:
         magnitude = "" if c["magnitude"] is None else f" {c['magnitude']}"
-        name = LABELS.get(c["contender"], c["contender"])
+        name = contender_label(c["contender"])
         if c["contender"] == "naf_finetuned":
             name = f"NAF fine-tuned ({c['bench_frames']:,} bench frames)"
         cells = [f"{c['strehl_per_step'][k - 1]:.4f}" for k in steps]
@@ -155,7 +161,7 @@ def plot_zero_shot(data: dict, path) -> Path:
     for ax, (pert, by) in zip(axes.flat, series.items()):
         for name, pts in by.items():
             pts = sorted(pts)
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=LABELS.get(name, name),
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=contender_label(name),
                     color=_colour(name))
         ax.axhline(0.99, color="red", ls="--", lw=1)
         ax.set_title(pert, fontsize=10)
@@ -199,7 +205,7 @@ def plot_finetune(data: dict, zero: Optional[dict], path) -> Path:
         for c in (zero or {}).get("cases", []):
             if c["perturbation"] == pert and json.dumps(c["magnitude"]) == mag and c["contender"] in ZERO_SHOT_LINES:
                 ax.axhline(c["strehl_mean"], ls=":", color="k" if c["contender"] == "pd" else "grey",
-                           label=f"{LABELS[c['contender']]}: {c['strehl_mean']:.3f}")
+                           label=f"{contender_label(c['contender'])}: {c['strehl_mean']:.3f}")
         ax.axhline(0.99, color="red", ls="--", lw=1)
         ax.set_xscale("log")
         ax.set_xlabel("bench frames")

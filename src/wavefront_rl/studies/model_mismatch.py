@@ -56,9 +56,13 @@ REALISTIC = Mismatch(defocus_error=0.05, pixels_per_lambda_over_d=2.05, axis_off
                      ncpa_rms_nm=10.0, background=0.0002, dark_e=1.0, hot_pixel_fraction=0.005,
                      hot_pixel_level=0.05, seed=0)
 
-#: The committed runs of the agents trained on the nominal model (under the results folder):
-#: the paper's PPO reference and the NAF agent trained for 1 M steps (0.9904 on the benchmark).
-AGENT_RUNS = {"ppo": "reference", "naf": "agents/naf_1M"}
+#: The committed runs of the agents trained on the nominal model (under the results folder), the
+#: zero-shot contenders, each named in the study's files by its agent: the paper's PPO reference
+#: and the NAF agent trained for 1 M steps (0.9904 on the benchmark).
+ZERO_SHOT_RUNS = ("reference", "agents/naf_1M")
+#: The run that is fine-tuned on the benches (and whose configuration the randomised agent
+#: shares): the NAF agent of :data:`ZERO_SHOT_RUNS`.
+PRETRAINED_RUN = "agents/naf_1M"
 
 #: The NAF agent trained on a bank of randomised benches (:func:`randomized_config`), a
 #: zero-shot contender where the results folder has it.
@@ -117,7 +121,7 @@ def _jitted(act):
 
 def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool = False):
     """``{name: (act, params_list, env_params)}`` of the zero-shot contenders: the committed
-    PPO reference and NAF agents (:data:`AGENT_RUNS`) and
+    PPO reference and NAF agents (:data:`ZERO_SHOT_RUNS`, each named by its agent) and
     phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
     with ``myopic`` also myopic phase diversity; the agent trained on randomised benches
     (:data:`RANDOMIZED_RUN`) and the supervised network of
@@ -126,14 +130,15 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     from ..runs.policy import load_policies
 
     out = {}
-    runs = dict(AGENT_RUNS)
+    runs = [(None, run) for run in ZERO_SHOT_RUNS]
     if (results / RANDOMIZED_RUN / "policy.msgpack").is_file():  # optional: where committed
-        runs["naf_randomized"] = RANDOMIZED_RUN
-    for name, run in runs.items():
+        runs.append(("naf_randomized", RANDOMIZED_RUN))
+    for name, run in runs:
         policies = load_policies(results / run)
-        out[name] = (policies[0].act_fn, [p.params for p in policies[:max_seeds]],
-                     policies[0].env_params)
-    nominal = out["ppo"][2]
+        out[name or policies[0].agent.name] = (policies[0].act_fn,
+                                               [p.params for p in policies[:max_seeds]],
+                                               policies[0].env_params)
+    nominal = next(iter(out.values()))[2]  # the first run's model: the nominal one
     config = PhaseDiversityConfig(n_starts=pd_starts)
     out["pd"] = (_stateless(PhaseDiversity(nominal, config).policy()), [None], nominal)
     if myopic:
@@ -205,7 +210,7 @@ def _case(name: str, contender, perturbation: str, magnitude, screens, noise_key
 
 def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
               pretrained: bool = True, member: int = 0, overrides: Optional[dict] = None):
-    """The NAF agent (:data:`AGENT_RUNS`, seed number ``member``) fine-tuned on
+    """The NAF agent (:data:`PRETRAINED_RUN`, seed number ``member``) fine-tuned on
     ``bench_env`` for ``frames`` bench frames through the Gymnasium environment, or trained
     from scratch there (``pretrained=False``). Returns ``(params, cfg, seconds)``.
 
@@ -223,7 +228,7 @@ def fine_tune(results: Path, bench_env: EnvParams, frames: int, seed: int = 0,
     from ..runs.checkpoint import load_policy_params
     from ..runs.rundir import load_run_config
 
-    run = Path(results) / AGENT_RUNS["naf"]
+    run = Path(results) / PRETRAINED_RUN
     cfg = load_run_config(run)
     algo = tuning_config(cfg.algo, frames, overrides)
     initial = None
@@ -288,7 +293,7 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
     ``save_runs/naf_finetuned-BENCH-FRAMES-seedSEED`` (:func:`save_finetuned_run`)."""
     from ..runs.rundir import load_run_config
 
-    pretrained_run = load_run_config(Path(results) / AGENT_RUNS["naf"])
+    pretrained_run = load_run_config(Path(results) / PRETRAINED_RUN)
     nominal = pretrained_run.env
     screens = benchmark_screens(nominal)[:n_screens]
     noise_key = benchmark_keys()[1]
@@ -313,7 +318,7 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
                     label = "_".join([name] + [str(v) for v in np.ravel([magnitude])
                                                if magnitude is not None])
                     run = Path(save_runs) / f"naf_finetuned-{label}-{frames}-seed{seed}"
-                    record = {"pretrained": f"{AGENT_RUNS['naf']} seed 0", "bench_frames": frames,
+                    record = {"pretrained": f"{PRETRAINED_RUN} seed 0", "bench_frames": frames,
                               "perturbation": name, "magnitude": magnitude,
                               **{k: r[k] for k in ("strehl_mean", "strehl_median", "strehl_p25",
                                                    "residual_nm_mean", "train_s")},
@@ -335,7 +340,7 @@ RANDOMIZED_BENCHES = 64
 
 def randomized_config(results: Path, n_benches: int = RANDOMIZED_BENCHES, seed: int = 0,
                       total_steps: Optional[int] = None):
-    """The NAF run of :data:`AGENT_RUNS` (its configuration, first seed) trained instead on a
+    """The NAF run :data:`PRETRAINED_RUN` (its configuration, first seed) trained instead on a
     bank of ``n_benches`` benches with every error drawn in the ranges of the study
     (:func:`~wavefront_rl.optics.mismatch.randomized_benches`, realisation seed ``seed``): each
     episode on one of them, drawn at reset (domain randomisation). Trained in simulation, it is
@@ -347,7 +352,7 @@ def randomized_config(results: Path, n_benches: int = RANDOMIZED_BENCHES, seed: 
     from ..optics.mismatch import randomized_benches
     from ..runs.rundir import load_run_config
 
-    cfg = load_run_config(Path(results) / AGENT_RUNS["naf"])
+    cfg = load_run_config(Path(results) / PRETRAINED_RUN)
     env = cfg.env.replace(mismatch=randomized_benches(n_benches, seed), reward_strehl="noise_free")
     algo = cfg.algo if total_steps is None else cfg.algo.replace(total_timesteps=total_steps)
     return dataclasses.replace(cfg, env=env, algo=algo, seeds=(0,))
@@ -371,7 +376,7 @@ def analyse(sweep: Sweep, output, quick: bool) -> None:
     """The study's analyses into ``OUTPUT/sweeps/model_mismatch/`` (``quick``: 4 screens, one
     phase-diversity start, one bench per perturbation kind, 300 frames)."""
     output = Path(output)
-    results = output if (output / AGENT_RUNS["naf"]).is_dir() else Path("results")
+    results = output if (output / PRETRAINED_RUN).is_dir() else Path("results")
     where = output / "sweeps" / sweep.name
     if quick:
         zero_shot(results, where, pd_starts=1, n_screens=4, perturbations=("defocus_error",))
