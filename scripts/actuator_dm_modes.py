@@ -30,7 +30,7 @@ def residual_maps(policy):
     """``(p, screens, residuals (steps + 1, n, n_pix))``: the residual over the pupil (nm,
     piston in) before correction and after every step of the benchmark episode."""
     p, screens, info0, infos = run_policy_episode(policy)
-    pupil = p.mirror.pupil
+    pupil = p.mirror.model.pupil
     zero = jnp.zeros((screens.shape[0], p.n_actuators), jnp.float32)
     maps = [core.residual_nm(screens, zero, p)]
     for a in infos["action"]:

@@ -30,7 +30,7 @@ def episode():
 
 def test_reset_and_step_shapes_and_finite(episode):
     obs, state, action, (obs2, state2, reward, term, trunc, info) = episode
-    assert P.n_actuators == P.mirror.n_active == 60
+    assert P.n_actuators == P.mirror.model.n_active == 60
     assert P.observation_size == 2 * 32 * 32 + 60
     assert obs.shape == obs2.shape == (5, P.observation_size)
     assert state.aberration_nm.shape == (5, P.n_modes) and state.dm_command.shape == (5, 60)
@@ -63,7 +63,7 @@ def test_images_are_those_of_the_aberration_plus_the_mirror(episode):
     c = state.aberration_nm[:2]
     zero = jnp.zeros((2, P.n_actuators))
     # no command: exactly the Zernike model's images and Strehl
-    np.testing.assert_allclose(images_of_phase(inst, core._gaussian_phase(c, zero, P)),
+    np.testing.assert_allclose(images_of_phase(inst, P.mirror.phase_rad(c, zero, P)),
                                images_peak_units(inst, c), atol=2e-6)
     zernike_dm = P.replace(dm="zernike", n_actuators=21)
     np.testing.assert_allclose(core.residual_rms_nm(c, zero, P),
@@ -76,9 +76,9 @@ def test_images_are_those_of_the_aberration_plus_the_mirror(episode):
     action = jax.random.uniform(jax.random.PRNGKey(5), (P.n_actuators,), minval=-0.2, maxval=0.2)
     zernike = (np.asarray(c[0], np.float64) @ inst.basis_rad_per_nm.astype(np.float64)
                * P.wavelength_nm / (2 * np.pi))
-    mirror = (np.asarray(action, np.float64) * 1000.0) @ P.mirror.influence
+    mirror = (np.asarray(action, np.float64) * 1000.0) @ P.mirror.model.influence
     phase = 2 * np.pi * (zernike + mirror).reshape(36, 36) / P.wavelength_nm
-    np.testing.assert_allclose(images_of_phase(inst, core._gaussian_phase(c[0], action, P)),
+    np.testing.assert_allclose(images_of_phase(inst, P.mirror.phase_rad(c[0], action, P)),
                                images_of_phase(inst, jnp.asarray(phase, jnp.float32)), atol=1e-4)
     np.testing.assert_allclose(core.dm_shape_nm(action, P), mirror.reshape(36, 36), atol=1e-3)
 
@@ -117,8 +117,8 @@ def test_modal_control():
     # mode k at 1 action unit is that mode, scaled: unit RMS per nm
     k = 3
     action = jnp.zeros(20).at[k].set(0.5)
-    shape = np.asarray(core.dm_shape_nm(action, q), np.float64).ravel()[P.mirror.pupil]
-    mode = P.mirror.modes[k][P.mirror.pupil] * 0.5 * q.resolved_action_scale_nm
+    shape = np.asarray(core.dm_shape_nm(action, q), np.float64).ravel()[P.mirror.model.pupil]
+    mode = P.mirror.model.modes[k][P.mirror.model.pupil] * 0.5 * q.resolved_action_scale_nm
     np.testing.assert_allclose(shape - shape.mean(), mode, atol=1e-3)
 
 
@@ -128,7 +128,7 @@ def test_zernike_fit_basis_reaches_the_whole_mirrors_limit_with_n_modes_commands
     screens their 21 commands reach the 60 actuators' unconstrained fitting limit (the
     correction lies in the fits' span), where 21 frequency-ordered modes leave far more."""
     q = P.replace(dm_n_controlled=21, dm_basis="zernike")
-    m = q.mirror
+    m = q.mirror.model
     assert q.n_actuators == 21 and m.mode_to_command.shape == (60, 21)
     pupil = m.pupil
     gram = m.modes[:, pupil] @ m.modes[:, pupil].T / pupil.sum()
@@ -174,8 +174,7 @@ def test_zernike_default_is_unchanged_and_configs_round_trip():
     p = EnvParams()
     assert (p.dm, p.n_actuators, p.dm_n_controlled) == ("zernike", 21, None)
     assert p.resolved_action_scale_nm == pytest.approx(68.86376, rel=1e-6)
-    with pytest.raises(ValueError, match="^dm must be 'gaussian' for an actuator mirror"):
-        p.mirror
+    assert p.mirror.zernike_residual and not p.mirror.has_fitting_limit and p.screen_modes == 21
     plain = resolve(read_config_file("quick"))
     assert "dm" not in plain.to_dict()["env"]  # written as before the actuator mirror existed
     cfg = resolve(read_config_file("reference"), ["env.dm=gaussian", "env.detector_pixels=32",
@@ -184,7 +183,7 @@ def test_zernike_default_is_unchanged_and_configs_round_trip():
     assert resolve(tomllib.loads(cfg.to_toml())) == cfg
     # a new mirror size derives its command length again
     big = P.replace(dm_actuators_across=12)
-    assert big.n_actuators == 124 and big.mirror.n_active == 124
+    assert big.n_actuators == 124 and big.mirror.model.n_active == 124
 
 
 @pytest.mark.parametrize("changes, name, allowed", [

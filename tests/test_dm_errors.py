@@ -59,7 +59,7 @@ def _episode(p, n=4):
 def test_no_errors_is_the_nominal_environment_bit_for_bit(errors):
     q = P.replace(dm_errors=errors, snr=100.0)
     p = P.replace(snr=100.0)
-    assert q.bench_mirror is p.mirror
+    assert q.mirror.actual is p.mirror.model and q.mirror.nominal() is p.mirror
     a, b = _episode(p), _episode(q)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
@@ -106,12 +106,13 @@ def test_bench_images_are_the_erroneous_mirrors_and_the_command_stays_nominal(na
 def test_the_controller_knows_only_the_nominal_mirror(fields):
     p = P.replace(**fields)
     q = p.replace(dm_errors=ERRORS["all"])
-    assert q.mirror is p.mirror  # the controller's calibration
-    bench = q.bench_mirror
-    assert bench is not p.mirror and bench.errors == ERRORS["all"]
+    assert q.mirror.model is p.mirror.model  # the controller's calibration
+    assert q.mirror.nominal() is p.mirror and not q.mirror.is_nominal
+    bench = q.mirror.actual
+    assert bench is not p.mirror.model and bench.errors == ERRORS["all"]
     for name in ("mode_to_command", "modes", "mode_frequency", "active"):
-        np.testing.assert_array_equal(getattr(bench, name), getattr(p.mirror, name))
-    assert not np.allclose(bench.influence, p.mirror.influence)
+        np.testing.assert_array_equal(getattr(bench, name), getattr(p.mirror.model, name))
+    assert not np.allclose(bench.influence, p.mirror.model.influence)
     assert (q.n_actuators, q.observation_size, q.resolved_action_scale_nm) == \
         (p.n_actuators, p.observation_size, p.resolved_action_scale_nm)
     s = _screens(p)

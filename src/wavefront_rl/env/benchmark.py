@@ -163,14 +163,14 @@ def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
         ``clip_fraction_higher``: the fraction of commands beyond ``|1|`` for tip/tilt and the
         other modes (NaN when the DM has no such mode).
 
-        With ``dm="gaussian"`` (:func:`_gaussian_diagnostics`) the same names, from the residual
+        With ``dm="gaussian"`` (:func:`_map_diagnostics`) the same names, from the residual
         map over the pupil: tip/tilt are its projections on Zernike Noll 2 and 3; on mirror
         modes (``dm_n_controlled``) the first two, tip and tilt, are the tip/tilt commands; on
         actuators no command is tip/tilt (``clip_fraction_tiptilt`` NaN) and
         ``clip_fraction_higher`` counts every actuator's.
     """
-    if params.dm == "gaussian":
-        return _gaussian_diagnostics(screens, actions, params)
+    if not params.mirror.zernike_residual:  # a residual map over the pupil
+        return _map_diagnostics(screens, actions, params)
     residual = screens + core.dm_shape_nm(jnp.clip(actions[-1], -1.0, 1.0), params)
     tiptilt = residual[..., :2]
     beyond = jnp.abs(actions) > 1.0
@@ -185,8 +185,8 @@ def correction_diagnostics(screens, actions, params: EnvParams) -> dict:
     }
 
 
-def _gaussian_diagnostics(screens, actions, params: EnvParams) -> dict:
-    """:func:`correction_diagnostics` of the actuator mirror, from the residual maps."""
+def _map_diagnostics(screens, actions, params: EnvParams) -> dict:
+    """:func:`correction_diagnostics` of a mirror whose residual is a map (the actuator mirror)."""
     maps = core.residual_nm(screens, actions[-1], params)  # (n, N, N) nm
     inst = params.instrument
     a = jnp.asarray(inst.aperture)
@@ -328,7 +328,7 @@ def benchmark_metrics(act, params: EnvParams, horizon: int | None = None) -> dic
                                                     infos["strehl"].mean(axis=1)])
     diag = correction_diagnostics(screens, infos["action"], params)
     out.update({f"bench_{k}": jnp.mean(v) for k, v in diag.items()})
-    if params.dm == "gaussian":
+    if params.mirror.has_fitting_limit:
         limit = core.fitting_limit_strehl(screens, params)
         out["bench_fitting_limit_strehl_mean"] = limit.mean()
         out["bench_strehl_fraction_of_limit_mean"] = jnp.mean(infos["strehl"][-1] / limit)

@@ -13,19 +13,18 @@ diversity image, each flattened row-major (x fastest), in the configured normali
 previous DM command in action units (zeros after a reset). Noisy pixels are clipped to the
 declared bounds (:func:`observation_bounds`).
 
-Action: the *absolute* DM shape in action units, ``d in [-1, 1]^n_actuators``, times
-``params.resolved_action_scale_nm`` nm on Zernike modes Noll 2 .. n_actuators+1. Finite
-out-of-range values are clipped. With ``params.dm == "gaussian"`` (the actuator mirror,
-:mod:`wavefront_rl.optics.dm`) the action is the command of the mirror's active actuators (or of
-its first ``dm_n_controlled`` mirror modes) in the same units, clipped, then clipped to the
-stroke (:func:`dm_command_nm`); the in-focus phase is the aberration's Zernike phase map plus
-the mirror's wavefront, and residuals are maps over the pupil (see "The actuator mirror"
-below). With ``params.dm_errors`` the bench's mirror (:attr:`EnvParams.bench_mirror`) has
-errors: the images, Strehl ratios, residuals and :func:`fitting_limit_strehl` are the
-erroneous mirror's, while the command of an action (:func:`dm_command_nm`),
-:func:`perfect_action` and :func:`dm_shape_nm` stay the nominal mirror's (the controller's
-model; :func:`bench_perfect_action` is the actual mirror's best command). NaN checks live in the Gymnasium wrappers (a jit-compiled function cannot raise); see
-:func:`validate_action`.
+Action: in [-1, 1]^n_actuators, finite out-of-range values clipped; what it commands is the
+mirror's (``params.mirror``, a :class:`~wavefront_rl.optics.mirror.DeformableMirror`; this
+module asks it and never its kind). On the paper's ideal Zernike mirror it is the absolute DM
+shape, times ``params.resolved_action_scale_nm`` nm, on Zernike modes Noll 2 .. n_actuators+1;
+on the actuator mirror (:mod:`wavefront_rl.optics.actuator_mirror`) the command of its active
+actuators (or of its first ``dm_n_controlled`` mirror modes), clipped to the stroke, the
+in-focus phase being the aberration's plus the mirror's wavefront, residuals maps over the
+pupil. With mirror errors (``params.dm_errors``) the images, Strehl ratios, residuals and
+:func:`fitting_limit_strehl` are the bench's erroneous mirror's, while the command of an action
+(:func:`dm_command_nm`), :func:`perfect_action` and :func:`dm_shape_nm` stay the model's
+(:func:`bench_perfect_action` is the actual mirror's best command). NaN checks live in the
+Gymnasium wrappers (a jit-compiled function cannot raise); see :func:`validate_action`.
 
 Reward: ``-(1 - SR)^(2/5)`` with SR the Strehl of the in-focus image of the new observation,
 read under ``params.strehl_definition`` (default: the optical-axis pixel), measured on the noisy
@@ -35,7 +34,6 @@ always lies in [-1, 0].
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import jax
@@ -43,12 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ..optics import dm as _dm
 from ..optics.aberrations import sample_aberrations
-from ..optics.instrument import (images_of_phase, images_peak_units, normalize_channels, phase_wrapping,
-                                 strehl_on_axis, strehl_peak, wrapped_phase_stats)
-from ..optics.mismatch import (bank_detector, bank_dm_command, bank_images, bank_strehl, bench_dm_command,
-                              bench_images, bench_strehl, with_detector_offset)
+from ..optics.instrument import normalize_channels, strehl_on_axis, strehl_peak
+from ..optics.mirror import pupil_rms  # noqa: F401 (core.pupil_rms: the residual maps' RMS)
+from ..optics.mismatch import (bank_detector, bank_images, bank_strehl, bench_images, bench_strehl,
+                              with_detector_offset)
 from ..optics.noise import noisy_images, peak_photons
 from .params import MAX_WAVEFRONT_WAVES, EnvParams
 
@@ -95,102 +92,48 @@ def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 def dm_shape_nm(action, params: EnvParams):
-    """DM shape on all ``n_modes`` modes (nm) of an action in [-1, 1] (zeros beyond n_actuators).
-
-    With ``dm="gaussian"``: the nominal mirror's wavefront map ``(..., n_pupil, n_pupil)`` nm
-    (the model's; the bench's, with ``dm_errors``, is :func:`applied_dm_shape_nm`).
-    """
-    if params.dm == "gaussian":
-        return _dm.mirror_wavefront_nm(params.mirror, dm_command_nm(action, params))
-    dm = jnp.asarray(action, jnp.float32) * jnp.float32(params.resolved_action_scale_nm)
-    pad = params.n_modes - params.n_actuators
-    return jnp.pad(dm, [(0, 0)] * (dm.ndim - 1) + [(0, pad)])
+    """The model's mirror shape (nm) of an action in [-1, 1] (:meth:`DeformableMirror.shape_nm`):
+    on the Zernike mirror all ``n_modes`` coefficients (zeros beyond n_actuators); on the
+    actuator mirror the wavefront map ``(..., n_pupil, n_pupil)`` (the model's; the bench's,
+    with ``dm_errors``, is :func:`applied_dm_shape_nm`)."""
+    return params.mirror.shape_nm(action, params)
 
 
 def perfect_action(aberration_nm, params: EnvParams):
     """The action that cancels the correctable part of an aberration (may exceed [-1, 1]),
     according to the *model* (the nominal mirror): what a controller that knew the aberration
-    exactly would command (the oracle, phase diversity's correction).
-
-    With ``dm="gaussian"`` on actuators: the nominal mirror's fitting-limit command (least
-    squares over the pupil within the stroke and the action's range,
-    :func:`_dm.box_least_squares`), within [-1, 1]; on mirror modes: the aberration's
-    coefficients on them (may exceed [-1, 1]). With ``params.dm_errors`` the bench's mirror
-    differs and this command is not its best: see :func:`bench_perfect_action`.
-    """
-    if params.dm == "gaussian":
-        return _gaussian_perfect_action(aberration_nm, params, params.mirror)
-    return -jnp.asarray(aberration_nm)[..., : params.n_actuators] / params.resolved_action_scale_nm
+    exactly would command (the oracle, phase diversity's correction). See
+    :meth:`DeformableMirror.perfect_action`; with mirror errors the bench's best is
+    :func:`bench_perfect_action`."""
+    return params.mirror.perfect_action(aberration_nm, params)
 
 
 def bench_perfect_action(aberration_nm, params: EnvParams):
     """The best action ``(..., n_actuators)`` for aberrations ``(..., n_modes)`` nm on the
-    bench's *actual* mirror (``dm="gaussian"``; :attr:`EnvParams.bench_mirror`): the least
-    squares over the pupil of the erroneous mirror's wavefront (its influence functions and
-    gains, dead actuators flat, the stuck ones' wavefront included), within the stroke and
-    [-1, 1] on actuators; on mirror modes the least squares over the commands of the first
-    ``dm_n_controlled`` nominal modes (may exceed [-1, 1]). The action still goes through
-    the nominal mapping (:func:`dm_command_nm`): it is a command of the controller's.
-
-    :func:`perfect_action` itself when the mirror is nominal (``dm_errors`` ``None`` or
-    changing nothing). The denominator of "fraction of the fitting limit"
-    (:func:`fitting_limit_strehl`): the best any controller can do on this mirror (in RMS).
-    """
-    if params.dm != "gaussian":
-        raise ValueError(f"bench_perfect_action needs dm='gaussian' (an actuator mirror), "
-                         f"got dm={params.dm!r}")
-    mirror = params.bench_mirror
-    if mirror is params.mirror:
-        return perfect_action(aberration_nm, params)
-    return _gaussian_perfect_action(aberration_nm, params, mirror)
+    bench's *actual* mirror (:meth:`DeformableMirror.bench_perfect_action`; mirrors with a
+    fitting limit): :func:`perfect_action` itself when the mirror is nominal. The denominator
+    of "fraction of the fitting limit" (:func:`fitting_limit_strehl`)."""
+    return params.mirror.bench_perfect_action(aberration_nm, params)
 
 
 def applied_dm_shape_nm(action, params: EnvParams, bench=None):
-    """The mirror's actual shape (nm, all ``n_modes``) for ``action``: :func:`dm_shape_nm`,
-    through the bench's gain and cross-talk errors when it has them (``params.mismatch``;
-    ``bench``: the bench's index when it is a bank, ``EnvState.bench``).
-
-    With ``dm="gaussian"``: the wavefront map ``(..., n_pupil, n_pupil)`` nm of the bench's
-    mirror (:attr:`EnvParams.bench_mirror`, with ``dm_errors``) for the nominal command
-    :func:`dm_command_nm` of ``action``, stuck actuators included; not masked by the pupil."""
-    if params.dm == "gaussian":  # the bench's mirror (dm_errors) of the nominal command
-        return _dm.mirror_wavefront_nm(params.bench_mirror, dm_command_nm(action, params))
-    optics = params.bench_optics
-    if optics is not None:
-        action = bench_dm_command(optics, action)
-    elif params.bench_bank is not None:
-        action = bank_dm_command(params.bench_bank, _bench_index(bench), action)
-    return dm_shape_nm(action, params)
-
-
-def _bench_index(bench):
-    if bench is None:
-        raise ValueError("bench: a bank of benches (params.mismatch a tuple) needs the episode's "
-                         "bench index (EnvState.bench)")
-    return bench
+    """The mirror's actual shape (nm) for ``action``: :func:`dm_shape_nm` through the bench's
+    errors (``params.mismatch``'s gains and cross-talk on the Zernike mirror, ``bench`` the
+    bench's index in a bank, ``EnvState.bench``; ``dm_errors`` on the actuator mirror)."""
+    return params.mirror.applied_shape_nm(action, params, bench)
 
 
 def residual_nm(aberration_nm, action, params: EnvParams, bench=None):
-    """Residual wavefront ``c + d`` (nm RMS per mode, Noll 2 ..) after ``action`` (clipped to
-    [-1, 1]), ``d`` the mirror's actual shape (:func:`applied_dm_shape_nm`).
-
-    With ``dm="gaussian"``: the residual wavefront map ``(..., n_pupil, n_pupil)`` nm (piston
-    included; only the pupil's samples mean anything)."""
-    if params.dm == "gaussian":
-        clipped = jnp.clip(action, -1.0, 1.0)
-        return _gaussian_phase(aberration_nm, clipped, params) * _nm_per_rad(params)
-    return aberration_nm + applied_dm_shape_nm(jnp.clip(action, -1.0, 1.0), params, bench)
+    """Residual wavefront (nm) after ``action`` (clipped to [-1, 1]), the mirror's actual shape
+    applied: Zernike coefficients ``c + d`` (Noll 2 ..) on the Zernike mirror, a map
+    ``(..., n_pupil, n_pupil)`` over the pupil on the actuator mirror."""
+    return params.mirror.residual_nm(aberration_nm, action, params, bench)
 
 
 def residual_rms_nm(aberration_nm, action, params: EnvParams, bench=None):
-    """Residual wavefront RMS ``||c + d||`` in nm after applying ``action`` (clipped to [-1, 1]).
-
-    With ``dm="gaussian"``: the RMS of the residual map over the pupil, piston removed.
-    """
-    if params.dm == "gaussian":
-        return pupil_rms(residual_nm(aberration_nm, action, params), params)
-    res = residual_nm(aberration_nm, action, params, bench)
-    return jnp.sqrt(jnp.sum(res * res, axis=-1))
+    """Residual wavefront RMS in nm after applying ``action`` (clipped to [-1, 1]): the norm
+    of the coefficients, or the RMS of the map over the pupil, piston removed."""
+    return params.mirror.residual_rms_nm(aberration_nm, action, params, bench)
 
 
 def residual_wrapping(aberration_nm, action, params: EnvParams, bench=None) -> dict:
@@ -202,13 +145,7 @@ def residual_wrapping(aberration_nm, action, params: EnvParams, bench=None) -> d
     with little in the images for the agent to correct
     (:func:`~wavefront_rl.env.benchmark.classify_wrapping`).
     """
-    if params.dm == "gaussian":
-        s = wrapped_phase_stats(_gaussian_phase(aberration_nm, jnp.clip(action, -1.0, 1.0), params),
-                                params.instrument.aperture)
-        k = _nm_per_rad(params)
-        return {"rms_nm": s["rms_rad"] * k, "wrapped_rms_nm": s["wrapped_rms_rad"] * k,
-                "wrapped_fraction": s["wrapped_fraction"]}
-    return phase_wrapping(params.instrument, residual_nm(aberration_nm, action, params, bench))
+    return params.mirror.residual_wrapping(aberration_nm, action, params, bench)
 
 
 def observe(key, aberration_nm, action, params: EnvParams, snr=None, bench=None):
@@ -233,10 +170,7 @@ def observe(key, aberration_nm, action, params: EnvParams, snr=None, bench=None)
         snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
     if params.mismatch is not None:
         return _observe_bench(key, aberration_nm, action, params, snr, bench)
-    if params.dm == "gaussian":
-        clean = images_of_phase(params.instrument, _gaussian_phase(aberration_nm, action, params))
-    else:
-        clean = images_peak_units(params.instrument, aberration_nm + dm_shape_nm(action, params))
+    clean = params.mirror.clean_images(aberration_nm, action, params)
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
     img = normalize_channels(params.instrument, noisy)
     scale = jnp.asarray(params.instrument.channel_scale)[:, None, None]
@@ -495,134 +429,44 @@ def validate_aberration(aberration_nm, params: EnvParams, batch: tuple[int, ...]
 
 
 # ------------------------------------------------------------------------------------------------
-# The actuator mirror (params.dm == "gaussian")
+# The mirror's fitting limit (mirrors with ``has_fitting_limit``: the actuator mirror)
 # ------------------------------------------------------------------------------------------------
 
 
-def _nm_per_rad(params: EnvParams) -> float:
-    return params.wavelength_nm / (2 * np.pi)
-
-
-def pupil_rms(maps, params: EnvParams):
-    """RMS ``(...)`` over the pupil, about the mean there, of maps ``(..., N, N)``."""
-    a = jnp.asarray(params.instrument.aperture)
-    n = a.sum()
-    mean = jnp.sum(a * maps, axis=(-2, -1), keepdims=True) / n
-    d = (maps - mean) * a
-    return jnp.sqrt(jnp.sum(d * d, axis=(-2, -1)) / n)
-
-
 def dm_command_nm(action, params: EnvParams):
-    """The actuator mirror's commands ``(..., n_active)`` nm for an action ``(..., n_actuators)``
-    (clip it to [-1, 1] first): action times :attr:`EnvParams.resolved_action_scale_nm`, through
-    the mirror modes' commands with ``dm_n_controlled``, clipped to the stroke."""
-    mirror = params.mirror
-    x = jnp.asarray(action, jnp.float32) * jnp.float32(params.resolved_action_scale_nm)
-    if params.dm_n_controlled is not None:
-        x = _dm.modes_to_command(mirror, x)
-    return _dm.clip_to_stroke(mirror, x)
-
-
-def _gaussian_phase(aberration_nm, action, params: EnvParams):
-    """In-focus pupil phase ``(..., N, N)`` rad: the aberration's Zernike phase plus the bench's
-    mirror's (:attr:`EnvParams.bench_mirror`: the nominal one without ``dm_errors``) for the
-    nominal command of ``action``."""
-    optics = _dm.make_mirror_optics(params.instrument, params.bench_mirror)
-    return _dm.mirror_phase(optics, aberration_nm, dm_command_nm(action, params))
-
-
-@functools.lru_cache(maxsize=32)
-def _modal_fit(inst, mirror: _dm.Mirror, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(matrix (k, n_modes), offset (k,))`` float32: the least-squares coefficients (nm) of
-    the first ``k`` nominal modes' commands on ``mirror`` (with errors) for a Zernike
-    aberration ``c`` nm, ``matrix @ c + offset`` (pseudo-inverse: a dead actuator can leave
-    the modes' responses dependent)."""
-    optics = _dm.make_mirror_optics(inst, mirror)
-    v = mirror.mode_to_command[:, :k]
-    h = v.T @ optics.gram.astype(np.float64) @ v
-    pinv = np.linalg.pinv(h, rcond=1e-10, hermitian=True)
-    matrix = -pinv @ v.T @ optics.zernike_coupling.astype(np.float64)
-    offset = -pinv @ v.T @ optics.offset_coupling.astype(np.float64)
-    return matrix.astype(np.float32), offset.astype(np.float32)
-
-
-def _gaussian_perfect_action(aberration_nm, params: EnvParams, mirror: _dm.Mirror):
-    """The least-squares action on ``mirror``: the nominal :attr:`EnvParams.mirror` (the model,
-    :func:`perfect_action`) or the bench's (:func:`bench_perfect_action`)."""
-    optics = _dm.make_mirror_optics(params.instrument, mirror)
-    c = jnp.asarray(aberration_nm, jnp.float32)
-    s = jnp.float32(params.resolved_action_scale_nm)
-    nominal = mirror is params.mirror
-    if params.dm_n_controlled is not None:
-        if nominal:
-            return -(c @ jnp.asarray(optics.modal_projection[: params.dm_n_controlled]).T) / s
-        matrix, offset = _modal_fit(params.instrument, mirror, params.dm_n_controlled)
-        return (c @ jnp.asarray(matrix).T + jnp.asarray(offset)) / s
-    box = jnp.minimum(1.0, jnp.float32(params.dm_stroke_nm) / s)  # the action's range, the stroke
-    u = c @ jnp.asarray(optics.unconstrained).T / s
-    h = jnp.asarray(optics.gram) * (s * s)
-    b = (c @ jnp.asarray(optics.zernike_coupling).T) * s
-    if not nominal and np.any(optics.offset_coupling):  # the stuck actuators' wavefront
-        u = u + jnp.asarray(optics.offset_unconstrained) / s
-        b = b + jnp.asarray(optics.offset_coupling) * s
-    # the unconstrained solution is exact when no screen's command reaches the bound
-    return _dm.box_least_squares(h, b, box, jnp.clip(u, -box, box),
-                                 lipschitz=optics.gram_norm * s * s,
-                                 needed=jnp.any(jnp.abs(u) > box))
+    """The mirror's command (nm) of an action (clip it to [-1, 1] first):
+    :meth:`DeformableMirror.command_nm` (on the actuator mirror the actuators' commands
+    ``(..., n_active)``, through the modes with ``dm_n_controlled``, clipped to the stroke)."""
+    return params.mirror.command_nm(action, params)
 
 
 def fitting_limit_strehl(aberration_nm, params: EnvParams):
-    """The noise-free Strehl ratio ``(...)`` of the fitting limit, in JAX (``dm="gaussian"``).
+    """The noise-free Strehl ratio ``(...)`` of the fitting limit, in JAX.
 
     :func:`bench_perfect_action` (clipped to [-1, 1]) applied to the aberrations
     ``(..., n_modes)`` nm, its in-focus image on the bench read under
-    ``params.strehl_definition``: what the environment's ``strehl`` of the best command of the
-    *actual* mirror is (with ``dm_errors`` the erroneous one; without, :func:`perfect_action`),
-    the denominator of a result as a fraction of the limit. It matches :func:`fitting_limit`'s
-    ``strehl`` (host, ``lsq_linear``) to about 1e-3 (``tests/test_dm_env.py``). ``ValueError``
-    with ``dm="zernike"``.
+    ``params.strehl_definition``: the denominator of a result as a fraction of the limit. It
+    matches :func:`fitting_limit`'s ``strehl`` (host, ``lsq_linear``) to about 1e-3
+    (``tests/test_dm_env.py``). One-line ``ValueError`` on a mirror without a fitting limit.
     """
-    if params.dm != "gaussian":
-        raise ValueError(f"fitting_limit_strehl needs dm='gaussian' (an actuator mirror), "
-                         f"got dm={params.dm!r}")
-    return _bench_strehl_of(aberration_nm, bench_perfect_action(aberration_nm, params), params)
+    return params.mirror.fitting_limit_strehl(aberration_nm, params)
 
 
 def model_limit_strehl(aberration_nm, params: EnvParams):
     """The noise-free Strehl ratio ``(...)`` on the bench of the *model's* best command
-    (:func:`perfect_action` of the nominal mirror, clipped to [-1, 1]; ``dm="gaussian"``): what
-    a controller that knew the aberration exactly but not the mirror's errors reaches (the
-    oracle). :func:`fitting_limit_strehl` without ``dm_errors``; at most about that with them
-    (it minimises the RMS on the nominal mirror, not on the actual one)."""
-    if params.dm != "gaussian":
-        raise ValueError(f"model_limit_strehl needs dm='gaussian' (an actuator mirror), "
-                         f"got dm={params.dm!r}")
-    return _bench_strehl_of(aberration_nm, perfect_action(aberration_nm, params), params)
-
-
-def _bench_strehl_of(aberration_nm, action, params: EnvParams):
-    """The environment's noise-free Strehl ``(...)`` of ``action`` (clipped) on the aberrations."""
-    action = jnp.clip(action, -1.0, 1.0)
-    clean = images_of_phase(params.instrument, _gaussian_phase(aberration_nm, action, params))
-    if params.strehl_definition == "on_axis":
-        return strehl_on_axis(clean)
-    return strehl_peak(clean)
+    (:func:`perfect_action`, clipped to [-1, 1]): what a controller that knew the aberration
+    exactly but not the mirror's errors reaches (the oracle). :func:`fitting_limit_strehl`
+    without ``dm_errors``; at most about that with them."""
+    return params.mirror.model_limit_strehl(aberration_nm, params)
 
 
 def fitting_limit(aberration_nm, params: EnvParams) -> dict:
-    """The actuator mirror's fitting limit of one screen (host, float64; ``dm="gaussian"``).
-
-    :func:`wavefront_rl.optics.dm.fitting_limit` of the screen's Zernike wavefront
-    ``(n_modes,)`` nm on the bench's actual mirror (:attr:`EnvParams.bench_mirror`: with
-    ``dm_errors`` the erroneous one), on the controlled space (the actuators within their
-    stroke, or the first ``dm_n_controlled`` nominal mirror modes), plus ``action``: that
-    command in action units (before the environment's clip to [-1, 1]). ``ValueError`` with
-    ``dm="zernike"``.
+    """The mirror's fitting limit of one screen ``(n_modes,)`` nm (host, float64):
+    :meth:`DeformableMirror.fitting_limit`, on the bench's actual mirror (with ``dm_errors``
+    the erroneous one), plus ``action``: that command in action units (before the
+    environment's clip to [-1, 1]). ``ValueError`` on a mirror without a fitting limit.
     """
-    mirror = params.bench_mirror
-    c = np.asarray(validate_aberration(aberration_nm, params), np.float64)
-    wavefront = c @ (params.instrument.basis_rad_per_nm.astype(np.float64) * _nm_per_rad(params))
-    fit = _dm.fitting_limit(mirror, wavefront, params.wavelength_nm, params.dm_n_controlled)
-    command = fit["command_nm"] if params.dm_n_controlled is None else fit["modal_nm"]
-    fit["action"] = command / params.resolved_action_scale_nm
-    return fit
+    mirror = params.mirror
+    if not mirror.has_fitting_limit:
+        raise mirror.refusal("fitting_limit")
+    return mirror.fitting_limit(validate_aberration(aberration_nm, params), params)

@@ -21,7 +21,6 @@ hashed or passed as an argument: it is only closed over inside the trace that bu
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Optional
 
 import jax
@@ -29,16 +28,15 @@ import numpy as np
 
 from .._checks import is_int, is_real, require, to_python_scalars
 from ..optics import dm as _dm
+from ..optics.actuator_mirror import DM_FIELDS  # noqa: F401 (re-exported)
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
+from ..optics.mirror import DeformableMirror, mirror_kind, mirror_kinds, mirror_of
 from ..optics.mismatch import BenchBank, BenchOptics, Mismatch, as_mismatch, make_bench_bank, make_bench_optics
 
 REWARD_STREHL = ("measured", "noise_free")
-#: Deformable mirrors: the paper's ideal Zernike corrector, or Gaussian actuators
-#: (:mod:`wavefront_rl.optics.dm`).
-DM_KINDS = ("zernike", "gaussian")
-#: The fields that describe the actuator mirror (unused with ``dm="zernike"``).
-DM_FIELDS = ("dm_actuators_across", "dm_coupling", "dm_stroke_nm", "dm_n_controlled", "dm_basis")
+# The mirror kinds (``dm``) are :func:`wavefront_rl.optics.mirror.mirror_kinds`; ``DM_FIELDS``
+# (re-exported) are the fields that describe the actuator mirror (unused with ``dm="zernike"``).
 
 #: Fields that are only numbers: traced (not compiled in) by the trainer, so a sweep over them
 #: is one program. ``None`` (``snr``, ``snr_max``, ``action_scale_nm``) is structural.
@@ -166,10 +164,10 @@ class EnvParams:
         (per-actuator gains, dead and stuck actuators, misregistration), and everything the
         controller knows stays nominal. The images, ``info["strehl"]``, the residual and
         :func:`~wavefront_rl.env.core.fitting_limit_strehl` (the actual mirror's best) use the
-        erroneous mirror (:attr:`bench_mirror`); the action's mapping to commands, the mirror
+        erroneous mirror (``mirror.actual``); the action's mapping to commands, the mirror
         modes, the active set, :attr:`resolved_action_scale_nm`,
         :func:`~wavefront_rl.env.core.perfect_action` and phase diversity's model use the
-        nominal one (:attr:`mirror`). Errors that change nothing (``MirrorErrors()``) give the
+        nominal one (``mirror.model``). Errors that change nothing (``MirrorErrors()``) give the
         nominal environment exactly. Structural: each value is its own compiled program
         (``docs/actuator_dm.md``, "The mirror's errors on a bench").
     """
@@ -205,8 +203,9 @@ class EnvParams:
         to_python_scalars(self)
         object.__setattr__(self, "mismatch", as_mismatch(self.mismatch))
         object.__setattr__(self, "dm_errors", as_mirror_errors(self.dm_errors))
-        if self.dm == "gaussian":
-            _resolve_gaussian(self)
+        kind = mirror_kind(self.dm)
+        if kind is not None:  # an unknown kind: validate names it
+            object.__setattr__(self, "n_actuators", kind.command_length(self))
         validate(self)
 
     # -- numeric fields as traced values -------------------------------------------------------
@@ -256,9 +255,11 @@ class EnvParams:
     def replace(self, **changes) -> "EnvParams":
         """A copy with some fields changed (validated); unknown names raise ``TypeError``.
 
-        With ``dm="gaussian"`` the command length ``n_actuators`` is derived again unless given.
+        A mirror that derives its command length (``dm="gaussian"``) derives ``n_actuators``
+        again unless given.
         """
-        if changes.get("dm", self.dm) == "gaussian" and "n_actuators" not in changes:
+        kind = mirror_kind(changes.get("dm", self.dm))
+        if kind is not None and kind.derives_command_length and "n_actuators" not in changes:
             changes["n_actuators"] = _N_ACTUATORS_DEFAULT
         return dataclasses.replace(self, **changes)
 
@@ -276,34 +277,18 @@ class EnvParams:
         )
 
     @property
-    def mirror(self) -> _dm.Mirror:
-        """The cached actuator mirror (:func:`wavefront_rl.optics.dm.make_mirror`) of
-        ``dm="gaussian"``; ``ValueError`` with the Zernike mirror."""
-        require(self.dm == "gaussian", "dm", "'gaussian' for an actuator mirror", self.dm)
-        if self.dm_basis == "zernike":
-            return _dm.make_zernike_fit_mirror(self.n_pupil, self.dm_actuators_across,
-                                               float(self.dm_coupling), float(self.dm_stroke_nm),
-                                               self.n_modes)
-        return _dm.make_mirror(self.n_pupil, self.dm_actuators_across, float(self.dm_coupling),
-                               float(self.dm_stroke_nm))
-
-    @property
-    def bench_mirror(self) -> _dm.Mirror:
-        """The bench's actual mirror (``dm="gaussian"``): :attr:`mirror` itself when
-        ``dm_errors`` is ``None`` or changes nothing, else the mirror of
-        :func:`~wavefront_rl.optics.dm.make_mirror` with ``errors=dm_errors`` (its influence
-        functions, gains, stuck actuators' wavefront) carrying :attr:`mirror`'s modes (the
-        controller's calibration, of either ``dm_basis``). Cached."""
-        nominal = self.mirror
-        if self.dm_errors is None or self.dm_errors.is_nominal:
-            return nominal
-        return _bench_mirror(nominal, self.dm_errors)
+    def mirror(self) -> DeformableMirror:
+        """The cached mirror of ``dm`` and its fields
+        (:func:`wavefront_rl.optics.mirror.mirror_of`): what the environment, the estimators
+        and the runs ask about the corrector, never its kind. It carries ``dm_errors``
+        (its :meth:`~wavefront_rl.optics.mirror.DeformableMirror.nominal` is the model's)."""
+        return mirror_of(self)
 
     @property
     def screen_modes(self) -> int:
         """Modes whose RMS is ``rms_nm`` in each screen: the first ``n_actuators`` (the Zernike
         mirror's correctable part) or, with ``dm="gaussian"``, all ``n_modes``."""
-        return self.n_modes if self.dm == "gaussian" else self.n_actuators
+        return self.mirror.screen_modes(self)
 
     @property
     def bench_optics(self) -> Optional[BenchOptics]:
@@ -339,8 +324,9 @@ class EnvParams:
         if self.action_scale_nm is not None:
             v = self.action_scale_nm
             return float(v) if isinstance(v, (int, float)) else v  # traced: as it is
-        if self.dm == "gaussian" and self.dm_n_controlled is None:
-            return float(self.dm_stroke_nm)
+        default = self.mirror.default_action_scale_nm(self)
+        if default is not None:
+            return default
         return float(self.mode_bounds_nm.max())
 
     @property
@@ -367,7 +353,8 @@ def validate(p: EnvParams) -> None:
     """Raise ``ValueError`` naming the first out-of-range parameter and its allowed range."""
     require(is_int(p.n_modes) and p.n_modes >= 1, "n_modes", "an integer >= 1", p.n_modes)
     require(
-        is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes or p.dm == "gaussian",
+        is_int(p.n_actuators) and 1 <= p.n_actuators <= p.n_modes
+        or getattr(mirror_kind(p.dm), "derives_command_length", False),
         "n_actuators", f"an integer in [1, n_modes={p.n_modes}]", p.n_actuators,
     )
     require(is_real(p.wavelength_nm) and p.wavelength_nm > 0, "wavelength_nm",
@@ -423,22 +410,6 @@ def validate(p: EnvParams) -> None:
 
 _N_ACTUATORS_DEFAULT = next(f.default for f in dataclasses.fields(EnvParams)
                             if f.name == "n_actuators")
-_DM_NAMES = {"actuators_across": "dm_actuators_across", "coupling": "dm_coupling",
-             "stroke_nm": "dm_stroke_nm", "n_pupil": "n_pupil"}
-
-
-def _resolve_gaussian(p: EnvParams) -> None:
-    """Check the actuator mirror's fields and set ``n_actuators`` to its command length."""
-    require(is_int(p.n_pupil) and 8 <= p.n_pupil <= 2048, "n_pupil", "an integer in [8, 2048]",
-            p.n_pupil)
-    _dm.check_geometry(p.n_pupil, p.dm_actuators_across, p.dm_coupling, p.dm_stroke_nm, _DM_NAMES)
-    mirror = p.mirror
-    _dm.check_n_controlled(p.dm_n_controlled, mirror, "dm_n_controlled")
-    length = mirror.n_active if p.dm_n_controlled is None else p.dm_n_controlled
-    require(p.n_actuators in (length, _N_ACTUATORS_DEFAULT), "n_actuators",
-            f"the mirror's command length {length} with dm='gaussian' (its active actuators, or "
-            f"dm_n_controlled), or left at its default", p.n_actuators)
-    object.__setattr__(p, "n_actuators", length)
 
 
 def as_mirror_errors(value) -> Optional[_dm.MirrorErrors]:
@@ -477,46 +448,8 @@ def as_mirror_errors(value) -> Optional[_dm.MirrorErrors]:
         raise ValueError(f"dm_errors.{e}") from None
 
 
-@functools.lru_cache(maxsize=32)
-def _bench_mirror(nominal: _dm.Mirror, errors: _dm.MirrorErrors) -> _dm.Mirror:
-    """The erroneous mirror with the nominal one's modes (see :attr:`EnvParams.bench_mirror`)."""
-    actual = _dm.make_mirror(nominal.n_pupil, nominal.actuators_across, nominal.coupling,
-                             nominal.stroke_nm, errors)
-    return dataclasses.replace(actual, mode_to_command=nominal.mode_to_command,
-                               modes=nominal.modes, mode_frequency=nominal.mode_frequency)
-
-
 def _validate_dm(p: EnvParams) -> None:
     """The mirror's fields (``ValueError`` naming the first bad one and its range)."""
-    require(p.dm in DM_KINDS, "dm", f"one of {DM_KINDS}", p.dm)
-    if p.dm == "zernike":
-        require(p.dm_errors is None, "dm_errors", "None with dm='zernike' (the Zernike mirror's "
-                "errors are mismatch.dm_gain_rms and mismatch.dm_crosstalk_rms)", p.dm_errors)
-        require(p.dm_n_controlled is None, "dm_n_controlled", "None with dm='zernike'",
-                p.dm_n_controlled)
-        require(p.dm_basis == "frequency", "dm_basis", "'frequency' (its default) with "
-                "dm='zernike'", p.dm_basis)
-        return
-    require(p.dm_basis in _dm.MODE_BASES, "dm_basis", f"one of {_dm.MODE_BASES}", p.dm_basis)
-    require(p.dm_basis == "frequency" or p.dm_n_controlled is not None, "dm_n_controlled",
-            f"an integer (the modes commanded) with dm_basis={p.dm_basis!r}", p.dm_n_controlled)
-    max_nm = MAX_WAVEFRONT_WAVES * p.wavelength_nm
-    require(p.dm_stroke_nm <= max_nm, "dm_stroke_nm",
-            f"a number in (0, {MAX_WAVEFRONT_WAVES} wavelengths = {max_nm:g}] (nm)", p.dm_stroke_nm)
-    # the mirror controls the halo out to N/2 lambda/D: the detector must see that far each side
-    need = p.pixels_per_lambda_over_d * p.dm_actuators_across
-    require(p.detector_pixels >= need - 1e-9, "detector_pixels",
-            f"at least pixels_per_lambda_over_d x dm_actuators_across = {need:g} with "
-            f"dm='gaussian' (the control radius N/2 lambda/D on each side of the axis)",
-            p.detector_pixels)
-    require(p.mismatch is None, "mismatch", "None with dm='gaussian' (the actuator mirror's "
-            "bench errors are dm_errors)", p.mismatch)
-    if p.dm_errors is not None:
-        e, n_active = p.dm_errors, p.mirror.n_active
-        for name, idx in (("dead", e.dead), ("stuck", tuple(s[0] for s in e.stuck))):
-            bad = [k for k in idx if k >= n_active]
-            require(not bad, f"dm_errors.{name}", f"indices among the {n_active} active "
-                    f"actuators of this mirror, in [0, {n_active})", bad[0] if bad else None)
-        bad = [s for s in e.stuck if abs(s[1]) > p.dm_stroke_nm]
-        require(not bad, "dm_errors.stuck", f"(index, value_nm) pairs with |value_nm| <= "
-                f"dm_stroke_nm = {p.dm_stroke_nm:g}", bad[0] if bad else None)
+    kind = mirror_kind(p.dm)
+    require(kind is not None, "dm", f"one of {mirror_kinds()}", p.dm)
+    kind.validate(p, MAX_WAVEFRONT_WAVES * p.wavelength_nm)

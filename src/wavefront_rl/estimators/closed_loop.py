@@ -58,8 +58,8 @@ def closed_loop_policy(estimate_residual_nm, params: EnvParams, gain: float = 1.
     clip-fraction diagnostics count it). Zernike mirror only: ``ValueError`` naming ``dm``
     with ``dm="gaussian"`` (:func:`aberration_closed_loop_policy` there).
     """
-    require(params.dm == "zernike", "dm", "'zernike' for closed_loop_policy (a residual on Zernike "
-            "modes; with dm='gaussian' use aberration_closed_loop_policy)", params.dm)
+    params.mirror.require_zernike_residual("closed_loop_policy", "aberration_closed_loop_policy",
+                                           "a residual on Zernike modes; ")
     scale = jnp.float32(params.resolved_action_scale_nm)
 
     def act(obs):

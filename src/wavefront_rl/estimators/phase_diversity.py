@@ -150,14 +150,14 @@ def fitted_modes(params: EnvParams) -> int:
     """How many Zernike coefficients the fit estimates: the Zernike mirror's controllable
     ``n_actuators`` (the residual on them), or with ``dm="gaussian"`` all ``n_modes`` (the
     aberration)."""
-    return params.n_modes if params.dm == "gaussian" else params.n_actuators
+    return params.n_actuators if params.mirror.zernike_residual else params.n_modes
 
 
 def require_zernike_mirror(params: EnvParams, what: str) -> None:
-    """One-line ``ValueError`` naming ``dm`` unless ``params.dm == "zernike"``: for the methods
-    that model the mirror as Zernike modes and are not implemented for the actuator mirror."""
-    require(params.dm == "zernike", "dm", f"'zernike' for {what} (with dm='gaussian' use "
-            f"maximum-likelihood PhaseDiversity or the oracle)", params.dm)
+    """One-line ``ValueError`` naming ``dm`` unless the mirror's residual is Zernike
+    coefficients (the Zernike mirror): for the methods that model the mirror as Zernike modes
+    and are not implemented for the actuator mirror (the text is the mirror's)."""
+    params.mirror.require_zernike_residual(what, "maximum-likelihood PhaseDiversity or the oracle")
 
 
 def validate_previous_command(previous_command, n: int, params: EnvParams) -> np.ndarray:
@@ -180,7 +180,7 @@ def mirror_phase_rad(previous_command, params: EnvParams):
     :func:`~wavefront_rl.optics.dm.mirror_phase` with a zero aberration (stuck actuators
     included). Added to the aberration's Zernike phase it is the environment's in-focus phase
     (to float32 rounding of the sum's order)."""
-    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
+    optics = _dm.make_mirror_optics(params.instrument, params.mirror.model)
     command = core.dm_command_nm(jnp.clip(jnp.asarray(previous_command, jnp.float32), -1.0, 1.0),
                                  params)
     zero = jnp.zeros(command.shape[:-1] + (params.n_modes,), jnp.float32)
@@ -191,8 +191,8 @@ def mirror_phase_rad(previous_command, params: EnvParams):
 def _command_to_zernike(params: EnvParams) -> np.ndarray:
     """``(n_active, n_modes)`` float32: the Zernike coefficients (nm, least squares over the
     pupil, piston free) of each actuator's unit wavefront (nm per nm)."""
-    optics = _dm.make_mirror_optics(params.instrument, params.mirror)
-    pupil = params.mirror.pupil
+    optics = _dm.make_mirror_optics(params.instrument, params.mirror.model)
+    pupil = params.mirror.model.pupil
     z = params.instrument.basis_rad_per_nm.astype(np.float64)[:, pupil] / (2 * np.pi / params.wavelength_nm)
     z = z - z.mean(axis=1, keepdims=True)
     gram_z = z @ z.T / pupil.sum()
@@ -220,7 +220,7 @@ def model_images(x_nm, params: EnvParams, previous_command=None):
     ``previous_command`` ``(..., n_actuators)`` (action units; ``None``: a flat mirror) is the
     mirror's current command, whose wavefront the images include (:func:`mirror_phase_rad`).
     """
-    if params.dm == "gaussian":
+    if not params.mirror.zernike_residual:
         mirror = None if previous_command is None else mirror_phase_rad(previous_command, params)
         return _mirror_model_images(x_nm, params, mirror)
     if previous_command is not None:
@@ -290,7 +290,7 @@ def _fit_one(x0_nm, images_peak, params: EnvParams, config: PhaseDiversityConfig
     actuator mirror's phase in the model (``dm="gaussian"``, :func:`mirror_phase_rad`)."""
 
     def f(u):
-        if params.dm == "gaussian":
+        if not params.mirror.zernike_residual:
             model = _mirror_model_images(u * _UNIT_NM, params, mirror_rad)
             return nll_of_model(model, images_peak, params, config.likelihood)
         return negative_log_likelihood(u * _UNIT_NM, images_peak, params, config.likelihood)
@@ -354,7 +354,7 @@ def fit_phase_diversity(images_peak, params: EnvParams, config: PhaseDiversityCo
         Its negative log-likelihood (see :func:`negative_log_likelihood`).
     """
     starts = jnp.asarray(start_points_nm(params, config))
-    if params.dm != "gaussian":
+    if params.mirror.zernike_residual:
         if previous_command is not None:
             raise ValueError("previous_command must be None with dm='zernike' (the fit is of the "
                              "residual: aberration plus mirror), got an array")
@@ -409,7 +409,7 @@ class PhaseDiversity:
     def _estimate_aberration(self, images_peak, previous_command):
         """Aberration ``(n, fitted)`` nm from images and previous commands (traceable)."""
         p = self.env_params
-        if p.dm == "gaussian":
+        if not p.mirror.zernike_residual:
             return fit_phase_diversity(images_peak, p, self.config, previous_command)[0]
         # the Zernike mirror: the residual minus the mirror's shape, on the controllable modes
         shape = jnp.clip(previous_command, -1.0, 1.0) * jnp.float32(p.resolved_action_scale_nm)
@@ -418,10 +418,10 @@ class PhaseDiversity:
     def estimate_residual_nm(self, images_peak):
         """``(n, 2, M, M)`` peak-unit images to ``(n, n_actuators)`` nm (traceable); Zernike
         mirror only (with ``dm="gaussian"``: :meth:`estimate_aberration_nm`)."""
-        if self.env_params.dm == "gaussian":
-            raise ValueError("estimate_residual_nm needs dm='zernike' (on the actuator mirror the "
-                             "residual is no Zernike vector); use estimate_aberration_nm(images_peak, "
-                             "previous_command)")
+        if not self.env_params.mirror.zernike_residual:
+            raise ValueError(f"estimate_residual_nm needs dm='zernike' (on dm="
+                             f"{self.env_params.dm!r} the residual is no Zernike vector); use "
+                             f"estimate_aberration_nm(images_peak, previous_command)")
         if isinstance(images_peak, jax.core.Tracer):
             return self._estimate(images_peak)
         validate_images(images_peak, self.env_params)
@@ -465,7 +465,7 @@ class PhaseDiversity:
         projection; then the environment clips it to [-1, 1])."""
         p = env_params or self.env_params
         a = jnp.asarray(aberration_nm, jnp.float32)
-        if p.dm != "gaussian":
+        if p.mirror.zernike_residual:
             return -a / jnp.float32(p.resolved_action_scale_nm)
         return core.perfect_action(a, p)
 
@@ -478,10 +478,10 @@ class PhaseDiversity:
         environment acted in; with ``dm="gaussian"`` its mirror, modes and action scale must be
         the model's (one-line ``ValueError`` otherwise)."""
         env = env_params or self.env_params
-        if self.env_params.dm != "gaussian":
-            if env.dm == "gaussian":
-                raise ValueError("env_params must have dm='zernike' as the model (PhaseDiversity "
-                                 "of a Zernike-mirror model), got dm='gaussian'")
+        if self.env_params.mirror.zernike_residual:
+            if not env.mirror.zernike_residual:
+                raise ValueError(f"env_params must have dm={self.env_params.dm!r} as the model "
+                                 f"(PhaseDiversity of a Zernike-mirror model), got dm={env.dm!r}")
             return closed_loop_policy(self._estimate, env)
         _check_same_mirror(self.env_params, env)
         return aberration_closed_loop_policy(self._estimate_aberration, env)

@@ -105,8 +105,8 @@ def _estimator_method(name: str, p: EnvParams, output: Path, supervised_samples:
     if name == "linear":
         return Method("linear phase diversity", lambda q, s: _stateless(LinearPhaseDiversity(q).policy()), 0)
     if name == "oracle":
-        label = ("oracle (perfect controllable modes)" if p.dm != "gaussian"
-                 else "oracle (fitting limit)" if p.bench_mirror is p.mirror
+        label = ("oracle (perfect controllable modes)" if not p.mirror.has_fitting_limit
+                 else "oracle (fitting limit)" if p.mirror.is_nominal
                  else "oracle (the nominal mirror's fitting-limit command)")  # dm_errors: the model's
         return Method(label, lambda q, s: _stateless(oracle_policy_for(s, q)), 0)
     if name in ("supervised", "supervised_cnn"):
@@ -234,8 +234,8 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
     except ValueError as e:
         raise ConfigError(str(e)) from None
     refused = [e for e in estimators if e not in MIRROR_ESTIMATORS]
-    if p.dm == "gaussian" and refused:
-        raise ConfigError(f"--estimators must be among {','.join(MIRROR_ESTIMATORS)} with dm='gaussian' "
+    if not p.mirror.zernike_residual and refused:
+        raise ConfigError(f"--estimators must be among {','.join(MIRROR_ESTIMATORS)} with dm={p.dm!r} "
                           f"(the others model a Zernike mirror), got {refused[0]!r}")
     samples = {"mlp": supervised_samples, "cnn": supervised_cnn_samples or supervised_samples}
     make_output_dir(output)
@@ -251,10 +251,10 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
         if progress:
             print(f"{m.name}: SR mean {rows[-1]['sr_mean']:.4f}, residual {rows[-1]['residual_nm_mean']:.2f} nm "
                   f"({time.perf_counter() - t:.0f} s)", flush=True)
-    bound = cramer_rao_bound(p, 0.0) if p.snr is not None and p.dm != "gaussian" else None
+    bound = cramer_rao_bound(p, 0.0) if p.snr is not None and p.mirror.zernike_residual else None
     result = {"screens": screens_text, "env": {k: getattr(p, k) for k in p.field_names()}, "rows": rows,
               "per_step_mean_sr": curves, "cramer_rao_at_zero_residual": bound}
-    if p.dm == "gaussian":
+    if p.mirror.has_fitting_limit:
         result["fitting_limit_strehl_mean"] = float(jax.jit(
             lambda s: core.fitting_limit_strehl(s, p))(screens).mean())
 
@@ -266,7 +266,7 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
             sweep_rows.append(_row(m, q, r))
             if progress:
                 print(f"SNR {snr}: {m.name}: SR mean {sweep_rows[-1]['sr_mean']:.4f}", flush=True)
-        if snr is not None and q.dm != "gaussian":
+        if snr is not None and q.mirror.zernike_residual:
             b = cramer_rao_bound(q, 0.0)
             sweep_rows.append({"method": "Cramer-Rao bound (next estimate, at zero residual)", "snr": snr,
                                "sr_mean": b["strehl"], "residual_nm_mean": b["residual_nm"]})

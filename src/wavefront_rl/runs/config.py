@@ -108,8 +108,9 @@ class RunConfig:
             env["dm_errors"] = {k: lists(getattr(self.env.dm_errors, k))
                                 for k in MirrorErrors.field_names()
                                 if getattr(self.env.dm_errors, k) != getattr(default, k)}
-        if self.env.dm == "zernike":  # the paper's mirror: written as before the others existed
-            for k in ("dm",) + DM_FIELDS:
+        # the mirror's own fields only (the paper's mirror: none, as before the others existed)
+        for k in ("dm",) + DM_FIELDS:
+            if k not in self.env.mirror.config_fields:
                 del env[k]
         # optional algorithm keys that are off (None) are left out, so that adding one keeps
         # the fingerprint of earlier runs

@@ -182,7 +182,7 @@ def evaluate_policy(policy: Policy, env_params: EnvParams | None = None, n_scree
     for name, x in last.items():
         out[name] = {k: float(v) for k, v in summary_stats(x).items()}
     out["wrapping"] = wrapping_summary(*classify_wrapping(wrap, p.wavelength_nm), last["strehl"])
-    if p.dm == "gaussian":  # the actuator mirror: results as a fraction of each screen's limit
+    if p.mirror.has_fitting_limit:  # the actuator mirror: results as a fraction of each screen's limit
         limit = np.asarray(_fitting_limit_strehl(jnp.asarray(screens), p), np.float64)
         out["fitting_limit_strehl"] = {k: float(v) for k, v in summary_stats(limit).items()}
         out["strehl_fraction_of_limit"] = {k: float(v) for k, v in

@@ -58,9 +58,10 @@ OPTIONAL_COLUMNS = frozenset({"bench_clip_fraction_higher", "bench_clip_fraction
 
 
 def csv_columns(cfg: RunConfig) -> tuple:
-    """The ``metrics.csv`` columns of a run: the run's, the benchmark's (with ``dm="gaussian"``
-    also :data:`~wavefront_rl.env.benchmark.LIMIT_COLUMNS`), then its agent's."""
-    limit = LIMIT_COLUMNS if cfg.env.dm == "gaussian" else ()
+    """The ``metrics.csv`` columns of a run: the run's, the benchmark's (on a mirror with a
+    fitting limit, ``dm="gaussian"``, also :data:`~wavefront_rl.env.benchmark.LIMIT_COLUMNS`),
+    then its agent's."""
+    limit = LIMIT_COLUMNS if cfg.env.mirror.has_fitting_limit else ()
     return RUN_COLUMNS + BENCH_COLUMNS + limit + agents.get(cfg.agent).metrics_columns
 
 
@@ -223,7 +224,7 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
     last_update = max((int(r["update"]) for r in rows), default=0)
     final = [r for r in rows if int(r["update"]) == last_update]
     keys = ("bench_strehl_mean", "bench_strehl_median", "bench_strehl_p25", "bench_strehl_p75")
-    if cfg.env.dm == "gaussian":
+    if cfg.env.mirror.has_fitting_limit:
         keys += LIMIT_COLUMNS
     per_seed = {r["seed"]: {k: float(r[k]) for k in keys} for r in final}
     means = [v["bench_strehl_mean"] for v in per_seed.values()]
@@ -239,7 +240,7 @@ def write_summary(run_dir: Path, cfg: RunConfig, wall_s: float, interrupted: boo
         "strehl_definition": cfg.env.strehl_definition,
         "final_benchmark_strehl_per_seed": per_seed,
         "final_benchmark_strehl_across_seeds": float_stats(means) if means else None,
-        **(_limit_summary(per_seed) if cfg.env.dm == "gaussian" else {}),
+        **(_limit_summary(per_seed) if cfg.env.mirror.has_fitting_limit else {}),
         "seeds": list(cfg.seeds),
         "wavefront_rl_version": __version__,
         "code_version": code_version(),
