@@ -242,21 +242,30 @@ def _agent_name_uses(source: str, names, config_classes) -> list[str]:
 def _mirror_kind_uses(source: str, kinds=MIRROR_KINDS, fields=MIRROR_KIND_FIELDS) -> list[str]:
     """Where ``source`` asks a mirror its kind: ``dm`` or ``dm_basis`` (a name or an attribute)
     in an ``==``, ``!=``, ``in`` or ``not in`` comparison, or matched; a mirror kind's name
-    (``"gaussian"``, ``"zernike"``) compared with anything, matched or used as a dict key. One
-    ``"line N: what"`` per offending expression, in line order."""
+    (``"gaussian"``, ``"zernike"``) compared with or matched against anything that names a
+    mirror's kind (a name holding ``dm``, ``mirror``, ``kind`` or ``basis``: ``likelihood ==
+    "gaussian"`` is another Gaussian), or used as a dict key. One ``"line N: what"`` per
+    offending expression, in line order."""
+    kind_like = lambda node: (_last_name(node) in fields or any(
+        w in (_last_name(node) or "").lower() for w in ("dm", "mirror", "kind", "basis")))
     found = set()
-    for node in ast.walk(ast.parse(source)):
+    tree = ast.parse(source)
+    matched = {id(case.pattern) for node in ast.walk(tree) if isinstance(node, ast.Match)
+               and kind_like(node.subject) for case in node.cases}
+    for node in ast.walk(tree):
         what = None
         if isinstance(node, ast.Compare):
             sides = [node.left, *node.comparators]
             equality = any(isinstance(op, (ast.Eq, ast.NotEq, ast.In, ast.NotIn)) for op in node.ops)
             asked = [_last_name(s) for s in sides if _last_name(s) in fields]
-            hits = [c for s in sides for c in _constants(s) if c in kinds]
+            hits = ([c for s in sides for c in _constants(s) if c in kinds]
+                    if any(kind_like(s) for s in sides) else [])
             what = (f"compares {asked[0]}" if asked and equality
                     else f"compares {hits[0]!r}" if hits else None)
         elif isinstance(node, ast.Match) and _last_name(node.subject) in fields:
             what = f"match {_last_name(node.subject)}"
-        elif isinstance(node, ast.MatchValue) and any(c in kinds for c in _constants(node.value)):
+        elif (isinstance(node, ast.MatchValue) and id(node) in matched
+              and any(c in kinds for c in _constants(node.value))):
             what = f"case {ast.unparse(node.value)}"
         elif isinstance(node, ast.Dict):
             keys = [c for k in node.keys if k is not None for c in _constants(k) if c in kinds]
@@ -434,7 +443,8 @@ def test_the_mirror_kind_checker_finds_a_planted_branch(kind):
 def test_the_mirror_kind_checker_passes_asking_the_mirror():
     clean = ('m = make_mirror(p)\nbasis = m.basis if m is not None else None\n'
              'p = p.replace(dm="gaussian")\nok = p.dm is None\nname = f"{p.dm}"\n'
-             'CHOICES = ("zernike", "gaussian")\n')
+             'CHOICES = ("zernike", "gaussian")\nok = likelihood == "gaussian"\n'
+             'match likelihood:\n    case "gaussian":\n        pass\n')
     assert _mirror_kind_uses(clean) == []
 
 
