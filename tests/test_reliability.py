@@ -164,7 +164,7 @@ def test_interrupted_training_resumes_to_the_uninterrupted_result(tmp_path, sig,
         time.sleep(0.2)
     proc.send_signal(sig)
     stdout, err = proc.communicate(timeout=120)
-    expected_rc = {signal.SIGINT: 130, signal.SIGTERM: 130, signal.SIGKILL: -signal.SIGKILL}[sig]
+    expected_rc = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGKILL: -signal.SIGKILL}[sig]
     assert proc.returncode == expected_rc, (stdout + err).decode(errors="replace")[-3000:]
     stopped_at = json.loads((out / "checkpoint.json").read_text())["update"]
     assert 0 < stopped_at < 50  # stopped before the end

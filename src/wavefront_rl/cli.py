@@ -23,6 +23,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -281,7 +282,15 @@ def _train(args) -> int:
     if across:
         print(f"{out}: {summary['timesteps']:,} steps, benchmark SR mean {across['mean']:.4f} "
               f"(p25 {across['p25']:.4f}, p75 {across['p75']:.4f}) in {summary['wall_s']:.0f} s")
-    return 130 if summary["interrupted"] else 0
+    return _interrupted_code() if summary["interrupted"] else 0
+
+
+def _interrupted_code() -> int:
+    """130 after SIGINT, 143 after SIGTERM (128 + the signal's number), as a shell reports it."""
+    from .runs import signals
+
+    stop = signals.current()
+    return 130 if stop is None else stop.exit_code
 
 
 def _train_bench(args) -> int:
@@ -499,13 +508,19 @@ def main(argv=None) -> int:
     from .runs.programs import ProgramsFailed
     from .runs.rundir import TrainingDiverged
     from .runs.sweep import SweepInterrupted
+    from .runs import signals
     from .runs.trainer import StoppedNow
 
+    # A training obeys Ctrl-C and SIGTERM from here on, whatever it is doing (runs/signals.py);
+    # a training through a bench has its own handling (bench/safety.py).
+    trains = args.command == "sweep" or (args.command == "train" and args.bench is None)
+    stop = None
     try:
-        code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
-                "sweep": _sweep, "report": _report, "bench": _bench,
-                "correct": _correct}[args.command](args)
-        sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
+        with signals.listening(exit_in_setup=True) if trains else contextlib.nullcontext() as stop:
+            code = {"train": _train, "evaluate": _evaluate, "compare": _compare,
+                    "sweep": _sweep, "report": _report, "bench": _bench,
+                    "correct": _correct}[args.command](args)
+            sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
         return code
     except (ConfigError, TrainingDiverged, ProgramsFailed) as e:
         print(f"wavefront-rl: error: {e}", file=sys.stderr)
@@ -522,12 +537,12 @@ def main(argv=None) -> int:
         # would tear JAX down under that thread (an abort), so leave now, as the user asked.
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(130)
+        os._exit(130 if stop is None else stop.exit_code)
     except (SweepInterrupted, KeyboardInterrupt):
         # A sweep whose training was interrupted (it said how to resume) or Ctrl-C outside a
         # training: the shell's convention for an interrupted command, so that `&&` does not
         # go on.
-        return 130
+        return 130 if stop is None else stop.exit_code
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ def run_programs(programs: list[list[tuple[RunConfig, Path]]], executor: str = "
     ``executor``: ``"local"`` (one after the other, here) or ``"ray"`` (one Ray task per
     program on the cluster at ``address``, or a local Ray when ``None``). ``stop_at_steps``:
     see :func:`train_program`; one value for every program or a sequence with one per program.
+    A program interrupted by a signal ends the local loop: the summaries returned are then
+    those of the programs up to it.
     """
     if executor not in EXECUTORS:
         raise ConfigError(f"executor must be one of {EXECUTORS}, got {executor!r}")
@@ -40,4 +42,6 @@ def run_programs(programs: list[list[tuple[RunConfig, Path]]], executor: str = "
         names = ", ".join(Path(d).name for _, d in program)
         print(f"[program {i + 1}/{len(programs)}] {names}", file=sys.stderr, flush=True)
         results.append(train_program(program, progress=progress, stop_at_steps=stop))
+        if any(s.get("interrupted") for s in results[-1]):
+            break  # Ctrl-C or SIGTERM: the programs not started yet wait for the next run
     return results

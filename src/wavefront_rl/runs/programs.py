@@ -34,8 +34,9 @@ def train_program(program: list, progress: bool = True, stop_at_steps: int | Non
     from .trainer import train_runs
 
     prepare_program(program)
+    # interrupted, a program is resumed by running its sweep again: the caller says how
     return train_runs([(cfg, Path(d)) for cfg, d in program], resume=True, progress=progress,
-                      stop_at_timesteps=stop_at_steps)
+                      stop_at_timesteps=stop_at_steps, resume_hint=False)
 
 
 def per_program_stops(stop_at_steps, n_programs: int) -> list:

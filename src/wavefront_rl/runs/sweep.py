@@ -229,12 +229,18 @@ def run_sweep(sweep: Sweep, output: Path | str = "results", seeds=None, total_st
                 target = check if target is None else min(target, check)
             targets.append(target)
         before = sorted((p.run.name, p.update) for prog in programs for p in prog)
-        summaries = run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
-                                 executor=executor, address=address, progress=progress,
-                                 stop_at_steps=targets)
+        again = (f"run it again to resume: wavefront-rl sweep {sweep.name}"
+                 + (" --quick" if quick else "") + f" --output {output}")
+        try:
+            summaries = run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
+                                     executor=executor, address=address, progress=progress,
+                                     stop_at_steps=targets)
+        except KeyboardInterrupt:  # a second signal: stopped now, the last updates kept
+            print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr, flush=True)
+            raise
         if any(s.get("interrupted") for prog in summaries for s in prog):
-            print(f"sweep {sweep.name}: interrupted; run it again to resume", file=sys.stderr)
-            raise SweepInterrupted(f"sweep {sweep.name} interrupted; run it again to resume")
+            print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr)
+            raise SweepInterrupted(f"sweep {sweep.name} interrupted; {again}")
         if rule is not None:
             for prog in programs:
                 for p in prog:

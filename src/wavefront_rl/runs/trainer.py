@@ -10,17 +10,20 @@ every ``checkpoint_every`` updates, every minute and on interruption
 are dropped first, so the file is the same as an uninterrupted run's (except wall time), and the
 final parameters are bitwise identical on the same machine (same compiled program, same inputs).
 
-Signals. The compiled updates run in a worker thread, so that the main thread handles Ctrl-C
-and SIGTERM at once, even during a long update or XLA's compilation. The first signal is
-acknowledged immediately and the training stops after the update in hand (its checkpoint,
-policy and summary written); a second stops now, keeping the last completed update (the one in
-flight is abandoned) and raising :class:`StoppedNow`.
+Signals (:mod:`wavefront_rl.runs.signals`). The compiled updates run in a worker thread, and a
+thread of their own receives Ctrl-C and SIGTERM, so that each is acknowledged at once, even
+during a long update or XLA's compilation. The first SIGINT stops the training after the update
+in hand (its checkpoint, policy and summary written); the first SIGTERM too when that update
+ends within :data:`~wavefront_rl.runs.signals.GRACE_S`, else at that time without it; a second
+signal stops now. Stopping now keeps the last completed update (the one in flight is abandoned
+on its thread) and raises :class:`StoppedNow`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import signal
+import os
 import sys
 import threading
 import time
@@ -35,6 +38,7 @@ from .checkpoint import CHECKPOINT_SECONDS, load_checkpoint, read_checkpoint_met
 from .config import ConfigError, RunConfig
 from .memory import check_memory
 from .plots import plot_learning_curve
+from . import signals
 from .rundir import TrainingDiverged, csv_columns, metrics_rows, read_metrics, write_summary
 
 
@@ -74,7 +78,8 @@ class _TensorBoard:
 
 def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_every: int | None = None,
               progress: bool = True, max_updates: int | None = None,
-              tensorboard: bool | None = None, stop_at_timesteps: int | None = None) -> dict:
+              tensorboard: bool | None = None, stop_at_timesteps: int | None = None,
+              resume_hint: bool = True) -> dict:
     """Train (or resume) a run in ``run_dir``; returns the summary dictionary.
 
     ``checkpoint_every``: updates between checkpoints (default 25; on resume, the run's own
@@ -85,10 +90,11 @@ def train_run(cfg: RunConfig, run_dir: Path, resume: bool = False, checkpoint_ev
     of ``total_timesteps``. ``tensorboard``: also write TensorBoard scalars (default: only if
     ``run_dir/tensorboard`` exists, i.e. when resuming a run that logged them). Resuming a
     directory that has a configuration but no checkpoint yet (killed before its first one)
-    starts it from update 0.
+    starts it from update 0. ``resume_hint``: on interruption, print the ``train --resume``
+    command that continues it (a sweep says instead that running it again resumes it).
     """
     return train_runs([(cfg, Path(run_dir))], resume, checkpoint_every, progress, max_updates,
-                      tensorboard, stop_at_timesteps)[0]
+                      tensorboard, stop_at_timesteps, resume_hint)[0]
 
 
 def program_key(cfg: RunConfig) -> tuple:
@@ -106,7 +112,8 @@ def _concat_states(template, states: list):
 
 def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = None,
                progress: bool = True, max_updates: int | None = None,
-               tensorboard: bool | None = None, stop_at_timesteps: int | None = None) -> list[dict]:
+               tensorboard: bool | None = None, stop_at_timesteps: int | None = None,
+               resume_hint: bool = True) -> list[dict]:
     """Train (or resume) several runs side by side in one compiled program.
 
     ``runs``: ``[(RunConfig, run_dir), ...]`` with equal :func:`program_key` (the same shapes
@@ -178,12 +185,15 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     checkpoint_every = 25 if checkpoint_every is None else checkpoint_every
     if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
         raise ConfigError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
+    stop = signals.current()
     for (_, d), rows in zip(runs, rows_of):
-        try:
-            with open(d / "metrics.csv", "w", newline="") as f:
-                writer = csv.DictWriter(f, columns)
-                writer.writeheader()
-                writer.writerows(rows)
+        try:  # whole or not at all: an exit on a signal may come at any time
+            with stop.writing() if stop is not None else contextlib.nullcontext():
+                with open(d / "metrics.csv.tmp", "w", newline="") as f:
+                    writer = csv.DictWriter(f, columns)
+                    writer.writeheader()
+                    writer.writerows(rows)
+                os.replace(d / "metrics.csv.tmp", d / "metrics.csv")
         except OSError as e:
             raise ConfigError(f"cannot write {d / 'metrics.csv'}: {e.strerror or e}") from None
     total = algo.num_updates
@@ -197,7 +207,7 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     if stop_at_timesteps is not None:
         todo = min(todo, max(-(-stop_at_timesteps // algo.batch_size) - done, 0))
     loop = _TrainingLoop(runs, state, done, wall0, columns, bounds, checkpoint_every, total,
-                         algo, progress, tensorboard, run_slice)
+                         algo, progress, tensorboard, run_slice, resume_hint)
     return loop.run(agent, todo)
 
 
@@ -207,13 +217,16 @@ class _TrainingLoop:
     main thread, the results saved once the updates stop (see the module docstring)."""
 
     def __init__(self, runs, state, done, wall0, columns, bounds, checkpoint_every, total, algo,
-                 progress, tensorboard, run_slice):
+                 progress, tensorboard, run_slice, resume_hint=True):
         self.runs, self.columns, self.bounds = runs, columns, bounds
         self.checkpoint_every, self.total, self.algo = checkpoint_every, total, algo
         self.progress, self.run_slice, self.wall0 = progress, run_slice, wall0
-        self.tensorboard, self.done = tensorboard, done
-        self.last = {"state": state, "update": done, "saved_at": time.perf_counter()}
-        self.signal = None           # the first signal received
+        self.tensorboard, self.done, self.resume_hint = tensorboard, done, resume_hint
+        # "on_disk": the update the checkpoints hold (update 0 needs none: a resume without a
+        # checkpoint starts from the same initial state)
+        self.last = {"state": state, "update": done, "saved_at": time.perf_counter(),
+                     "on_disk": done}
+        self.stop = signals.Stop()   # the signals received (replaced by the listener's in run)
         self.abandoned = False       # a second signal: the worker's results are no longer used
         self.lock = threading.Lock()  # the worker's writes against the main thread's final save
         self.bar = None
@@ -224,16 +237,7 @@ class _TrainingLoop:
     def save_all(self, state) -> None:
         for i, (cfg, d) in enumerate(self.runs):
             save_checkpoint(d, self.run_slice(state, i), cfg, self.checkpoint_every)
-
-    def on_signal(self, signum, frame):
-        # Runs in the main thread, which only waits for the worker: acknowledged at once.
-        if self.signal is not None:
-            print(f"{signal.Signals(signum).name} again: stopping now, keeping update "
-                  f"{self.last['update']}", file=sys.stderr, flush=True)
-            raise StoppedNow()
-        self.signal = signum
-        print(f"{signal.Signals(signum).name}: stopping after the current update (again to stop "
-              "now)", file=sys.stderr, flush=True)
+        self.last["on_disk"] = int(np.asarray(state.update).max())
 
     def on_update(self, state, metrics):
         """The worker's callback after each update: rows, TensorBoard, checkpoints, progress."""
@@ -251,13 +255,14 @@ class _TrainingLoop:
                 if self.tbs:
                     self.tbs[i].write(rows)
             self.last.update(state=state, update=u)
+            self.stop.last_update = u
             if (u % self.checkpoint_every == 0 or u == self.total
                     or time.perf_counter() - self.last["saved_at"] >= CHECKPOINT_SECONDS):
                 self.save_all(state)
                 self.last["saved_at"] = time.perf_counter()
             if self.progress:
                 self._progress(u, metrics)
-        if self.signal is not None:
+        if self.stop.requested.is_set():
             return False  # Ctrl-C or SIGTERM: stop here (the update dispatched ahead is dropped)
 
     def _progress(self, u, metrics):
@@ -278,13 +283,15 @@ class _TrainingLoop:
             outcome["error"] = e
 
     def run(self, agent, todo) -> list[dict]:
-        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-        in_main = threading.current_thread() is threading.main_thread()
-        if in_main:  # signal handlers can only be set from the main thread
-            signal.signal(signal.SIGTERM, self.on_signal)
-            if handlers[signal.SIGINT] is signal.default_int_handler:  # not if the parent ignores it
-                signal.signal(signal.SIGINT, self.on_signal)
-        runs = self.runs
+        with signals.listening() as stop:
+            if stop is not None:  # else not the main thread, and no listener: no signals
+                self.stop = stop
+            return self._run(agent, todo)
+
+    def _run(self, agent, todo) -> list[dict]:
+        stop, runs = self.stop, self.runs
+        stop.last_update = self.done
+        stop.set_phase("training")
         self.csv_files = [open(d / "metrics.csv", "a", newline="") for _, d in runs]
         self.writers = [csv.DictWriter(f, self.columns) for f in self.csv_files]
         interrupted, stopped_now, failure = False, False, None
@@ -298,39 +305,38 @@ class _TrainingLoop:
                 purge = self.done * self.algo.batch_size + 1 if self.done else None
                 self.tbs = [_TensorBoard(d, cfg.seeds, purge_step=purge, columns=self.columns)
                             for cfg, d in runs]
-            # The updates run in a daemon thread; the main thread waits in short joins, where
-            # Python runs the signal handlers at once.
-            worker = threading.Thread(target=self._work, args=(agent, todo, outcome),
-                                      name="wavefront-rl-training", daemon=True)
-            worker.start()
-            while worker.is_alive():
-                worker.join(0.1)
+            # The updates run in a daemon thread; the main thread waits in short joins and
+            # stops at once when a signal asks it to (the update in flight is then abandoned).
+            if not stop.requested.is_set():  # a signal before the training: no update at all
+                worker = threading.Thread(target=self._work, args=(agent, todo, outcome),
+                                          name="wavefront-rl-training", daemon=True)
+                worker.start()
+                while worker.is_alive():
+                    worker.join(0.1)
+                    if stop.now.is_set():
+                        raise StoppedNow()
             if isinstance(outcome.get("error"), TrainingDiverged):
                 failure = outcome["error"]
             elif "error" in outcome:
                 raise outcome["error"]
-            interrupted = self.signal is not None
+            interrupted = stop.requested.is_set()
         except StoppedNow:
             interrupted = stopped_now = True
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # not a signal: raised in this thread (a Ray task cancelled)
             interrupted = True
         finally:
-            if in_main:
-                # a further signal while the results are being saved must not leave them
-                # half-written: ignore both until the checkpoint and the summary are on disk
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            # a further signal while the results are being saved must not leave them
+            # half-written: the listener only acknowledges it until they are on disk
+            stop.set_phase("saving")
             try:
                 with self.lock:
                     self.abandoned = True
                     summaries = self._save_results(interrupted)
             finally:
-                if in_main:
-                    for sig, handler in handlers.items():
-                        signal.signal(sig, handler)
+                stop.set_phase("setup")
         if failure is not None:
             raise failure
-        if interrupted:
+        if interrupted and self.resume_hint:
             print(f"interrupted after update {self.last['update']}; resume with: wavefront-rl train "
                   "--resume " + " / ".join(str(d) for _, d in runs))
         if stopped_now:
@@ -345,8 +351,10 @@ class _TrainingLoop:
         if self.bar is not None:
             self.bar.close()
         last = self.last["state"]
-        # the last completed update is a consistent state: keep it
-        self.save_all(last)
+        # the last completed update is a consistent state: keep it (unless already on disk:
+        # an off-policy checkpoint, with its replay buffer, takes seconds to write)
+        if self.last["update"] != self.last["on_disk"]:
+            self.save_all(last)
         summaries = []
         for i, (cfg, d) in enumerate(self.runs):
             save_policy(d, self.run_slice(last, i), cfg)
