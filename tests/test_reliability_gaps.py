@@ -254,3 +254,55 @@ def test_policy_file_holds_only_what_acting_needs(tiny_run):
     assert set(raw["params"]) == {"actor", "log_std"}
     leaves = [np.asarray(x) for x in __import__("jax").tree.leaves(raw["params"])]
     assert all(x.dtype == np.float32 for x in leaves)
+
+
+# -- issue 34: what a new user still found ------------------------------------------------------
+
+
+def test_a_policy_without_its_checksum_is_refused(tiny_run, tmp_path, capsys):
+    """Deleting policy.sha256 used to turn the check off: a damaged actor then loaded and
+    evaluated with rc 0."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    (run / "checkpoint.msgpack").unlink()
+    (run / "checkpoint.json").unlink()
+    (run / "policy.sha256").unlink()
+    _damage(run / "policy.msgpack", n_bytes=200)
+    assert main(["evaluate", str(run), "--screens", "2"]) == 2
+    line = _error_line(capsys)
+    assert "policy.sha256 is missing" in line and "sha256sum policy.msgpack" in line
+
+
+def _reference_with_rows(tmp_path, edit) -> str:
+    """The ref_10M claim's verdict on a copy of the committed reference run whose metrics.csv
+    rows (header apart) went through ``edit``."""
+    from wavefront_rl.reproduction.report import CLAIMS, Results
+
+    results = tmp_path / "results"
+    shutil.copytree(RESULTS / "reference", results / "reference")
+    metrics = results / "reference" / "metrics.csv"
+    lines = metrics.read_text().splitlines(keepends=True)
+    metrics.write_text(lines[0] + "".join(edit(lines[1:])))
+    claim = next(c for c in CLAIMS if c.id == "ref_10M")
+    return claim.evaluate(Results(results))[1]
+
+
+def test_report_flags_metrics_with_updates_missing_from_the_middle(tmp_path):
+    """101 updates cut from the middle: the report said "0.8936 at 2 M ... reproduced"."""
+    def cut(rows):
+        return [r for r in rows if not 200 <= int(r.split(",")[0]) <= 300]
+
+    verdict = _reference_with_rows(tmp_path, cut)
+    assert verdict.startswith("not run yet (damaged run: reference is damaged: metrics.csv lacks "
+                              "updates 200-300 of seed 0"), verdict
+
+
+@pytest.mark.parametrize("edit", ["repeat", "swap"])
+def test_report_flags_metrics_with_repeated_or_out_of_order_updates(tmp_path, edit):
+    def change(rows):
+        if edit == "repeat":
+            return rows[:500] + rows[400:]
+        return rows[:400] + rows[450:500] + rows[400:450] + rows[500:]
+
+    verdict = _reference_with_rows(tmp_path, change)
+    assert "(rows repeated or out of order)" in verdict and "reproduced" not in verdict, verdict

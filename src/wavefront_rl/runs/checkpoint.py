@@ -184,10 +184,14 @@ def write_policy_checksum(run_dir: Path, data: bytes | None = None) -> None:
     atomic_write(run_dir / POLICY_CHECKSUM, f"{sha256_of(data)}  policy.msgpack\n".encode())
 
 
-def _policy_checksum(run_dir: Path) -> str | None:
+def _policy_checksum(run_dir: Path) -> str:
+    """The SHA-256 that ``policy.sha256`` records; a missing file is an error, not a reason to
+    read the policy unchecked (every run since checksums were recorded writes it)."""
     path = run_dir / POLICY_CHECKSUM
     if not path.is_file():
-        return None
+        raise ConfigError(f"{path} is missing: policy.msgpack cannot be checked for damage; if "
+                          f"you trust it, record its checksum with: cd {run_dir} && "
+                          f"sha256sum policy.msgpack > {POLICY_CHECKSUM}")
     text = path.read_text(errors="replace").split()
     if not text or len(text[0]) != 64:
         raise ConfigError(f"{path} is damaged (no SHA-256 in it)")

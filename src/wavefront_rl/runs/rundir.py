@@ -305,6 +305,28 @@ def make_output_dir(path) -> Path:
     return path
 
 
+def _update_order_damage(rows: list[dict]) -> Optional[str]:
+    """Rows out of order, repeated or missing, seed by seed, or ``None``. The trainer writes
+    every update: a file whose updates mostly follow one another must have none missing; a
+    thinned file (a test fixture keeps a few updates) is only checked for order."""
+    by_seed: dict[int, list[int]] = {}
+    for r in rows:
+        by_seed.setdefault(int(r["seed"]), []).append(int(r["update"]))
+    for seed, updates in sorted(by_seed.items()):
+        steps = np.diff(updates)
+        bad = np.flatnonzero(steps <= 0)
+        if bad.size:
+            i = int(bad[0])
+            return (f"metrics.csv has update {updates[i + 1]} of seed {seed} after update "
+                    f"{updates[i]} (rows repeated or out of order)")
+        if steps.size and np.median(steps) == 1:
+            gaps = np.flatnonzero(steps > 1)
+            if updates[0] != 1 or gaps.size:
+                a, b = (0, updates[0]) if updates[0] != 1 else (updates[gaps[0]], updates[gaps[0] + 1])
+                return f"metrics.csv lacks updates {a + 1}-{b - 1} of seed {seed}"
+    return None
+
+
 def run_damage(run_dir) -> Optional[str]:
     """What is wrong with a finished run's files, or ``None``: ``metrics.csv`` cross-checked
     against ``summary.json`` (its last update is the summary's, with a row of every seed there
@@ -334,6 +356,9 @@ def run_damage(run_dir) -> Optional[str]:
     row_seeds = sorted({int(r["seed"]) for r in rows})
     if row_seeds != sorted(seeds):
         return f"metrics.csv holds seeds {row_seeds}, config.toml {sorted(config_seeds)}"
+    order = _update_order_damage(rows)
+    if order is not None:
+        return order
     final = {str(r["seed"]): float(r["bench_strehl_mean"]) for r in rows if int(r["update"]) == last}
     for seed, values in (summary.get("final_benchmark_strehl_per_seed") or {}).items():
         want = values.get("bench_strehl_mean") if isinstance(values, dict) else None
