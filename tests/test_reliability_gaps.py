@@ -306,3 +306,25 @@ def test_report_flags_metrics_with_repeated_or_out_of_order_updates(tmp_path, ed
 
     verdict = _reference_with_rows(tmp_path, change)
     assert "(rows repeated or out of order)" in verdict and "reproduced" not in verdict, verdict
+
+
+def test_a_run_directory_trains_in_one_process_at_a_time(tiny_run, tmp_path, capsys):
+    """Two `train --resume` of one folder at once both exited 0, their rows interleaved."""
+    import fcntl
+    import os
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    fd = os.open(run / "train.lock", os.O_RDWR | os.O_CREAT)
+    try:
+        os.write(fd, b"4242\n")
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another process trains here
+        before = (run / "metrics.csv").read_bytes()
+        assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+        line = _error_line(capsys)
+        assert f"{run} is being trained by another process (pid 4242, train.lock)" in line
+        assert (run / "metrics.csv").read_bytes() == before
+    finally:
+        os.close(fd)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0  # released: it trains
+    assert not (run / "train.lock").exists()

@@ -20,7 +20,9 @@ interrupted run never leaves a half-written one, except ``metrics.csv`` whose la
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import hashlib
 import json
 import os
@@ -73,6 +75,49 @@ def file_fingerprint(run_dir: Path) -> str | None:
     """Fingerprint of the ``config.toml`` text on disk (what the run wrote when it started)."""
     path = run_dir / "config.toml"
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
+
+
+#: The lock file of a run directory while a process trains in it (:func:`training_lock`).
+LOCK_FILE = "train.lock"
+
+
+@contextlib.contextmanager
+def training_lock(run_dirs):
+    """Hold an exclusive lock (``fcntl.flock`` of :data:`LOCK_FILE`) on each run directory
+    while the block runs, so that two processes never train in one folder (their rows would
+    interleave in metrics.csv); :class:`ConfigError` naming the other process if one does.
+    The system releases the lock when the process ends, however it ends."""
+    held = []
+    try:
+        for d in run_dirs:
+            path = Path(d) / LOCK_FILE
+            while True:
+                try:
+                    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+                except OSError as e:
+                    raise ConfigError(f"cannot write {path}: {e.strerror or e}") from None
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    other = os.read(fd, 32).decode(errors="replace").strip() or "?"
+                    os.close(fd)
+                    raise ConfigError(f"{d} is being trained by another process (pid {other}, "
+                                      f"{LOCK_FILE}): wait for it to end or stop it") from None
+                try:  # the holder before may have removed the file as we opened it: again
+                    same = os.fstat(fd).st_ino == os.stat(path).st_ino
+                except FileNotFoundError:
+                    same = False
+                if same:
+                    break
+                os.close(fd)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            held.append((fd, path))
+        yield
+    finally:
+        for fd, path in held:
+            path.unlink(missing_ok=True)
+            os.close(fd)
 
 
 def atomic_write(path: Path, data: bytes) -> None:

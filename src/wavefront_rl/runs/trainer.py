@@ -39,7 +39,8 @@ from .config import ConfigError, RunConfig
 from .memory import check_memory
 from .plots import plot_learning_curve
 from . import signals
-from .rundir import TrainingDiverged, csv_columns, metrics_rows, read_metrics, write_summary
+from .rundir import (TrainingDiverged, csv_columns, metrics_rows, read_metrics, training_lock,
+                     write_summary)
 
 
 class StoppedNow(KeyboardInterrupt):
@@ -124,6 +125,13 @@ def train_runs(runs: list, resume: bool = False, checkpoint_every: int | None = 
     The other arguments are :func:`train_run`'s; returns the summaries, in order.
     """
     runs = [(cfg, Path(d)) for cfg, d in runs]
+    with training_lock([d for _, d in runs]):  # one process at a time in a run directory
+        return _train_runs(runs, resume, checkpoint_every, progress, max_updates, tensorboard,
+                           stop_at_timesteps, resume_hint)
+
+
+def _train_runs(runs, resume, checkpoint_every, progress, max_updates, tensorboard,
+                stop_at_timesteps, resume_hint) -> list[dict]:
     if not runs:
         raise ValueError("runs must name at least one run")
     keys = {program_key(cfg) for cfg, _ in runs}
