@@ -71,3 +71,19 @@ def test_compare_trains_again_a_cached_network_of_the_old_training(tmp_path, mon
     with pytest.raises(Trained):
         main(["compare", "--estimators", "supervised", "--screens", "2", "--no-progress",
               "--supervised-samples", "1024", "--output", str(out)])
+
+
+def test_compare_refuses_runs_of_different_observation_shapes_before_any_work(tiny_run, tmp_path,
+                                                                              capsys):
+    """The quick run (3 modes) beside the committed reference (64 px detector): this gave a
+    39-93 line flax traceback and left an empty output folder."""
+    from pathlib import Path
+
+    reference = Path(__file__).resolve().parents[1] / "results" / "reference"
+    out = tmp_path / "cmp"
+    assert main(["compare", str(tiny_run), str(reference), "--estimators", "oracle",
+                 "--screens", "2", "--output", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert f"run {reference} takes observations of" in err and "same detector and mirror" in err
+    assert not out.exists()

@@ -219,11 +219,12 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
     # folder behind, and an output that cannot be written is said before hours of training.
     output = Path(output)
     check_output_dir(output)
-    methods, trained = [], None
+    methods, trained, envs = [], None, []
     for d in run_dirs:
         m, env = _agent_method(Path(d))
         trained = trained or env
         methods.append(m)
+        envs.append(env)
     base = trained or EnvParams()
     try:
         p = base.replace(**(env_changes or {}))
@@ -233,6 +234,12 @@ def compare(run_dirs=(), estimators=("pd", "linear", "oracle"), n_screens: int |
             p = p.replace(action_scale_nm=p.resolved_action_scale_nm)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    for d, env in zip(run_dirs, envs):  # every agent acts on the same images and mirror
+        if (env.observation_size, env.n_actuators) != (p.observation_size, p.n_actuators):
+            raise ConfigError(f"run {d} takes observations of {env.observation_size} numbers and "
+                              f"gives {env.n_actuators} commands; the comparison's environment "
+                              f"(that of {run_dirs[0]}) has {p.observation_size} and "
+                              f"{p.n_actuators}: compare runs of the same detector and mirror")
     refused = [e for e in estimators if e not in MIRROR_ESTIMATORS]
     if p.dm == "gaussian" and refused:
         raise ConfigError(f"--estimators must be among {','.join(MIRROR_ESTIMATORS)} with dm='gaussian' "
