@@ -328,3 +328,30 @@ def test_a_run_directory_trains_in_one_process_at_a_time(tiny_run, tmp_path, cap
         os.close(fd)
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0  # released: it trains
     assert not (run / "train.lock").exists()
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temporary_file(tiny_run, tmp_path,
+                                                                              capsys, monkeypatch):
+    """A full disk gave a 62-line OSError traceback and left checkpoint.msgpack.tmp."""
+    import errno
+    import os
+
+    from wavefront_rl.runs import rundir
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    before = (run / "policy.msgpack").read_bytes()
+
+    fsync = os.fsync
+
+    def full(fd):  # the disk fills up for the run's files (TensorBoard's writer fsyncs too)
+        if os.readlink(f"/proc/self/fd/{fd}").endswith(".tmp"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        fsync(fd)
+
+    monkeypatch.setattr(rundir.os, "fsync", full)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    line = _error_line(capsys)
+    assert f"cannot write {run / 'policy.msgpack'}" in line, line
+    assert "No space left on device" in line and "MB free there" in line
+    assert not list(run.glob("*.tmp")) and (run / "policy.msgpack").read_bytes() == before

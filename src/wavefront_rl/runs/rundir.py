@@ -27,6 +27,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import sys
 from pathlib import Path
 from typing import Optional
@@ -121,13 +122,24 @@ def training_lock(run_dirs):
 
 
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (never half-written)."""
+    """Write ``data`` to ``path`` through a temporary file and a rename (never half-written).
+    :class:`ConfigError` (one line: the path, the reason, the free space) if it cannot be
+    written, a full disk say; the temporary file is then removed and ``path`` left as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        try:
+            free = f"; {shutil.disk_usage(path.parent).free / 1e6:.1f} MB free there"
+        except OSError:
+            free = ""
+        raise ConfigError(f"cannot write {path} ({len(data) / 1e6:.1f} MB): "
+                          f"{e.strerror or e}{free}") from None
 
 
 def load_json(path) -> Optional[dict]:
