@@ -355,3 +355,17 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temporary_file(ti
     assert f"cannot write {run / 'policy.msgpack'}" in line, line
     assert "No space left on device" in line and "MB free there" in line
     assert not list(run.glob("*.tmp")) and (run / "policy.msgpack").read_bytes() == before
+
+
+def test_a_mirror_with_every_actuator_dead_is_refused_at_configuration():
+    """It trained, and reported fraction_of_limit = 1.0 (the limit being no correction)."""
+    base = {"env": {"dm": "gaussian", "detector_pixels": 16}}
+    every = ",".join(str(k) for k in range(60))
+    with pytest.raises(ConfigError) as e:
+        resolve(base, [f"dm_errors.dead=[{every}]"])
+    assert "dm_errors.dead must be indices leaving at least one of the 60 active actuators live" \
+        in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="dm_errors.dead must be indices leaving"):
+        resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]",
+                       "dm_errors.stuck=[[0, 10.0]]"])
+    assert resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]"]).env.dm_errors.dead

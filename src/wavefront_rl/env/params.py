@@ -517,6 +517,9 @@ def _validate_dm(p: EnvParams) -> None:
             bad = [k for k in idx if k >= n_active]
             require(not bad, f"dm_errors.{name}", f"indices among the {n_active} active "
                     f"actuators of this mirror, in [0, {n_active})", bad[0] if bad else None)
+        require(len(set(e.dead) | {s[0] for s in e.stuck}) < n_active, "dm_errors.dead",
+                f"indices leaving at least one of the {n_active} active actuators live (dead "
+                "and stuck together)", e.dead)
         bad = [s for s in e.stuck if abs(s[1]) > p.dm_stroke_nm]
         require(not bad, "dm_errors.stuck", f"(index, value_nm) pairs with |value_nm| <= "
                 f"dm_stroke_nm = {p.dm_stroke_nm:g}", bad[0] if bad else None)

@@ -493,6 +493,10 @@ def make_mirror(n_pupil: int, actuators_across: int, coupling: float = DEFAULT_C
     for k in e.dead + tuple(s[0] for s in e.stuck):
         require(k < n_active, "dead" if k in e.dead else "stuck",
                 f"indices among the {n_active} active actuators, in [0, {n_active})", k)
+    # no live actuator: nothing to train, and a fitting limit that is the uncorrected wavefront
+    require(len(set(e.dead) | {s[0] for s in e.stuck}) < n_active, "dead",
+            f"indices leaving at least one of the {n_active} active actuators live (dead and "
+            "stuck together)", e.dead)
     for k, value in e.stuck:
         require(abs(value) <= stroke_nm, "stuck", f"values within the stroke, |value| <= "
                 f"{stroke_nm:g} nm", (k, value))
