@@ -369,3 +369,17 @@ def test_a_mirror_with_every_actuator_dead_is_refused_at_configuration():
         resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]",
                        "dm_errors.stuck=[[0, 10.0]]"])
     assert resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]"]).env.dm_errors.dead
+
+
+def test_act_batch_refuses_non_finite_observations_as_the_single_frame_call(tiny_run):
+    """NaN images gave NaN commands in a batch (the single-frame call refused them)."""
+    from wavefront_rl.runs.policy import load_policy
+
+    policy = load_policy(tiny_run)
+    m = policy.env_params.detector_pixels
+    with pytest.raises(ValueError, match="must be finite"):
+        policy(np.full((m, m), np.nan), np.zeros((m, m)), np.zeros(policy.env_params.n_actuators))
+    obs = np.zeros((3, policy.env_params.observation_size))
+    obs[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"obs must be finite; rows \[1\] are not"):
+        policy.act_batch(obs)

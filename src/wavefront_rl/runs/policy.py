@@ -70,13 +70,18 @@ class Policy:
         return np.clip(out, -1.0, 1.0)
 
     def act_batch(self, obs) -> np.ndarray:
-        """Commands in ``[-1, 1]`` for a batch of observation vectors ``(n, obs_size)``."""
+        """Commands in ``[-1, 1]`` for a batch of observation vectors ``(n, obs_size)``, finite
+        (``ValueError`` otherwise, naming the rows)."""
         obs = np.asarray(obs, np.float32)
         size = self.env_params.observation_size
         if obs.ndim != 2 or obs.shape[1] != size:
             raise ValueError(f"obs must have shape (n, {size}) (two {self.env_params.detector_pixels}"
                              f"x{self.env_params.detector_pixels} images and {self.env_params.n_actuators} "
                              f"commands per row), got {obs.shape}")
+        if not np.all(np.isfinite(obs)):  # as the single-frame call: no NaN command out
+            rows = np.flatnonzero(~np.isfinite(obs).all(axis=1))
+            raise ValueError(f"obs must be finite; rows {rows[:5].tolist()}"
+                             f"{' ...' if rows.size > 5 else ''} are not")
         return np.clip(np.asarray(self._act(self.params, jnp.asarray(obs))), -1.0, 1.0)
 
     def command_nm(self, in_focus, diversity, previous_command) -> np.ndarray:
