@@ -383,3 +383,47 @@ def test_act_batch_refuses_non_finite_observations_as_the_single_frame_call(tiny
     obs[1, 0] = np.nan
     with pytest.raises(ValueError, match=r"obs must be finite; rows \[1\] are not"):
         policy.act_batch(obs)
+
+
+def test_the_model_mismatch_study_outside_the_root_names_where_it_looked(tmp_path, monkeypatch,
+                                                                          capsys):
+    """Run elsewhere it failed on results/reference without saying where it looked."""
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", "model_mismatch", "--quick", "--output", str(out), "--no-progress"]) == 2
+    line = _error_line(capsys)
+    assert f"looked in {out.resolve()} and {(tmp_path / 'results').resolve()}" in line, line
+    assert "run it from the repository's root or give --output" in line
+
+
+def test_an_interrupted_study_leaves_its_finetune_json_marked_partial(tmp_path, monkeypatch, capsys):
+    """An interrupted fine-tuning study left a partial finetune.json unmarked."""
+    import json
+
+    from wavefront_rl.studies import mismatch_figures, model_mismatch
+
+    from wavefront_rl.runs.rundir import load_run_config
+
+    algo = load_run_config(RESULTS / model_mismatch.AGENT_RUNS["naf"]).algo
+    calls = []
+
+    def fine_tune(results, env, frames, seed, pretrained):  # no training: the file is the test
+        calls.append(frames)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # Ctrl-C during the second case
+        return None, algo, 1.0
+
+    monkeypatch.setattr(model_mismatch, "fine_tune", fine_tune)
+    monkeypatch.setattr(model_mismatch, "evaluate", lambda *a: {"strehl_mean": 0.5})
+    benches = (("defocus_error", 0.1),)
+    with pytest.raises(KeyboardInterrupt):
+        model_mismatch.finetune_study(RESULTS, tmp_path, benches, (300,), n_screens=2,
+                                      progress=False)
+    data = json.loads((tmp_path / "finetune.json").read_text())
+    assert data["partial"] is True and len(data["cases"]) == 1
+    assert mismatch_figures._load(tmp_path / "finetune.json") == data
+    assert "finetune.json is partial (its study was interrupted)" in capsys.readouterr().err
+    # run again: the case done is kept, the other trained, the mark gone
+    model_mismatch.finetune_study(RESULTS, tmp_path, benches, (300,), n_screens=2, progress=False)
+    data = json.loads((tmp_path / "finetune.json").read_text())
+    assert "partial" not in data and len(data["cases"]) == 2 and len(calls) == 3

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -25,10 +26,16 @@ ZERO_SHOT_LINES = ("pd", "naf")
 
 
 def _load(path) -> Optional[dict]:
+    """A study's JSON file, or ``None``; one marked partial (an interrupted study) is read,
+    with a line on stderr that says so."""
     try:
-        return json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError):
         return None
+    if isinstance(data, dict) and data.get("partial"):
+        print(f"{path} is partial (its study was interrupted): the figures show the cases done "
+              "so far; run the study again to complete it", file=sys.stderr)
+    return data
 
 
 def _magnitude_value(m) -> float:

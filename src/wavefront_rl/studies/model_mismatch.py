@@ -179,7 +179,8 @@ def zero_shot(results: Path, output: Path, pd_starts: int = 4, n_screens: Option
         for name, contender in found.items():
             out["cases"].append(_case(name, contender, perturbation, magnitude, screens,
                                       noise_key, progress))
-            path.write_text(json.dumps(out, indent=1))
+            write_cases(path, out, partial=True)
+    write_cases(path, out)
     return out
 
 
@@ -269,6 +270,14 @@ def save_finetuned_run(run_dir: Path, params, algo, bench_env: EnvParams, seed: 
     return run_dir
 
 
+def write_cases(path: Path, out: dict, partial: bool = False) -> None:
+    """A study's JSON file, atomically (never half-written); ``partial``: marked
+    ``"partial": true``, the study still running or interrupted (the mark goes once it ends)."""
+    from ..runs.rundir import atomic_write
+
+    atomic_write(path, json.dumps({**out, "partial": True} if partial else out, indent=1).encode())
+
+
 def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Optional[int] = None,
                    seed: int = 0, scratch: bool = True, progress: bool = True,
                    name: str = "finetune", save_runs: Optional[Path] = None) -> dict:
@@ -289,6 +298,7 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
     out["n_screens"] = int(screens.shape[0])
     done = {(c["perturbation"], json.dumps(c["magnitude"]), c["frames"], c["start"], c["seed"])
             for c in out["cases"]}
+    wrote = out.pop("partial", False)
     for name, magnitude in benches:
         env = bench(nominal, name, magnitude)
         for frames in budgets:
@@ -313,10 +323,13 @@ def finetune_study(results: Path, output: Path, benches, budgets, n_screens: Opt
                     save_finetuned_run(run, params, algo, env, seed, record)
                     r["run"] = str(run)
                 out["cases"].append(r)
-                path.write_text(json.dumps(out, indent=1))
+                write_cases(path, out, partial=True)
+                wrote = True
                 if progress:
                     print(f"{name} {magnitude} {start} {frames} frames: SR {r['strehl_mean']:.4f} "
                           f"({seconds:.0f} s)", flush=True)
+    if wrote:
+        write_cases(path, out)
     return out
 
 
@@ -358,11 +371,26 @@ SWEEP = Sweep(
     (), analyses=("zero_shot", "finetune"))
 
 
+def _agents_folder(output: Path) -> Path:
+    """The results folder holding the committed agents (:data:`AGENT_RUNS`): ``output`` or
+    ``results`` under the working directory; :class:`ConfigError` naming both full paths."""
+    from ..runs.config import ConfigError
+
+    looked = [output.resolve(), Path("results").resolve()]
+    for folder in looked:
+        if all((folder / run / "config.toml").is_file() for run in AGENT_RUNS.values()):
+            return folder
+    raise ConfigError(f"the model_mismatch study needs the committed agents "
+                      f"{' and '.join(AGENT_RUNS.values())}; looked in {looked[0]} and "
+                      f"{looked[1]}: run it from the repository's root or give --output the "
+                      f"results folder that holds them")
+
+
 def analyse(sweep: Sweep, output, quick: bool) -> None:
     """The study's analyses into ``OUTPUT/sweeps/model_mismatch/`` (``quick``: 4 screens, one
     phase-diversity start, one bench per perturbation kind, 300 frames)."""
     output = Path(output)
-    results = output if (output / AGENT_RUNS["naf"]).is_dir() else Path("results")
+    results = _agents_folder(output)
     where = output / "sweeps" / sweep.name
     if quick:
         zero_shot(results, where, pd_starts=1, n_screens=4, perturbations=("defocus_error",))
