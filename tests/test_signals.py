@@ -196,7 +196,7 @@ def test_a_single_sigterm_ends_the_run_within_its_grace_period(tmp_path, signal_
 def test_a_sigterm_in_training_waits_its_grace_period_then_stops_now(monkeypatch):
     """The decisions of :class:`Stop` without a process: a first SIGINT asks to stop after the
     update in hand, a SIGTERM also sets ``now`` once GRACE_S is over, a second signal at once;
-    while saving, signals change nothing."""
+    while saving, a signal only asks that no further training start."""
     from wavefront_rl.runs import signals
 
     monkeypatch.setattr(signals, "GRACE_S", 0.2)
@@ -219,8 +219,8 @@ def test_a_sigterm_in_training_waits_its_grace_period_then_stops_now(monkeypatch
     assert stop.now.is_set() and stop.exit_code == 143
     stop = signals.Stop()
     stop.set_phase("saving")
-    stop.receive(signal.SIGINT)
-    assert not stop.requested.is_set() and not stop.now.is_set()
+    stop.receive(signal.SIGINT)  # the saving goes on; no further training starts
+    assert stop.requested.is_set() and not stop.now.is_set()
 
 
 def test_one_ctrl_c_ends_a_sweep_after_the_current_program(tmp_path, monkeypatch):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from . import signals
 from .config import ConfigError, RunConfig
 from .programs import per_program_stops, train_program
 
@@ -42,6 +43,7 @@ def run_programs(programs: list[list[tuple[RunConfig, Path]]], executor: str = "
         names = ", ".join(Path(d).name for _, d in program)
         print(f"[program {i + 1}/{len(programs)}] {names}", file=sys.stderr, flush=True)
         results.append(train_program(program, progress=progress, stop_at_steps=stop))
-        if any(s.get("interrupted") for s in results[-1]):
+        stop = signals.current()
+        if any(s.get("interrupted") for s in results[-1]) or (stop and stop.requested.is_set()):
             break  # Ctrl-C or SIGTERM: the programs not started yet wait for the next run
     return results

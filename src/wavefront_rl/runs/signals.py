@@ -15,7 +15,8 @@ thread reads it, says on stderr at once what the signal will do, and acts on it 
   otherwise at :data:`GRACE_S`, the update in flight abandoned (what a supervisor's SIGTERM
   asks: out within its grace period); a second signal stops it at once. Either way the last
   completed update is saved (checkpoint, policy, summary) before the process exits.
-* ``"saving"``: further signals are acknowledged and wait for the save to finish.
+* ``"saving"``: signals are acknowledged and wait for the save to finish (no further training
+  starts: a sweep stops after it).
 """
 
 from __future__ import annotations
@@ -79,10 +80,10 @@ class Stop:
             self._exit()
 
     def _decide(self, signum: int, name: str) -> tuple[str, bool]:
+        self.requested.set()  # whatever the phase: no further training starts
         if self.phase == "saving":
             return f"{name}: saving the last completed update, a moment", False
         first = len(self.signums) == 1
-        self.requested.set()
         if self.phase == "setup":
             if self.exit_in_setup:
                 return f"{name}: stopping now (no training in progress)", True

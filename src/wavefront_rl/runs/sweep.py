@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Callable, Optional
 
+from . import signals
 from .config import ConfigError, RunConfig, read_config_file, resolve
 from .early_stop import EarlyStopRule, check_run, read_decision
 from .rundir import is_complete, load_run_config, read_summary
@@ -238,7 +239,9 @@ def run_sweep(sweep: Sweep, output: Path | str = "results", seeds=None, total_st
         except KeyboardInterrupt:  # a second signal: stopped now, the last updates kept
             print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr, flush=True)
             raise
-        if any(s.get("interrupted") for prog in summaries for s in prog):
+        stop = signals.current()  # a signal while the last program was saving its results
+        if (any(s.get("interrupted") for prog in summaries for s in prog)
+                or (stop is not None and stop.requested.is_set())):
             print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr)
             raise SweepInterrupted(f"sweep {sweep.name} interrupted; {again}")
         if rule is not None:
