@@ -254,3 +254,176 @@ def test_policy_file_holds_only_what_acting_needs(tiny_run):
     assert set(raw["params"]) == {"actor", "log_std"}
     leaves = [np.asarray(x) for x in __import__("jax").tree.leaves(raw["params"])]
     assert all(x.dtype == np.float32 for x in leaves)
+
+
+# -- issue 34: what a new user still found ------------------------------------------------------
+
+
+def test_a_policy_without_its_checksum_is_refused(tiny_run, tmp_path, capsys):
+    """Deleting policy.sha256 used to turn the check off: a damaged actor then loaded and
+    evaluated with rc 0."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    (run / "checkpoint.msgpack").unlink()
+    (run / "checkpoint.json").unlink()
+    (run / "policy.sha256").unlink()
+    _damage(run / "policy.msgpack", n_bytes=200)
+    assert main(["evaluate", str(run), "--screens", "2"]) == 2
+    line = _error_line(capsys)
+    assert "policy.sha256 is missing" in line and "sha256sum policy.msgpack" in line
+
+
+def _reference_with_rows(tmp_path, edit) -> str:
+    """The ref_10M claim's verdict on a copy of the committed reference run whose metrics.csv
+    rows (header apart) went through ``edit``."""
+    from wavefront_rl.reproduction.report import CLAIMS, Results
+
+    results = tmp_path / "results"
+    shutil.copytree(RESULTS / "reference", results / "reference")
+    metrics = results / "reference" / "metrics.csv"
+    lines = metrics.read_text().splitlines(keepends=True)
+    metrics.write_text(lines[0] + "".join(edit(lines[1:])))
+    claim = next(c for c in CLAIMS if c.id == "ref_10M")
+    return claim.evaluate(Results(results))[1]
+
+
+def test_report_flags_metrics_with_updates_missing_from_the_middle(tmp_path):
+    """101 updates cut from the middle: the report said "0.8936 at 2 M ... reproduced"."""
+    def cut(rows):
+        return [r for r in rows if not 200 <= int(r.split(",")[0]) <= 300]
+
+    verdict = _reference_with_rows(tmp_path, cut)
+    assert verdict.startswith("not run yet (damaged run: reference is damaged: metrics.csv lacks "
+                              "updates 200-300 of seed 0"), verdict
+
+
+@pytest.mark.parametrize("edit", ["repeat", "swap"])
+def test_report_flags_metrics_with_repeated_or_out_of_order_updates(tmp_path, edit):
+    def change(rows):
+        if edit == "repeat":
+            return rows[:500] + rows[400:]
+        return rows[:400] + rows[450:500] + rows[400:450] + rows[500:]
+
+    verdict = _reference_with_rows(tmp_path, change)
+    assert "(rows repeated or out of order)" in verdict and "reproduced" not in verdict, verdict
+
+
+def test_a_run_directory_trains_in_one_process_at_a_time(tiny_run, tmp_path, capsys):
+    """Two `train --resume` of one folder at once both exited 0, their rows interleaved."""
+    import fcntl
+    import os
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    fd = os.open(run / "train.lock", os.O_RDWR | os.O_CREAT)
+    try:
+        os.write(fd, b"4242\n")
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # another process trains here
+        before = (run / "metrics.csv").read_bytes()
+        assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+        line = _error_line(capsys)
+        assert f"{run} is being trained by another process (pid 4242, train.lock)" in line
+        assert (run / "metrics.csv").read_bytes() == before
+    finally:
+        os.close(fd)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0  # released: it trains
+    assert not (run / "train.lock").exists()
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temporary_file(tiny_run, tmp_path,
+                                                                              capsys, monkeypatch):
+    """A full disk gave a 62-line OSError traceback and left checkpoint.msgpack.tmp."""
+    import errno
+    import os
+
+    from wavefront_rl.runs import rundir
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    before = (run / "policy.msgpack").read_bytes()
+
+    fsync = os.fsync
+
+    def full(fd):  # the disk fills up for the run's files (TensorBoard's writer fsyncs too)
+        if os.readlink(f"/proc/self/fd/{fd}").endswith(".tmp"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        fsync(fd)
+
+    monkeypatch.setattr(rundir.os, "fsync", full)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    line = _error_line(capsys)
+    assert f"cannot write {run / 'policy.msgpack'}" in line, line
+    assert "No space left on device" in line and "MB free there" in line
+    assert not list(run.glob("*.tmp")) and (run / "policy.msgpack").read_bytes() == before
+
+
+def test_a_mirror_with_every_actuator_dead_is_refused_at_configuration():
+    """It trained, and reported fraction_of_limit = 1.0 (the limit being no correction)."""
+    base = {"env": {"dm": "gaussian", "detector_pixels": 16}}
+    every = ",".join(str(k) for k in range(60))
+    with pytest.raises(ConfigError) as e:
+        resolve(base, [f"dm_errors.dead=[{every}]"])
+    assert "dm_errors.dead must be indices leaving at least one of the 60 active actuators live" \
+        in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="dm_errors.dead must be indices leaving"):
+        resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]",
+                       "dm_errors.stuck=[[0, 10.0]]"])
+    assert resolve(base, [f"dm_errors.dead=[{every[every.index(',') + 1:]}]"]).env.dm_errors.dead
+
+
+def test_act_batch_refuses_non_finite_observations_as_the_single_frame_call(tiny_run):
+    """NaN images gave NaN commands in a batch (the single-frame call refused them)."""
+    from wavefront_rl.runs.policy import load_policy
+
+    policy = load_policy(tiny_run)
+    m = policy.env_params.detector_pixels
+    with pytest.raises(ValueError, match="must be finite"):
+        policy(np.full((m, m), np.nan), np.zeros((m, m)), np.zeros(policy.env_params.n_actuators))
+    obs = np.zeros((3, policy.env_params.observation_size))
+    obs[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"obs must be finite; rows \[1\] are not"):
+        policy.act_batch(obs)
+
+
+def test_the_model_mismatch_study_outside_the_root_names_where_it_looked(tmp_path, monkeypatch,
+                                                                          capsys):
+    """Run elsewhere it failed on results/reference without saying where it looked."""
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", "model_mismatch", "--quick", "--output", str(out), "--no-progress"]) == 2
+    line = _error_line(capsys)
+    assert f"looked in {out.resolve()} and {(tmp_path / 'results').resolve()}" in line, line
+    assert "run it from the repository's root or give --output" in line
+
+
+def test_an_interrupted_study_leaves_its_finetune_json_marked_partial(tmp_path, monkeypatch, capsys):
+    """An interrupted fine-tuning study left a partial finetune.json unmarked."""
+    import json
+
+    from wavefront_rl.studies import mismatch_figures, model_mismatch
+
+    from wavefront_rl.runs.rundir import load_run_config
+
+    algo = load_run_config(RESULTS / model_mismatch.PRETRAINED_RUN).algo
+    calls = []
+
+    def fine_tune(results, env, frames, seed, pretrained):  # no training: the file is the test
+        calls.append(frames)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # Ctrl-C during the second case
+        return None, algo, 1.0
+
+    monkeypatch.setattr(model_mismatch, "fine_tune", fine_tune)
+    monkeypatch.setattr(model_mismatch, "evaluate", lambda *a: {"strehl_mean": 0.5})
+    benches = (("defocus_error", 0.1),)
+    with pytest.raises(KeyboardInterrupt):
+        model_mismatch.finetune_study(RESULTS, tmp_path, benches, (300,), n_screens=2,
+                                      progress=False)
+    data = json.loads((tmp_path / "finetune.json").read_text())
+    assert data["partial"] is True and len(data["cases"]) == 1
+    assert mismatch_figures._load(tmp_path / "finetune.json") == data
+    assert "finetune.json is partial (its study was interrupted)" in capsys.readouterr().err
+    # run again: the case done is kept, the other trained, the mark gone
+    model_mismatch.finetune_study(RESULTS, tmp_path, benches, (300,), n_screens=2, progress=False)
+    data = json.loads((tmp_path / "finetune.json").read_text())
+    assert "partial" not in data and len(data["cases"]) == 2 and len(calls) == 3

@@ -20,11 +20,14 @@ interrupted run never leaves a half-written one, except ``metrics.csv`` whose la
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import hashlib
 import json
 import os
 import platform
+import shutil
 import sys
 from pathlib import Path
 from typing import Optional
@@ -75,14 +78,68 @@ def file_fingerprint(run_dir: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
 
 
+#: The lock file of a run directory while a process trains in it (:func:`training_lock`).
+LOCK_FILE = "train.lock"
+
+
+@contextlib.contextmanager
+def training_lock(run_dirs):
+    """Hold an exclusive lock (``fcntl.flock`` of :data:`LOCK_FILE`) on each run directory
+    while the block runs, so that two processes never train in one folder (their rows would
+    interleave in metrics.csv); :class:`ConfigError` naming the other process if one does.
+    The system releases the lock when the process ends, however it ends."""
+    held = []
+    try:
+        for d in run_dirs:
+            path = Path(d) / LOCK_FILE
+            while True:
+                try:
+                    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+                except OSError as e:
+                    raise ConfigError(f"cannot write {path}: {e.strerror or e}") from None
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    other = os.read(fd, 32).decode(errors="replace").strip() or "?"
+                    os.close(fd)
+                    raise ConfigError(f"{d} is being trained by another process (pid {other}, "
+                                      f"{LOCK_FILE}): wait for it to end or stop it") from None
+                try:  # the holder before may have removed the file as we opened it: again
+                    same = os.fstat(fd).st_ino == os.stat(path).st_ino
+                except FileNotFoundError:
+                    same = False
+                if same:
+                    break
+                os.close(fd)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            held.append((fd, path))
+        yield
+    finally:
+        for fd, path in held:
+            path.unlink(missing_ok=True)
+            os.close(fd)
+
+
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (never half-written)."""
+    """Write ``data`` to ``path`` through a temporary file and a rename (never half-written).
+    :class:`ConfigError` (one line: the path, the reason, the free space) if it cannot be
+    written, a full disk say; the temporary file is then removed and ``path`` left as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        try:
+            free = f"; {shutil.disk_usage(path.parent).free / 1e6:.1f} MB free there"
+        except OSError:
+            free = ""
+        raise ConfigError(f"cannot write {path} ({len(data) / 1e6:.1f} MB): "
+                          f"{e.strerror or e}{free}") from None
 
 
 def load_json(path) -> Optional[dict]:
@@ -305,6 +362,28 @@ def make_output_dir(path) -> Path:
     return path
 
 
+def _update_order_damage(rows: list[dict]) -> Optional[str]:
+    """Rows out of order, repeated or missing, seed by seed, or ``None``. The trainer writes
+    every update: a file whose updates mostly follow one another must have none missing; a
+    thinned file (a test fixture keeps a few updates) is only checked for order."""
+    by_seed: dict[int, list[int]] = {}
+    for r in rows:
+        by_seed.setdefault(int(r["seed"]), []).append(int(r["update"]))
+    for seed, updates in sorted(by_seed.items()):
+        steps = np.diff(updates)
+        bad = np.flatnonzero(steps <= 0)
+        if bad.size:
+            i = int(bad[0])
+            return (f"metrics.csv has update {updates[i + 1]} of seed {seed} after update "
+                    f"{updates[i]} (rows repeated or out of order)")
+        if steps.size and np.median(steps) == 1:
+            gaps = np.flatnonzero(steps > 1)
+            if updates[0] != 1 or gaps.size:
+                a, b = (0, updates[0]) if updates[0] != 1 else (updates[gaps[0]], updates[gaps[0] + 1])
+                return f"metrics.csv lacks updates {a + 1}-{b - 1} of seed {seed}"
+    return None
+
+
 def run_damage(run_dir) -> Optional[str]:
     """What is wrong with a finished run's files, or ``None``: ``metrics.csv`` cross-checked
     against ``summary.json`` (its last update is the summary's, with a row of every seed there
@@ -334,6 +413,9 @@ def run_damage(run_dir) -> Optional[str]:
     row_seeds = sorted({int(r["seed"]) for r in rows})
     if row_seeds != sorted(seeds):
         return f"metrics.csv holds seeds {row_seeds}, config.toml {sorted(config_seeds)}"
+    order = _update_order_damage(rows)
+    if order is not None:
+        return order
     final = {str(r["seed"]): float(r["bench_strehl_mean"]) for r in rows if int(r["update"]) == last}
     for seed, values in (summary.get("final_benchmark_strehl_per_seed") or {}).items():
         want = values.get("bench_strehl_mean") if isinstance(values, dict) else None

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Callable, Optional
 
+from . import signals
 from .config import ConfigError, RunConfig, read_config_file, resolve
 from .early_stop import EarlyStopRule, check_run, read_decision
 from .rundir import is_complete, load_run_config, read_summary
@@ -229,12 +230,20 @@ def run_sweep(sweep: Sweep, output: Path | str = "results", seeds=None, total_st
                 target = check if target is None else min(target, check)
             targets.append(target)
         before = sorted((p.run.name, p.update) for prog in programs for p in prog)
-        summaries = run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
-                                 executor=executor, address=address, progress=progress,
-                                 stop_at_steps=targets)
-        if any(s.get("interrupted") for prog in summaries for s in prog):
-            print(f"sweep {sweep.name}: interrupted; run it again to resume", file=sys.stderr)
-            raise SweepInterrupted(f"sweep {sweep.name} interrupted; run it again to resume")
+        again = (f"run it again to resume: wavefront-rl sweep {sweep.name}"
+                 + (" --quick" if quick else "") + f" --output {output}")
+        try:
+            summaries = run_programs([[(p.cfg, p.run_dir) for p in prog] for prog in programs],
+                                     executor=executor, address=address, progress=progress,
+                                     stop_at_steps=targets)
+        except KeyboardInterrupt:  # a second signal: stopped now, the last updates kept
+            print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr, flush=True)
+            raise
+        stop = signals.current()  # a signal while the last program was saving its results
+        if (any(s.get("interrupted") for prog in summaries for s in prog)
+                or (stop is not None and stop.requested.is_set())):
+            print(f"sweep {sweep.name}: interrupted; {again}", file=sys.stderr)
+            raise SweepInterrupted(f"sweep {sweep.name} interrupted; {again}")
         if rule is not None:
             for prog in programs:
                 for p in prog:
