@@ -69,12 +69,27 @@ def test_capabilities_and_refusals_are_the_mirrors():
     z.require_zernike_residual("X", "Y")  # no error
 
 
-def test_mirror_errors_are_carried_by_the_mirror_and_nominal_drops_them():
+def test_a_bench_is_the_mirror_with_its_errors_and_nominal_drops_them():
+    """Either kind: the mirror carries the bench's errors (``dm_errors`` or ``mismatch``),
+    ``nominal()`` is the model's mirror, ``EnvParams.nominal()`` the model's record."""
     q = GAUSSIAN.replace(dm_errors={"dead": [3], "gain_rms": 0.1})
     m = q.mirror
-    assert not m.is_nominal and m.errors == q.dm_errors and m.model is GAUSSIAN.mirror.model
+    assert m.has_errors and not m.is_nominal and m.errors == q.dm_errors
+    assert m.model is GAUSSIAN.mirror.model and m.bench_optics(q.instrument) is None
     assert m.nominal() is GAUSSIAN.mirror is q.nominal().mirror
     assert m.actual is not m.model and m.actual.gains[3] == 0.0
+    same = GAUSSIAN.replace(dm_errors={})  # errors that change nothing: nominal, another record
+    assert same.mirror.has_errors and same.mirror.is_nominal and same.nominal() == GAUSSIAN
+    z = ZERNIKE.replace(mismatch={"defocus_error": 0.1, "dm_gain_rms": 0.05})
+    assert z.mirror.has_errors and z.mirror.errors is z.mismatch
+    assert z.mirror.nominal() is ZERNIKE.mirror is z.nominal().mirror and z.nominal() == ZERNIKE
+    assert z.bench_optics is z.mirror.bench_optics(z.instrument) is not None and z.bench_bank is None
+    bank = ZERNIKE.replace(mismatch=[{"defocus_error": 0.1}, {"dm_gain_rms": 0.05}])
+    assert bank.bench_optics is None and len(bank.bench_bank.mismatches) == 2
+    # the bench's shape is the gains applied to the action; the model's is the action's
+    a = jnp.full((ZERNIKE.n_actuators,), 0.5)
+    assert not np.allclose(z.mirror.applied_shape_nm(a, z), z.mirror.shape_nm(a, z))
+    np.testing.assert_array_equal(z.mirror.shape_nm(a, z), ZERNIKE.mirror.applied_shape_nm(a, ZERNIKE))
 
 
 def _influence_images_and_strehl(c, action, p):

@@ -168,7 +168,7 @@ def observe(key, aberration_nm, action, params: EnvParams, snr=None, bench=None)
         snr = params.snr
     elif params.snr is not None:
         snr = jnp.asarray(snr)[..., None, None, None]  # one SNR per image pair
-    if params.mismatch is not None:
+    if params.bench_optics is not None or params.bench_bank is not None:  # the mirror's bench
         return _observe_bench(key, aberration_nm, action, params, snr, bench)
     clean = params.mirror.clean_images(aberration_nm, action, params)
     noisy = noisy_images(key, clean, snr, params.read_noise_e)
@@ -268,7 +268,7 @@ def reset_to(key, aberration_nm, params: EnvParams, snr=None, bench=None):
         snr = jnp.full(aberration_nm.shape[:-1], params.snr, jnp.float32)
     batch = aberration_nm.shape[:-1]
     if params.bench_bank is not None:
-        k = len(params.mismatch)
+        k = len(params.bench_bank.mismatches)
         bench = (jax.random.randint(jax.random.fold_in(key, 2), batch, 0, k, jnp.int32)
                  if bench is None else jnp.broadcast_to(jnp.asarray(bench, jnp.int32), batch))
     else:

@@ -32,7 +32,7 @@ from ..optics.actuator_mirror import DM_FIELDS  # noqa: F401 (re-exported)
 from ..optics.aberrations import mode_bounds_nm
 from ..optics.instrument import NORMALIZATIONS, STREHL_DEFINITIONS, Instrument, make_instrument
 from ..optics.mirror import DeformableMirror, mirror_kind, mirror_kinds, mirror_of
-from ..optics.mismatch import BenchBank, BenchOptics, Mismatch, as_mismatch, make_bench_bank, make_bench_optics
+from ..optics.mismatch import BenchBank, BenchOptics, Mismatch, as_mismatch
 
 REWARD_STREHL = ("measured", "noise_free")
 # The mirror kinds (``dm``) are :func:`wavefront_rl.optics.mirror.mirror_kinds`; ``DM_FIELDS``
@@ -292,22 +292,21 @@ class EnvParams:
 
     @property
     def bench_optics(self) -> Optional[BenchOptics]:
-        """The cached optics of the bench (``None`` when the bench is the model or a bank)."""
-        if not isinstance(self.mismatch, Mismatch):
-            return None
-        return make_bench_optics(self.instrument, self.mismatch, self.n_actuators)
+        """The cached optics of the bench, the mirror's (``None`` when the bench's optics are
+        the model's, or a bank's)."""
+        return self.mirror.bench_optics(self.instrument)
 
     @property
     def bench_bank(self) -> Optional[BenchBank]:
-        """The cached optics of the bank of benches (``None`` unless ``mismatch`` is a bank)."""
-        if not isinstance(self.mismatch, tuple):
-            return None
-        return make_bench_bank(self.instrument, self.mismatch, self.n_actuators)
+        """The cached optics of the bank of benches, the mirror's (``None`` unless
+        ``mismatch`` is a bank)."""
+        return self.mirror.bench_bank(self.instrument)
 
     def nominal(self) -> "EnvParams":
-        """The model that this record's bench differs from (itself when it has no mismatch
-        and no mirror errors, ``dm_errors``)."""
-        if self.mismatch is None and self.dm_errors is None:
+        """The model that this record's bench differs from: itself when its mirror has no
+        errors (no ``mismatch``, no ``dm_errors``), else this record without them (its
+        :attr:`mirror` is then ``mirror.nominal()``)."""
+        if not self.mirror.has_errors:
             return self
         return self.replace(mismatch=None, dm_errors=None)
 

@@ -109,7 +109,7 @@ class ActuatorMirror(DeformableMirror):
             require(not bad, "dm_errors.stuck", f"(index, value_nm) pairs with |value_nm| <= "
                     f"dm_stroke_nm = {p.dm_stroke_nm:g}", bad[0] if bad else None)
 
-    # -- errors ----------------------------------------------------------------------------------
+    # -- the bench: the model plus errors (the optics are the model's) ---------------------------
 
     @property
     def is_nominal(self) -> bool:

@@ -4,7 +4,8 @@ A mirror (:class:`DeformableMirror`) is what the environment, the estimators and
 know of the corrector: its command space (the action's length, its default scale in nm per
 action unit, how an action in [-1, 1] becomes a command and a wavefront), its shape on the
 pupil, the residual of an aberration after a command and its RMS, the model's best action,
-its fitting limit, its errors (the bench's mirror against the model's, :meth:`nominal`) and
+its fitting limit, its errors (a bench is the model plus errors: :attr:`errors`,
+:meth:`nominal`, the bench's optics :meth:`bench_optics` / :meth:`bench_bank`) and
 what the code above it would otherwise learn from its kind: how many screen modes carry
 ``rms_nm``, whether results are reported as a fraction of the fitting limit, whether its
 residual is a vector of Zernike coefficients (what the linear, myopic, supervised and
@@ -36,7 +37,7 @@ import numpy as np
 
 from .._checks import require
 from .instrument import images_peak_units, phase_wrapping
-from .mismatch import bank_dm_command, bench_dm_command
+from .mismatch import Mismatch, bank_dm_command, bench_dm_command, make_bench_bank, make_bench_optics
 
 
 class DeformableMirror:
@@ -55,6 +56,9 @@ class DeformableMirror:
 
     kind: ClassVar[str]
     fields: ClassVar[tuple[str, ...]]
+    #: The bench's errors against the model (``None``: the bench is the model), of the kind's
+    #: own type: the Zernike mirror's ``mismatch``, the actuator mirror's ``dm_errors``.
+    errors = None
     config_fields: ClassVar[tuple[str, ...]] = ()
     derives_command_length: ClassVar[bool] = False
     zernike_residual: ClassVar[bool] = False
@@ -77,16 +81,31 @@ class DeformableMirror:
         """One-line ``ValueError`` naming the first of the record's mirror fields out of range
         (``max_wavefront_nm``: the largest wavefront accepted, nm)."""
 
-    # -- errors ----------------------------------------------------------------------------------
+    # -- the bench: the model plus errors --------------------------------------------------------
+
+    @property
+    def has_errors(self) -> bool:
+        """Whether errors are given (even errors that change nothing: another record)."""
+        return self.errors is not None
 
     @property
     def is_nominal(self) -> bool:
-        """Whether the bench's mirror is the model's (no errors, or errors that change nothing)."""
-        return True
+        """Whether the bench is the model (no errors, or errors that change nothing)."""
+        return not self.has_errors
 
     def nominal(self) -> "DeformableMirror":
         """The model's mirror: this one without its errors."""
         return self
+
+    def bench_optics(self, inst):
+        """The optics of the bench when one bench's optics differ from the model ``inst``'s
+        (a :class:`~wavefront_rl.optics.mismatch.BenchOptics`), else ``None``."""
+        return None
+
+    def bench_bank(self, inst):
+        """The bank of benches' optics (a :class:`~wavefront_rl.optics.mismatch.BenchBank`)
+        when the bench is drawn per episode from a bank, else ``None``."""
+        return None
 
     # -- the command space -----------------------------------------------------------------------
 
@@ -170,18 +189,33 @@ class DeformableMirror:
 class ZernikeMirror(DeformableMirror):
     """The paper's ideal corrector: the action ``d`` in [-1, 1]^n_actuators times the action
     scale is its shape on Zernike modes Noll 2 .. n_actuators+1 (zeros beyond), exactly. Its
-    bench errors (gains, cross-talk) are ``params.mismatch``'s, applied to the action."""
+    bench is ``mismatch`` (:attr:`errors`: a :class:`~wavefront_rl.optics.mismatch.Mismatch`,
+    or a bank of them): the mirror's gains and cross-talk, applied to the action, and the
+    optics' errors (:meth:`bench_optics`, :meth:`bench_bank`)."""
 
     kind = "zernike"
-    fields = ("n_modes", "n_actuators")
+    fields = ("n_modes", "n_actuators", "mismatch")
     zernike_residual = True
 
-    def __init__(self, n_modes: int, n_actuators: int):
-        self.n_modes, self.n_actuators = n_modes, n_actuators
+    def __init__(self, n_modes: int, n_actuators: int, mismatch=None):
+        self.n_modes, self.n_actuators, self.errors = n_modes, n_actuators, mismatch
 
     @classmethod
-    def from_fields(cls, n_modes, n_actuators) -> "ZernikeMirror":
-        return cls(n_modes, n_actuators)
+    def from_fields(cls, n_modes, n_actuators, mismatch) -> "ZernikeMirror":
+        return cls(n_modes, n_actuators, mismatch)
+
+    def nominal(self) -> "ZernikeMirror":
+        return self if self.errors is None else mirror_for(self.kind, (self.n_modes, self.n_actuators, None))
+
+    def bench_optics(self, inst):
+        if not isinstance(self.errors, Mismatch):
+            return None
+        return make_bench_optics(inst, self.errors, self.n_actuators)
+
+    def bench_bank(self, inst):
+        if not isinstance(self.errors, tuple):
+            return None
+        return make_bench_bank(inst, self.errors, self.n_actuators)
 
     @classmethod
     def validate(cls, p, max_wavefront_nm: float) -> None:
@@ -206,12 +240,12 @@ class ZernikeMirror(DeformableMirror):
 
     def applied_shape_nm(self, action, params, bench=None):
         """:meth:`shape_nm` through the bench's gain and cross-talk errors when it has them
-        (``params.mismatch``; ``bench``: the bench's index when it is a bank)."""
-        optics = params.bench_optics
+        (:attr:`errors`; ``bench``: the bench's index when it is a bank)."""
+        optics, bank = self.bench_optics(params.instrument), self.bench_bank(params.instrument)
         if optics is not None:
             action = bench_dm_command(optics, action)
-        elif params.bench_bank is not None:
-            action = bank_dm_command(params.bench_bank, _bench_index(bench), action)
+        elif bank is not None:
+            action = bank_dm_command(bank, _bench_index(bench), action)
         return self.shape_nm(action, params)
 
     def residual_nm(self, aberration_nm, action, params, bench=None):
