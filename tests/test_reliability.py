@@ -213,14 +213,17 @@ def test_command_nm_is_the_command_times_the_trained_scale(run_dir):
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
-@pytest.mark.parametrize("change", ["reward_strehl=noise_free", "normalization=per_image"])
-def test_training_with_other_readings(tmp_path, change):
+def test_training_with_other_readings(tmp_path):
+    """The noise-free reward and per-image normalisation train, in one run (one compiled update
+    for both readings instead of one each), and the run keeps both."""
+    changes = {"reward_strehl": "noise_free", "normalization": "per_image"}
     out = tmp_path / "run"
-    assert main(["train", *TINY, "--total-steps", "1600", "--set", change, "--output", str(out)]) == 0
+    sets = [a for k, v in changes.items() for a in ("--set", f"{k}={v}")]
+    assert main(["train", *TINY, "--total-steps", "1600", *sets, "--output", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] and 0 < summary["final_benchmark_strehl_across_seeds"]["mean"] <= 1
-    key, value = change.split("=")
-    assert getattr(load_policy(out).env_params, key) == value
+    env = load_policy(out).env_params
+    assert {k: getattr(env, k) for k in changes} == changes
 
 
 @pytest.mark.slow  # whole trainings or multi-start fits: 20-50 s of CPU; make test-all and CI run it
