@@ -84,6 +84,7 @@ def _check_run(run_dir, agent):
     return policy, rows
 
 
+@pytest.mark.slow  # a whole training on the actuator mirror: 112-115 s on the loaded 2-core machine
 def test_tiny_ppo_trains_on_the_actuator_mirror(tmp_path):
     out = tmp_path / "ppo"
     assert main(["train", *ENV, "--total-steps", "128", "--output", str(out),
@@ -100,6 +101,7 @@ def test_tiny_ppo_trains_on_the_actuator_mirror(tmp_path):
         float(rows[-1]["bench_strehl_fraction_of_limit_mean"]), abs=1e-5)
 
 
+@pytest.mark.slow  # a whole training on the actuator mirror: 112-115 s on the loaded 2-core machine
 def test_tiny_naf_trains_on_the_actuator_mirror(tmp_path):
     cfg = resolve(read_config_file("reference"), [
         "env.dm=gaussian", "env.dm_actuators_across=8", "env.detector_pixels=32",
