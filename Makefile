@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	-$(VENV)/bin/python -m compileall -q -j 0 $(VENV)/lib > /dev/null 2>&1
 	touch $(STAMP)
 
-.PHONY: setup test test-all train
+.PHONY: setup lint test test-all train
 setup: $(STAMP)
 
 # XLA's compiled programs are kept in .jax_cache/ (JAX's persistent compilation cache), so a
@@ -37,6 +37,11 @@ test: $(STAMP)
 # so that neither worker is left with a long test at the end.
 test-all: $(STAMP)
 	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -n 2 --maxschedchunk 1
+
+# ruff's default checks (pyproject.toml [tool.ruff]) on the code, tests, benchmarks and scripts;
+# CI runs it before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks scripts
 
 train: $(STAMP)
 	$(VENV)/bin/wavefront-rl train $(ARGS)

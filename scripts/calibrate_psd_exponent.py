@@ -14,7 +14,6 @@ For each alpha it prints
 import argparse
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from wavefront_rl.env.core import sample_screen

@@ -14,9 +14,10 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", False)
 
-from wavefront_rl.env.params import EnvParams
-from wavefront_rl.optics.aberrations import sample_aberrations
-from wavefront_rl.optics.instrument import images_peak_units, make_instrument
+# (the imports below come after the x64 setting on purpose: ruff E402 is waived for them)
+from wavefront_rl.env.params import EnvParams  # noqa: E402
+from wavefront_rl.optics.aberrations import sample_aberrations  # noqa: E402
+from wavefront_rl.optics.instrument import images_peak_units, make_instrument  # noqa: E402
 
 
 def main():

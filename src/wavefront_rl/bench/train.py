@@ -58,7 +58,7 @@ from .. import agents
 from ..env.params import EnvParams
 from ..runs.checkpoint import (CHECKPOINT_SECONDS, load_gymnasium_checkpoint, load_policy_params,
                                save_gymnasium_checkpoint, save_policy)
-from ..runs.config import ConfigError, RunConfig, read_config_file, resolve
+from ..runs.config import ConfigError, RunConfig, read_config_file
 from ..runs.rundir import (LEGACY_ENV_DEFAULTS, TrainingDiverged, atomic_write, load_run_config,
                            prepare_run_dir)
 from . import layout
