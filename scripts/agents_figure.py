@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wavefront_rl.reproduction.figures import read_run
+from wavefront_rl.reproduction.readers import read_run
 from wavefront_rl.runs.rundir import load_run_config, read_metrics
 
 THRESHOLDS = (0.9, 0.95, 0.98, 0.985, 0.99)

@@ -22,7 +22,7 @@ import numpy as np
 
 from wavefront_rl.env import core
 from wavefront_rl.env.benchmark import classify_wrapping
-from wavefront_rl.reproduction.figures import _plt, _save
+from wavefront_rl.reproduction.plots import _plt, _save
 from wavefront_rl.runs.policy import load_policies, run_policy_episode
 from wavefront_rl.optics.instrument import (images_peak_units, make_instrument, phase_wrapping, pupil_phase,
                                             strehl_exact, wrap_phase)

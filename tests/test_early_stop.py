@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wavefront_rl.reproduction import catalogue, figures
+from wavefront_rl.reproduction import catalogue, plots, readers
 from wavefront_rl.reproduction.catalogue import LATER_GAIN
 from wavefront_rl.runs import rundir, trainer
 from wavefront_rl.runs import sweep as sweep_engine
@@ -163,14 +163,14 @@ def test_episode_length_table_reads_early_verdicts(tiny_run, tmp_path):
     (cell / "metrics.csv").write_text(head + "".join(r for r in rows if r.split(",")[0] == "1"))
     (cell / "early_stop.json").write_text(json.dumps(
         {"verdict": "OK", "timesteps": 3_000_000, "strehl_avg": 0.981}))
-    (row,) = figures.pv_table(None, tmp_path, rms_values=(35.0,))
+    (row,) = readers.pv_table(None, tmp_path, rms_values=(35.0,))
     assert row["cells"] == {2: (0.981, "OK")} and row["stopped_early"] == {2: 3_000_000}
-    assert figures.pv_table_grid(None, tmp_path / "grid.png", tmp_path, (35.0,)).is_file()
+    assert plots.pv_table_grid(None, tmp_path / "grid.png", tmp_path, (35.0,)).is_file()
     assert catalogue.cell_verdict(cell) == "OK"
     # a decided cell trained on to its end (--no-early-stop) is judged on its end, not the verdict
     (cell / "summary.json").write_text(json.dumps(summary))
     (cell / "metrics.csv").write_text(metrics)
-    (row,) = figures.pv_table(None, tmp_path, rms_values=(35.0,))
+    (row,) = readers.pv_table(None, tmp_path, rms_values=(35.0,))
     sr, verdict = row["cells"][2]
     assert verdict == "X" and sr < 0.95  # the tiny run's end, far below the recorded 0.981
     assert row["stopped_early"] == {}

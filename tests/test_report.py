@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from wavefront_rl.cli import main
-from wavefront_rl.reproduction import figures as fg
-from wavefront_rl.reproduction.figures import msteps
+from wavefront_rl.reproduction import plots, readers
+from wavefront_rl.reproduction.readers import msteps
 from wavefront_rl.reproduction.report import (CLAIMS, MODES_36_SPEED_SR, SECTIONS, Results, _first_reach,
                                            build_report)
 
@@ -81,14 +81,14 @@ def test_run_values_and_labels():
     assert ref.at(2_000_000) == 0.79 and ref.at(2_004_000) == 0.79 and ref.at(100) is None
     assert ref.complete and ref.describe() == "2 seeds, 10 M"
     unc = res.run("uncontrolled_modes")
-    assert not unc.complete and fg._curve_label(unc, "27 modes").endswith("(4 M of 10 M steps)")
+    assert not unc.complete and plots._curve_label(unc, "27 modes").endswith("(4 M of 10 M steps)")
     assert res.run("snr_10") is None
-    gen = fg.load_json(FIXTURE / "sweeps" / "snr" / "snr_generalisation.json")
-    assert fg.crossover_snr(gen) == 17.8  # the analysis' value
-    series = fg.snr_generalisation_series(gen)
-    c = fg._interpolated_crossover(series["reference"]["points"], series["snr_10"]["points"])
+    gen = readers.load_json(FIXTURE / "sweeps" / "snr" / "snr_generalisation.json")
+    assert readers.crossover_snr(gen) == 17.8  # the analysis' value
+    series = readers.snr_generalisation_series(gen)
+    c = readers._interpolated_crossover(series["reference"]["points"], series["snr_10"]["points"])
     assert abs(c - 17.8) < 0.1  # the same, interpolated in log SNR
-    rows = fg.pv_rows(fg.load_json(FIXTURE / "sweeps" / "pv_table" / "pv_wrappings.json"))
+    rows = readers.pv_rows(readers.load_json(FIXTURE / "sweeps" / "pv_table" / "pv_wrappings.json"))
     assert [(r["rms_nm"], r["max_wrappings"], r["paper_min_length"], r["our_min_length"]) for r in rows] == \
         [(40.0, 1, 2, 1), (80.0, 2, 3, None)]
     assert rows[0]["cells"][1] == (0.97, "OK") and rows[0]["cells"][3] == (None, None)
@@ -106,12 +106,12 @@ def test_observation_examples_figure(tmp_path):
                                          "max_pixel_snr_diversity": {"median": 0.2 * s}} for s in snrs],
             "examples": {f"{s:g}": pair() for s in snrs}, "example_noise_free": pair(),
             "example_phase_rad": phase}
-    assert fg.pixel_snr_stats(data)[0] == (10.0, {"median": 4.3})
-    ex = fg.pixel_snr_examples(data)
+    assert readers.pixel_snr_stats(data)[0] == (10.0, {"median": 4.3})
+    ex = readers.pixel_snr_examples(data)
     assert sorted(ex["snr"]) == list(snrs) and ex["noise_free"] is not None and np.isnan(ex["phase"][0, 0])
-    png = fg.observation_examples(data, tmp_path / "obs.png")
+    png = plots.observation_examples(data, tmp_path / "obs.png")
     assert png.is_file() and png.stat().st_size > 1000
-    assert fg.observation_examples({"status": "error", "error": "boom"}, tmp_path / "none.png") is None
+    assert plots.observation_examples({"status": "error", "error": "boom"}, tmp_path / "none.png") is None
 
 
 def test_cli_report_errors_in_one_line(tmp_path, capsys):
@@ -225,7 +225,7 @@ def test_longer_episodes_figure_and_the_benchmark_error(tmp_path):
     assert verdict.startswith("not reproduced (0.9885 > 0.95")
     ours, _ = rows[next(c for c in CLAIMS if c.id == "modes_36_longer").text]
     # how fast: when the mean first reaches 0.8 (the reference fixture: 0.79 at 2 M, then more)
-    first = _first_reach(fg.read_run(root, "reference"), MODES_36_SPEED_SR)
+    first = _first_reach(readers.read_run(root, "reference"), MODES_36_SPEED_SR)
     assert first is not None and first > 2e6
     assert ours.startswith(f"final SR by steps/episode (in brackets: steps to a mean SR of 0.8) "
                            f"4: 0.9885 ({msteps(first)}), 10: 0.9885 ({msteps(first)}) (2 seeds, 10 M)")

@@ -73,7 +73,7 @@ from ..runs.rundir import read_summary
 from ..runs.early_stop import read_decision
 from ..runs.sweep import SweepRun
 from . import catalogue
-from .figures import log_crossover
+from .readers import log_crossover
 
 #: The analyses a sweep may name, in the order :func:`run_analyses` runs them.
 ANALYSES = ("longer_episodes", "pv_wrappings", "rms_generalisation", "pixel_snr",

@@ -1,7 +1,7 @@
 """The reproduction report: the paper's claims of section 5 against the results on disk.
 
 ``build_report(RESULTS_DIR, OUTPUT_MD)`` (``wavefront-rl report``) reads the run directories
-and the sweep analyses of ``RESULTS_DIR`` (:mod:`wavefront_rl.reproduction.figures` holds every
+and the sweep analyses of ``RESULTS_DIR`` (:mod:`wavefront_rl.reproduction.readers` holds every
 reader), draws the figures of sections 5.1-5.6 and writes a Markdown file with
 
 * a table of claims (:data:`CLAIMS`): the paper's claim and number, ours (with the seeds and
@@ -14,7 +14,7 @@ reader), draws the figures of sections 5.1-5.6 and writes a Markdown file with
 
 Learning-curve numbers come from ``metrics.csv``: the value at a step is the mean over seeds of
 ``bench_strehl_mean`` at each seed's row with the largest ``timesteps`` <= that step
-(:meth:`~wavefront_rl.reproduction.figures.RunData.at`); "final" is the value at the last row
+(:meth:`~wavefront_rl.reproduction.readers.RunData.at`); "final" is the value at the last row
 of a complete run.
 """
 
@@ -27,11 +27,11 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import figures as fg
+from . import plots, readers
 from ..runs.config import ConfigError
 from ..runs.rundir import run_damage
 from .catalogue import PAPER_STEPS, TABLE_OK_SR
-from .figures import RunData, Unreadable, msteps
+from .readers import RunData, Unreadable, msteps
 
 #: Seeds of the paper's reference learning curve (section 5.1).
 PAPER_REFERENCE_SEEDS = 5
@@ -61,7 +61,7 @@ class Results:
 
     def run(self, name: str) -> Optional[RunData]:
         if name not in self._runs:
-            self._runs[name] = fg.read_run(self.root, name)
+            self._runs[name] = readers.read_run(self.root, name)
         return self._runs[name]
 
     def need(self, name: str) -> RunData:
@@ -101,7 +101,7 @@ class Results:
         other runs of it are still missing."""
         key = (sweep, name, needs is not None)
         if key not in self._analyses:
-            self._analyses[key] = fg.read_analysis(self.root, sweep, name, partial=needs is not None)
+            self._analyses[key] = readers.read_analysis(self.root, sweep, name, partial=needs is not None)
         data, why = self._analyses[key]
         if data is None:
             raise NotRunYet(why)
@@ -176,7 +176,7 @@ def _ref_2m(res: Results):
 def _longer_record(res: Results, sweep: str, run_name: str) -> tuple[Optional[dict], dict]:
     """``(record of run_name, whole analysis)`` of a sweep's ``longer_episodes`` analysis;
     ``(None, ...)`` when it is not on disk or lacks the run."""
-    data = fg.read_analysis(res.root, sweep, "longer_episodes", partial=True)[0] or {}
+    data = readers.read_analysis(res.root, sweep, "longer_episodes", partial=True)[0] or {}
     rec = (data.get("runs") or {}).get(run_name)
     return (rec if isinstance(rec, dict) else None), data
 
@@ -313,7 +313,7 @@ def _min_ok_length(row: dict) -> tuple[Optional[int], bool, str]:
     from .catalogue import table_boundary
 
     verdicts = {n: v for n, (_, v) in row["cells"].items() if v in ("OK", "X")}
-    ours, status = table_boundary(verdicts, fg.TABLE_LENGTHS)
+    ours, status = table_boundary(verdicts, readers.TABLE_LENGTHS)
     return ours, status != "open", status
 
 
@@ -321,7 +321,7 @@ def _pv_rule(res: Results):
     from .catalogue import PV_TABLE_RMS_NM
 
     data = res.analysis("pv_table", "pv_wrappings")
-    rows = [r for r in fg.pv_table(data, res.root, PV_TABLE_RMS_NM) if r["rms_nm"] <= 167.0]
+    rows = [r for r in readers.pv_table(data, res.root, PV_TABLE_RMS_NM) if r["rms_nm"] <= 167.0]
     parts, pending, wrong = [], [], []
     tested = untested = 0
     for r in rows:
@@ -336,7 +336,7 @@ def _pv_rule(res: Results):
         parts.append(f"{r['rms_nm']:g} nm: {shown} (rule {rule if rule is not None else '?'}"
                      + (", not monotone in length" if status == "not monotone" else "") + ")")
         n_tested = sum(v in ("OK", "X") for _, v in r["cells"].values())
-        tested, untested = tested + n_tested, untested + len(fg.TABLE_LENGTHS) - n_tested
+        tested, untested = tested + n_tested, untested + len(readers.TABLE_LENGTHS) - n_tested
         if rule_failed:
             wrong.append(f"{r['rms_nm']:g} nm: >{max(x_lengths)} vs {rule}")
         elif not decided or rule is None:
@@ -437,7 +437,7 @@ def _rms_agents(res: Results):
     """Per agent of the RMS analysis: ``(name, training RMS, {test RMS: stats}, run)``."""
     data = res.analysis("rms_generalisation", "rms_generalisation")
     out = []
-    for name, s in fg.rms_generalisation_series(data).items():
+    for name, s in readers.rms_generalisation_series(data).items():
         run = res.run(name)
         train = run.env("rms_nm") if run is not None else None
         train = train if isinstance(train, (int, float)) else s["train"]
@@ -501,7 +501,7 @@ def _snr_10(res: Results):
 
 def _pixel_snr(res: Results):
     data = res.analysis("snr", "pixel_snr")
-    stats = dict(fg.pixel_snr_stats(data))
+    stats = dict(readers.pixel_snr_stats(data))
     parts, bad = [], []
     for snr, paper in ((10.0, 4.0), (100.0, 43.0)):
         s = next((v for k, v in stats.items() if abs(k - snr) < 1e-6 * snr), None)
@@ -517,7 +517,7 @@ def _pixel_snr(res: Results):
 
 def _crossover(res: Results):
     data = res.analysis("snr", "snr_generalisation", needs=("reference", "snr_10"))
-    c = fg.crossover_snr(data)
+    c = readers.crossover_snr(data)
     runs = [r for r in (res.run("reference"), res.run("snr_10")) if r is not None]
     if c is None:
         return "no crossover in the tested SNRs", verdict(False, "no crossover found", _notes(*runs))
@@ -527,7 +527,7 @@ def _crossover(res: Results):
 
 def _limit(res: Results):
     data = res.analysis("uncontrolled_modes", "uncontrolled_limit")
-    s = fg.limit_stats(data)
+    s = readers.limit_stats(data)
     m = s.get("median")
     if m is None:
         raise Unreadable("uncontrolled_limit.json: no median")
@@ -543,7 +543,7 @@ def _limit(res: Results):
 
 
 def _near_limit(res: Results):
-    s = fg.limit_stats(res.analysis("uncontrolled_modes", "uncontrolled_limit"))
+    s = readers.limit_stats(res.analysis("uncontrolled_modes", "uncontrolled_limit"))
     limit = s.get("mean", s.get("median"))
     which = "mean" if "mean" in s else "median"
     v, run = res.final("uncontrolled_modes")
@@ -640,7 +640,7 @@ def _labels(sweep: str, relabel: Optional[dict] = None, skip=()) -> list:
 
 
 def _figures_5_1(res, d):
-    return [(lambda: fg.learning_curves(res.root, _labels("reference"), d / "5_1_reference.png",
+    return [(lambda: plots.learning_curves(res.root, _labels("reference"), d / "5_1_reference.png",
                                 "Reference (21 modes, lambda/4, SNR 100, 4 steps/episode)"),
              "Mean benchmark SR against steps, reference with and without the learning-rate decay "
              "(paper Fig. learningcurve).")]
@@ -651,17 +651,17 @@ def _figures_5_2(res, d):
 
     curves = _labels("episode_length", {"reference": "4 steps/episode (reference)"},
                      skip=("small_aberrations",))
-    pv_data = fg.read_analysis(res.root, "pv_table", "pv_wrappings", partial=True)[0]
-    longer = fg.read_analysis(res.root, "episode_length", "longer_episodes", partial=True)[0]
+    pv_data = readers.read_analysis(res.root, "pv_table", "pv_wrappings", partial=True)[0]
+    longer = readers.read_analysis(res.root, "episode_length", "longer_episodes", partial=True)[0]
     return [
-        (lambda: fg.learning_curves(res.root, curves, d / "5_2_episode_length.png", "Episode length"),
+        (lambda: plots.learning_curves(res.root, curves, d / "5_2_episode_length.png", "Episode length"),
          "Learning curves for episode lengths 1 to 5 (paper Fig. epsizes)."),
-        (lambda: fg.learning_curves(res.root, [("small_aberrations", "50 nm RMS, 1 step/episode")],
+        (lambda: plots.learning_curves(res.root, [("small_aberrations", "50 nm RMS, 1 step/episode")],
                             d / "5_2_small_aberrations.png", "Small aberrations (lambda/10), 1 step per episode"),
          "Small aberrations with one step per episode."),
-        (lambda: fg.pv_table_grid(pv_data, d / "5_2_pv_table.png", res.root, PV_TABLE_RMS_NM),
+        (lambda: plots.pv_table_grid(pv_data, d / "5_2_pv_table.png", res.root, PV_TABLE_RMS_NM),
          "Episode length needed against the RMS (paper Table pv_epsize); outlined: the paper's rule."),
-        (lambda: fg.per_step_curves(longer, d / "5_2_longer_episodes.png", LONGER_LABELS,
+        (lambda: plots.per_step_curves(longer, d / "5_2_longer_episodes.png", LONGER_LABELS,
                                     "Episode-length agents run past their training length "
                                     "(ringed; dashed beyond)"),
          _longer_caption(longer)),
@@ -679,7 +679,7 @@ def _longer_caption(data: Optional[dict]) -> str:
             f"{(data or {}).get('n_screens', 'fresh')} fresh screens (analysis `longer_episodes`). "
             "With gamma = 0 every step is the same task, so this separates how good a policy is from "
             "how many steps the end-of-episode score lets it use.")
-    series = fg.longer_episode_series(data) if data else {}
+    series = readers.longer_episode_series(data) if data else {}
     rows = []
     for name, s in series.items():
         at = dict(s["points"])
@@ -694,15 +694,15 @@ def _figures_5_3(res, d):
     modes = [(n, {"reference": "21 modes"}.get(n, lab)) for n, lab in runs
              if n in ("n_modes_10", "reference", "n_modes_36")]
     longer = [(n, lab) for n, lab in runs if n.startswith("n_modes_36")]
-    per_step = fg.read_analysis(res.root, "n_modes", "longer_episodes", partial=True)[0]
+    per_step = readers.read_analysis(res.root, "n_modes", "longer_episodes", partial=True)[0]
     return [
-        (lambda: fg.learning_curves(res.root, modes, d / "5_3_n_modes.png",
+        (lambda: plots.learning_curves(res.root, modes, d / "5_3_n_modes.png",
                                     "Number of modes (4 steps/episode)"),
          "Learning curves for 10, 21 and 36 modes (paper Fig. nmodes)."),
-        (lambda: fg.learning_curves(res.root, longer, d / "5_3_36_modes_lengths.png",
+        (lambda: plots.learning_curves(res.root, longer, d / "5_3_36_modes_lengths.png",
                                     "36 modes, 4 to 10 steps/episode", ordered=True),
          "36 modes with longer episodes (paper Fig. 36modes)."),
-        (lambda: fg.per_step_curves(per_step, d / "5_3_longer_episodes.png", {"reference": "21 modes"},
+        (lambda: plots.per_step_curves(per_step, d / "5_3_longer_episodes.png", {"reference": "21 modes"},
                                     "Agents of 5.3 run past their training length (ringed; dashed beyond)",
                                     only=("n_modes_10", "reference", "n_modes_36", "n_modes_36_length_10")),
          "Beyond the paper: the agents with 10, 21 and 36 modes (4 steps/episode) and with 36 modes "
@@ -717,32 +717,32 @@ def _figures_5_4(res, d):
                                             "rms_lambda6": "λ/6, DM scale covering λ/2",
                                             "rms_lambda3": "λ/3, DM scale covering λ/2"})
     curves += [("reference", "λ/4, reference DM scale")]
-    rms = fg.read_analysis(res.root, "rms_generalisation", "rms_generalisation", partial=True)[0]
+    rms = readers.read_analysis(res.root, "rms_generalisation", "rms_generalisation", partial=True)[0]
     return [
-        (lambda: fg.learning_curves(res.root, curves, d / "5_4_training.png",
+        (lambda: plots.learning_curves(res.root, curves, d / "5_4_training.png",
                                     "Training of the RMS-generalisation agents (each on its own RMS)"),
          "Learning curves of the three agents (each benchmark at its own RMS) and the reference."),
-        (lambda: fg.sr_vs_rms(rms, d / "5_4_sr_vs_rms.png", res.root),
+        (lambda: plots.sr_vs_rms(rms, d / "5_4_sr_vs_rms.png", res.root),
          "SR against the test RMS (paper Fig. rms)."),
     ]
 
 
 def _figures_5_5(res, d):
     curves = _labels("snr", {"reference": "SNR 100 (reference)"}, skip=("snr_drawn",))
-    pix = fg.read_analysis(res.root, "snr", "pixel_snr", partial=True)[0]
-    gen = fg.read_analysis(res.root, "snr", "snr_generalisation", partial=True)[0]
-    longer = fg.read_analysis(res.root, "snr", "longer_episodes", partial=True)[0]
+    pix = readers.read_analysis(res.root, "snr", "pixel_snr", partial=True)[0]
+    gen = readers.read_analysis(res.root, "snr", "snr_generalisation", partial=True)[0]
+    longer = readers.read_analysis(res.root, "snr", "longer_episodes", partial=True)[0]
     return [
-        (lambda: fg.learning_curves(res.root, curves + [("snr_drawn", "SNR drawn in 10-1000 "
+        (lambda: plots.learning_curves(res.root, curves + [("snr_drawn", "SNR drawn in 10-1000 "
                                                                       "(benchmark at SNR 10)")],
                             d / "5_5_snr_training.png", "Training SNR (Strehl read before the noise)"),
          "Learning curves for training SNRs from 10 to no noise (paper Fig. snr_training), and of "
          "the agent trained with the SNR drawn per episode, whose benchmark is read at the lowest "
          "SNR of its range (10)."),
-        (lambda: fg.observation_examples(pix, d / "5_5_observations.png"),
+        (lambda: plots.observation_examples(pix, d / "5_5_observations.png"),
          "Observations of one screen at SNR 10, 30, 100, 300, 1000 (paper Fig. snr_examples)."),
-        (lambda: fg.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"), _snr_test_caption(gen)),
-        (lambda: fg.per_step_curves(longer, d / "5_5_longer_episodes.png",
+        (lambda: plots.sr_vs_snr(gen, d / "5_5_sr_vs_snr.png"), _snr_test_caption(gen)),
+        (lambda: plots.per_step_curves(longer, d / "5_5_longer_episodes.png",
                                     {"reference": "SNR 100 (reference)",
                                      "snr_drawn": "SNR drawn in 10-1000, tested at 10"},
                                     "Agents of 5.5 run for 8 steps at their own SNR (trained for 4, ringed)"),
@@ -758,7 +758,7 @@ def _snr_test_caption(data: Optional[dict]) -> str:
     each test SNR against the better of the two fixed-SNR agents there (the paper's future work)."""
     text = "SR against the test SNR for agents trained at SNR 100, 10 and drawn (paper Fig. snr_test)."
     try:
-        series = fg.snr_generalisation_series(data) if data else {}
+        series = readers.snr_generalisation_series(data) if data else {}
     except Unreadable:
         return text
     fixed = [series[n] for n in ("reference", "snr_10") if n in series]
@@ -779,12 +779,12 @@ def _snr_test_caption(data: Optional[dict]) -> str:
 
 
 def _figures_5_6(res, d):
-    lim = fg.read_analysis(res.root, "uncontrolled_modes", "uncontrolled_limit", partial=True)[0]
-    longer = fg.read_analysis(res.root, "uncontrolled_modes", "longer_episodes", partial=True)[0]
-    return [(lambda: fg.uncontrolled_curve(res.root, lim, d / "5_6_uncontrolled_modes.png"),
+    lim = readers.read_analysis(res.root, "uncontrolled_modes", "uncontrolled_limit", partial=True)[0]
+    longer = readers.read_analysis(res.root, "uncontrolled_modes", "longer_episodes", partial=True)[0]
+    return [(lambda: plots.uncontrolled_curve(res.root, lim, d / "5_6_uncontrolled_modes.png"),
              "Learning curve with 27 aberrated modes and 21 controlled, against the limit "
              "(paper Fig. more_modes)."),
-            (lambda: fg.per_step_curves(longer, d / "5_6_longer_episodes.png",
+            (lambda: plots.per_step_curves(longer, d / "5_6_longer_episodes.png",
                                         title="27 modes, 21 controlled: the trained agents run "
                                         "for 8 steps (trained for 4, ringed)"),
              "Beyond the paper: the agents of the learning curve above run for "
