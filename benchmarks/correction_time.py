@@ -5,7 +5,7 @@ Usage: python benchmarks/correction_time.py [RUN_DIR] [--supervised DIR]
 Times, in one process on the same machine: the agent's policy (``RUN_DIR``, default
 ``results/reference``, first seed), maximum-likelihood phase diversity (default settings, 32
 starts), linearised phase diversity and the supervised MLP and CNN (trained networks from
-``--supervised`` (default ``docs/baselines_reference``) if there, else freshly initialised
+``--supervised`` (default ``results/estimators/baselines``) if there, else freshly initialised
 ones: the cost is the same). For each: one screen (the latency a testbed sees) and a batch of
 100 screens (per screen), jitted, after compilation, median of 5 calls. The simulator is not
 included.
@@ -41,7 +41,7 @@ def seconds(act, obs, repeats=5):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir", nargs="?", default="results/reference")
-    ap.add_argument("--supervised", default="docs/baselines_reference")
+    ap.add_argument("--supervised", default="results/estimators/baselines")
     args = ap.parse_args()
     policy = load_policies(args.run_dir)[0]
     p = policy.env_params

@@ -11,7 +11,7 @@ of seeds) are compared at equal conditions; without ``--speed`` each run's own r
 Usage::
 
     python scripts/agents_figure.py results/reference results/agents/naf results/agents/td3 \\
-        results/agents/sac --seeds 3 --speed docs/agents_speed.json \\
+        results/agents/sac --seeds 3 --speed results/agents/speed.json \\
         --output docs/figures/agents.png --table docs/agents_table.md
 """
 

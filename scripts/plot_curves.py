@@ -1,7 +1,7 @@
 """Compare learning curves: a run directory's mean and 25-75 % band across seeds, and the
 single curves of a readings-study curves CSV, on one paper-style figure.
 
-Usage: python scripts/plot_curves.py --run results/reference --curves docs/ablations_2M_curves.csv
+Usage: python scripts/plot_curves.py --run results/reference --curves results/studies/readings/ablations_2M_curves.csv
        [--max-steps 2000000] [--output docs/figures/ablations_2M.png]
 """
 

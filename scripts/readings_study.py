@@ -1,7 +1,7 @@
 """How the readings the paper leaves open move the learning curve (issue: reproduce section 5.1).
 
 Usage: python scripts/readings_study.py [--steps 2000000] [--seeds 0,1] [--variants all]
-       [--output docs/readings_study.csv]
+       [--output results/studies/readings/readings.csv]
 
 Each variant changes one open reading from the documented defaults and trains PPO (paper
 hyperparameters, the learning-rate schedule of a 10 M-step run, so that the short runs follow
@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--variants", default="all", help=f"comma-separated from {', '.join(VARIANTS)}")
     ap.add_argument("--schedule-steps", type=int, default=10_000_000,
                     help="total_timesteps of the learning-rate schedule (default: the paper's 10 M)")
-    ap.add_argument("--output", type=Path, default=Path("docs/readings_study.csv"))
+    ap.add_argument("--output", type=Path, default=Path("results/studies/readings/readings.csv"))
     ap.add_argument("--curves", type=Path, default=None,
                     help="CSV of the whole curve per variant (default: OUTPUT with _curves before .csv)")
     args = ap.parse_args()

@@ -1,7 +1,7 @@
 """Train the supervised baseline on several training distributions and score each on the benchmark.
 
     PYTHONPATH=src JAX_PLATFORMS=cpu python scripts/supervised_closed_loop.py \\
-        --variants all --results docs/supervised_closed_loop.json \\
+        --variants all --results results/estimators/supervised_closed_loop_variants.json \\
         --output docs/supervised_closed_loop.md
 
 Every variant is a :class:`~wavefront_rl.estimators.supervised.SupervisedConfig` trained on the
@@ -108,7 +108,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variants", default="all",
                     help=f"comma-separated subset of {', '.join(VARIANTS)}, or all")
-    ap.add_argument("--results", type=Path, default=Path("docs/supervised_closed_loop.json"))
+    ap.add_argument("--results", type=Path, default=Path("results/estimators/supervised_closed_loop_variants.json"))
     ap.add_argument("--output", type=Path, help="markdown table of the cached variants")
     ap.add_argument("--save-dir", type=Path, help="write each trained network to DIR/NAME")
     ap.add_argument("--retrain", action="store_true", help="ignore cached results of the list")

@@ -50,13 +50,13 @@ def test_compare_bad_input_one_line_errors(tiny_run, tmp_path, capsys):
 
 
 def test_compare_trains_again_a_cached_network_of_the_old_training(tmp_path, monkeypatch):
-    # docs/baselines_reference/supervised_mlp: the reference environment, 10 M samples, trained on
+    # results/estimators/baselines/supervised_mlp: the reference environment, 10 M samples, trained on
     # first-step images before training_states existed; compare's default trains on closed-loop
     # states now, so the cached network is not reused for it
     import shutil
     from pathlib import Path
 
-    legacy = Path(__file__).resolve().parents[1] / "docs" / "baselines_reference" / "supervised_mlp"
+    legacy = Path(__file__).resolve().parents[1] / "results" / "estimators" / "baselines" / "supervised_mlp"
     out = tmp_path / "cmp"
     shutil.copytree(legacy, out / "supervised_mlp")
 

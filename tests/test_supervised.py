@@ -17,7 +17,7 @@ from wavefront_rl.estimators.supervised import (
 #: The 3-mode problem (tip, tilt, defocus) at 60 nm RMS: it learns in seconds.
 P3 = EnvParams(n_modes=3, n_actuators=3, rms_nm=60.0)
 #: The old supervised network of docs/baselines.md (first-step training, before training_states).
-LEGACY = Path(__file__).resolve().parents[1] / "docs" / "baselines_reference" / "supervised_mlp"
+LEGACY = Path(__file__).resolve().parents[1] / "results" / "estimators" / "baselines" / "supervised_mlp"
 
 
 def _small(**fields):
@@ -134,7 +134,7 @@ def test_save_load_round_trip(mlp, tmp_path):
 
 
 def test_old_estimators_load_as_first_step_training(tmp_path):
-    # written before training_states existed (docs/baselines_reference): trained on first-step
+    # written before training_states existed (results/estimators/baselines): trained on first-step
     # images, and read back as such, not as the new default
     meta = json.loads((LEGACY / "estimator.json").read_text())
     assert "training_states" not in meta["config"]

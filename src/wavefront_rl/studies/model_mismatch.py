@@ -69,8 +69,8 @@ PRETRAINED_RUN = "agents/naf_1M"
 RANDOMIZED_RUN = "agents/naf_randomized"
 
 #: The supervised network trained on the model's closed-loop states (0.9987 on the benchmark,
-#: docs/supervised_closed_loop.md), relative to the repository's root.
-SUPERVISED_NETWORK = "docs/supervised_closed_loop_reference/supervised_mlp"
+#: docs/supervised_closed_loop.md), a zero-shot contender where the results folder has it.
+SUPERVISED_NETWORK = "estimators/supervised_closed_loop/supervised_mlp"
 
 #: Fine-tuning budgets of the issue, bench frames.
 FRAME_BUDGETS = (1_000, 10_000, 35_500, 100_000)
@@ -125,7 +125,7 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     phase diversity on the nominal model (``max_seeds``: the first seeds of each run only), and
     with ``myopic`` also myopic phase diversity; the agent trained on randomised benches
     (:data:`RANDOMIZED_RUN`) and the supervised network of
-    :data:`SUPERVISED_NETWORK` where the repository holding ``results`` has it."""
+    :data:`SUPERVISED_NETWORK` where ``results`` has them."""
     from ..estimators import MyopicConfig, MyopicPhaseDiversity, PhaseDiversity, PhaseDiversityConfig
     from ..runs.policy import load_policies
 
@@ -144,7 +144,7 @@ def contenders(results: Path, pd_starts: int, max_seeds: int = 2, myopic: bool =
     if myopic:
         act = MyopicPhaseDiversity(nominal, MyopicConfig(config)).policy()
         out["pd_myopic"] = (_stateless(act), [None], nominal)
-    network = Path(results).parent / SUPERVISED_NETWORK
+    network = Path(results) / SUPERVISED_NETWORK
     if network.is_dir():  # the supervised network trained on the model's closed loop
         from ..estimators import SupervisedEstimator
 
