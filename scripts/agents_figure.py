@@ -11,7 +11,7 @@ of seeds) are compared at equal conditions; without ``--speed`` each run's own r
 Usage::
 
     python scripts/agents_figure.py results/reference results/agents/naf results/agents/td3 \\
-        results/agents/sac --seeds 3 --speed docs/agents_speed.json \\
+        results/agents/sac --seeds 3 --speed results/agents/speed.json \\
         --output docs/figures/agents.png --table docs/agents_table.md
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wavefront_rl.reproduction.figures import read_run
+from wavefront_rl.reproduction.readers import read_run
 from wavefront_rl.runs.rundir import load_run_config, read_metrics
 
 THRESHOLDS = (0.9, 0.95, 0.98, 0.985, 0.99)
