@@ -156,8 +156,9 @@ def test_a_signal_during_the_start_up_is_acknowledged_and_obeyed_at_once(tmp_pat
     assert stopped - sent < 3.0, f"stopped after {stopped - sent:.1f} s"
     assert rc == 128 + sig
     assert not any("Traceback" in line for _, line in p.lines)
-    # the run directory holds its configuration only: --resume starts it from update 0
-    assert sorted(f.name for f in out.iterdir()) == ["config.toml"]
+    # the run directory holds its configuration only (and the lock file, released by the
+    # system at the exit): --resume starts it from update 0
+    assert sorted(f.name for f in out.iterdir()) in (["config.toml"], ["config.toml", "train.lock"])
 
 
 @pytest.mark.slow  # a fresh compilation: about 10 s
