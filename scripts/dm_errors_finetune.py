@@ -37,7 +37,6 @@ import jax
 import numpy as np
 
 import wavefront_rl  # noqa: F401  (registers the environment)
-from wavefront_rl.agents import offpolicy
 from wavefront_rl.env import core
 from wavefront_rl.env.benchmark import benchmark_keys, benchmark_screens, run_episode
 from wavefront_rl.env.params import EnvParams
@@ -63,8 +62,8 @@ def episode_strehl(act, p: EnvParams, screens) -> np.ndarray:
     return np.asarray(infos["strehl"][-1], np.float64)
 
 
-def agent_act(params, algo):
-    policy = offpolicy.policy_function(algo)
+def agent_act(agent, params, algo):
+    policy = agent.policy_function(algo)
     return lambda obs: policy(params, obs)
 
 
@@ -104,17 +103,17 @@ def main(argv=None):
         limit = np.asarray(jax.jit(lambda s: core.fitting_limit_strehl(s, p))(screens), np.float64)
         pd = episode_strehl(PhaseDiversity(p.nominal(), PhaseDiversityConfig(n_starts=args.starts))
                             .policy(p), p, screens)
-        zero = episode_strehl(agent_act(pretrained, cfg.algo), p, screens)
+        zero = episode_strehl(agent_act(cfg.agent, pretrained, cfg.algo), p, screens)
         env = gym.make("wavefront_rl/PhaseDiversity-v0",
                        **{f: getattr(p, f) for f in EnvParams.field_names()})
         t = time.perf_counter()
         # the policy file holds the actor and its observation statistics: a fresh critic
-        initial, _ = offpolicy.complete_params(pretrained, p.observation_size, p.n_actuators,
+        initial, _ = cfg.agent.complete_params(pretrained, p.observation_size, p.n_actuators,
                                                algo, seed=args.seed)
-        tuned = offpolicy.train_gymnasium(env, algo, total_steps=args.frames, seed=args.seed,
-                                          initial_params=initial)
+        tuned = cfg.agent.train_gymnasium_state(env, algo, total_steps=args.frames,
+                                                seed=args.seed, initial_params=initial).params
         seconds = time.perf_counter() - t
-        fine = episode_strehl(agent_act(offpolicy.acting_params(tuned), algo), p, screens)
+        fine = episode_strehl(agent_act(cfg.agent, cfg.agent.acting_params(tuned), algo), p, screens)
         if args.save:
             save_finetuned_run(Path(args.save) / name, tuned, algo, p, args.seed,
                                {"from": str(run), "frames": args.frames, "bench": label,

@@ -57,9 +57,9 @@ class Agent:
     """One trainable agent: its name, the module that implements it, and its file formats.
 
     ``load`` imports and returns the implementing module (called on first use, so that the
-    registry stays cheap to import). ``section`` is the name of its hyperparameter table in a run's ``config.toml``; the
-    formats are the strings written into its checkpoints and policy files (kept as runs have
-    always written them, so that committed runs still load). ``gymnasium_checkpoint_format``:
+    registry stays cheap to import). ``section`` is the name of its hyperparameter table in a
+    run's ``config.toml``; the formats are the strings written into its checkpoints and policy
+    files (kept as runs have always written them, so that committed runs still load). ``gymnasium_checkpoint_format``:
     that of the checkpoints of a training frame by frame through the Gymnasium interface
     (``train_gymnasium_state``; ``wavefront-rl train --bench``), ``None`` for an agent that
     cannot train so. ``predates_agents``: the agent of the runs written before there were

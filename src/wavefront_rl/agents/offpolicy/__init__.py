@@ -74,9 +74,10 @@ from .gymnasium import (GymnasiumState, checkpoint_dict, complete_params, empty_
                         fill_buffer, from_checkpoint_dict, train_gymnasium,
                         train_gymnasium_state)
 from .networks import (LOG_FLOOR, STREHL_FLOOR, Actor, Critic, Encoder, acting_params,
-                       actor_outputs, critic_loss, deterministic_action, init_normalizer, init_params,
-                       n_actions_of, policy_function, preprocess, q_values, reduce_q,
-                       scale_reward, transform_observation, transform_reward, update_normalizer)
+                       actor_outputs, critic_loss, deterministic_action, init_normalizer,
+                       init_params, n_actions_of, policy_function, preprocess, q_values,
+                       reduce_q, scale_reward, transform_observation, transform_reward,
+                       update_normalizer)
 from .strategies import (DEFAULT_PRECISION_RANK, NAF, SAC, STRATEGIES, TD3, Strategy,
                          init_precision, naf_advantage, naf_precision_matrix, target_entropy)
 from .update import (TrainState, explore, exploration_ladder, init, learning_rates,

@@ -205,9 +205,27 @@ class OffPolicyConfig(AgentConfigMethods):
 
 
 def _validate_config(c: OffPolicyConfig) -> None:
-    """Raise ``ValueError`` naming the first bad parameter and its allowed range."""
+    """Raise ``ValueError`` naming the first bad parameter and its allowed range (the checks in
+    the order of the fields' groups: sizes, learning, exploration, inputs and networks)."""
     require(c.algorithm in ALGORITHMS, "algorithm", f"one of {ALGORITHMS}", c.algorithm)
     strategy = STRATEGIES[c.algorithm]
+    _check_sizes(c)
+    _check_learning(c)
+    _check_exploration(c, strategy)
+    _check_inputs_and_networks(c, strategy)
+    require(is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
+            "total_timesteps",
+            f"an integer in [num_envs * steps_per_update = {c.batch_size}, 2**31)",
+            c.total_timesteps)
+    if c.learning_starts < c.minibatch_size:
+        warnings.warn(f"learning_starts = {c.learning_starts} is below minibatch_size = "
+                      f"{c.minibatch_size}: the first minibatches repeat the few transitions "
+                      "collected (raise learning_starts to at least minibatch_size)",
+                      stacklevel=4)
+
+
+def _check_sizes(c: OffPolicyConfig) -> None:
+    """Environments, iterations, gradient steps, minibatches and the buffer."""
     for name in ("num_envs", "steps_per_update", "gradient_steps", "policy_delay", "n_critics"):
         v = getattr(c, name)
         require(is_int(v) and v >= 1, name, "an integer >= 1", v)
@@ -223,6 +241,10 @@ def _validate_config(c: OffPolicyConfig) -> None:
     require(is_int(c.learning_starts) and 0 <= c.learning_starts <= c.buffer_size,
             "learning_starts", f"an integer in [0, buffer_size = {c.buffer_size}]",
             c.learning_starts)
+
+
+def _check_learning(c: OffPolicyConfig) -> None:
+    """Learning rates, their schedule and the networks' widths."""
     for name in ("critic_learning_rate", "actor_learning_rate"):
         v = getattr(c, name)
         require(is_real(v) and 0 < v < 1, name, "a number in (0, 1)", v)
@@ -236,6 +258,11 @@ def _validate_config(c: OffPolicyConfig) -> None:
             f"one of {CRITIC_REDUCTIONS}", c.critic_reduce)
     require(isinstance(c.critic_layer_norm, bool), "critic_layer_norm", "a bool",
             c.critic_layer_norm)
+
+
+def _check_exploration(c: OffPolicyConfig, strategy: Strategy) -> None:
+    """The noise std, its schedule and ladder (not for a strategy that learns its own
+    exploration), and SAC's entropy target and temperature."""
     require(is_real(c.exploration_std) and 0 <= c.exploration_std <= 1, "exploration_std",
             "a number in [0, 1] (action units)", c.exploration_std)
     if c.exploration_std_final is not None:
@@ -262,6 +289,11 @@ def _validate_config(c: OffPolicyConfig) -> None:
             c.target_entropy)
     require(is_real(c.init_temperature) and c.init_temperature > 0, "init_temperature",
             "a finite number > 0", c.init_temperature)
+
+
+def _check_inputs_and_networks(c: OffPolicyConfig, strategy: Strategy) -> None:
+    """Observation and reward transforms, the encoder and NAF's precision (what the strategy
+    allows)."""
     require(c.obs_transform in OBS_TRANSFORMS, "obs_transform", f"one of {OBS_TRANSFORMS}",
             c.obs_transform)
     for name in ("normalize_observations", "normalize_rewards", "residual_actor"):
@@ -282,12 +314,3 @@ def _validate_config(c: OffPolicyConfig) -> None:
                 "naf_precision_rank", "an integer in [1, 4096]", c.naf_precision_rank)
     require(c.reward_transform in REWARD_TRANSFORMS, "reward_transform",
             f"one of {REWARD_TRANSFORMS}", c.reward_transform)
-    require(is_int(c.total_timesteps) and c.batch_size <= c.total_timesteps < 2**31,
-            "total_timesteps",
-            f"an integer in [num_envs * steps_per_update = {c.batch_size}, 2**31)",
-            c.total_timesteps)
-    if c.learning_starts < c.minibatch_size:
-        warnings.warn(f"learning_starts = {c.learning_starts} is below minibatch_size = "
-                      f"{c.minibatch_size}: the first minibatches repeat the few transitions "
-                      "collected (raise learning_starts to at least minibatch_size)",
-                      stacklevel=4)

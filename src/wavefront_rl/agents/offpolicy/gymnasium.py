@@ -26,8 +26,8 @@ from .. import replay
 from .config import OffPolicyConfig
 from .networks import (acting_params, init_params, n_actions_of, preprocess, transform_observation,
                        transform_reward, update_normalizer)
-from .update import (_init_optimizers, _transition_example, exploration_ladder, explore,
-                     gradient_steps, learning_rates, scheduled_exploration_std,
+from .update import (exploration_ladder, explore, gradient_steps, init_optimizers,
+                     learning_rates, scheduled_exploration_std, transition_example,
                      with_learning_rates)
 
 
@@ -100,7 +100,7 @@ class GymnasiumState:
 
 def empty_buffer(obs_size: int, n_actions: int, cfg: OffPolicyConfig) -> replay.ReplayBuffer:
     """The empty replay buffer of one member (``cfg.buffer_size`` transitions)."""
-    return replay.init(cfg.buffer_size, _transition_example(obs_size, n_actions))
+    return replay.init(cfg.buffer_size, transition_example(obs_size, n_actions))
 
 
 def fill_buffer(buffer: replay.ReplayBuffer, transitions: dict) -> replay.ReplayBuffer:
@@ -178,8 +178,8 @@ def from_checkpoint_dict(raw: dict, obs_size: int, n_actions: int,
     params = init_params(jax.random.PRNGKey(0), obs_size, n_actions, cfg)
     member = jax.tree.map(lambda x: np.asarray(x)[0], raw["params"])
     params = _checked_params(member, params, "the checkpoint's parameters")
-    opt_state = flax.serialization.from_state_dict(_init_optimizers(params), raw["opt_state"])
-    for want, got in zip(jax.tree.leaves(_init_optimizers(params)), jax.tree.leaves(opt_state)):
+    opt_state = flax.serialization.from_state_dict(init_optimizers(params), raw["opt_state"])
+    for want, got in zip(jax.tree.leaves(init_optimizers(params)), jax.tree.leaves(opt_state)):
         if np.shape(want) != np.shape(got):
             raise ValueError(f"the checkpoint's optimiser state has an entry of shape "
                              f"{np.shape(got)}, this agent needs {np.shape(want)}")
@@ -211,9 +211,10 @@ def train_gymnasium(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm="naf")
     images then the previous command) and ``Box(-1, 1, (n_actions,))`` actions, one frame at a
     time: a testbed behind a Gymnasium wrapper, or ``gym.make("wavefront_rl/PhaseDiversity-v0")``.
 
-    The algorithm is that of :func:`~wavefront_rl.agents.offpolicy.update.update` with one environment: every step draws an exploring
-    action, and every ``cfg.num_envs`` steps the transitions join the buffer and
-    ``cfg.gradient_steps`` critic steps run (the same compiled functions). Episodes end when
+    The algorithm is that of :func:`~wavefront_rl.agents.offpolicy.update.update` with one
+    environment: every step draws an exploring action, and every ``cfg.num_envs`` steps the
+    transitions join the buffer and ``cfg.gradient_steps`` critic steps run (the same compiled
+    functions). Episodes end when
     the environment says so (terminated or truncated). The learning-rate schedule runs over
     ``total_steps`` (default ``cfg.total_timesteps``).
 
@@ -276,30 +277,12 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
     if resume_from is not None and initial_params is not None:
         raise ValueError("initial_params and resume_from are exclusive: a resumed training "
                          "continues its own parameters")
-    obs_space, act_space = env.observation_space, env.action_space
-    n_act, obs_size = int(np.prod(act_space.shape)), int(np.prod(obs_space.shape))
-    key = jax.random.PRNGKey(seed)
-    k_net, key = jax.random.split(key)
-    params = init_params(k_net, obs_size, n_act, cfg)
-    hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
-    if resume_from is None:
-        if initial_params is not None:
-            params = _checked_params(initial_params, params,
-                                     f"initial_params (obs_size={obs_size}, n_actions={n_act})")
-        opt_state = _init_optimizers(params)
-        buffer, start, episode, reset_seed = empty_buffer(obs_size, n_act, cfg), 0, 0, seed
-    else:
-        s = resume_from
-        require(is_int(s.steps) and 0 <= s.steps <= total, "resume_from.steps",
-                f"an integer in [0, total_steps = {total}]", s.steps)
-        params = _checked_params(s.params, params,
-                                 f"resume_from.params (obs_size={obs_size}, n_actions={n_act})")
-        opt_state, key = s.opt_state, jnp.asarray(s.key)
-        buffer = empty_buffer(obs_size, n_act, cfg) if s.buffer is None else s.buffer
-        start, episode = s.steps, s.episode + (1 if s.episode_frames else 0)
-        reset_seed = int(np.random.SeedSequence([seed, s.steps]).generate_state(1)[0] >> 1)
+    state, reset_seed = _starting_state(env, cfg, total, seed, initial_params, resume_from)
+    params, opt_state, key, buffer = state.params, state.opt_state, state.key, state.buffer
+    start, episode = state.steps, state.episode
     if replay is not None:
         buffer = fill_buffer(buffer, replay)
+    hyper = {k: jnp.float32(v) for k, v in cfg.numbers().items()}
     static = _host_config(cfg)
     obs, _ = env.reset(seed=reset_seed)
     pending = {"obs": [], "action": [], "reward": [], "std": [], "strehl": []}
@@ -325,12 +308,7 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
             batch = {k: jnp.asarray(np.stack(pending[k])) for k in ("obs", "action", "reward")}
             params, opt_state, buffer, aux = _host_learn(params, opt_state, buffer, batch, k_learn,
                                                          lrs, static)
-            info = {k: float(v) for k, v in aux.items()}
-            info.update(reward_mean=float(np.mean(pending["reward"])),
-                        strehl_measured_mean=float(np.mean(pending["strehl"])),
-                        exploration_std=float(np.mean(pending["std"])),
-                        critic_learning_rate=float(lrs[0]), actor_learning_rate=float(lrs[1]),
-                        episodes=episode)
+            info = _iteration_info(aux, pending, lrs, episode)
             pending = {k: [] for k in pending}
             go_on = True if callback is None else callback(steps, info) is not False
             if checkpoint is not None:
@@ -341,3 +319,43 @@ def train_gymnasium_state(env, cfg: OffPolicyConfig = OffPolicyConfig(algorithm=
     if pending["reward"]:  # the frames of a last, incomplete iteration: kept, not learned from
         buffer = fill_buffer(buffer, {k: np.stack(pending[k]) for k in ("obs", "action", "reward")})
     return GymnasiumState(params, opt_state, key, steps, episode, episode_frames, buffer)
+
+
+def _starting_state(env, cfg: OffPolicyConfig, total: int, seed: int,
+                    initial_params: Optional[dict], resume_from: Optional[GymnasiumState]):
+    """Where :func:`train_gymnasium_state` starts, as a :class:`GymnasiumState` (its buffer
+    empty or ``resume_from``'s; ``episode``: the number of the first episode it plays), and
+    the seed of the environment's first reset."""
+    n_act = int(np.prod(env.action_space.shape))
+    obs_size = int(np.prod(env.observation_space.shape))
+    key = jax.random.PRNGKey(seed)
+    k_net, key = jax.random.split(key)
+    params = init_params(k_net, obs_size, n_act, cfg)
+    if resume_from is None:
+        if initial_params is not None:
+            params = _checked_params(initial_params, params,
+                                     f"initial_params (obs_size={obs_size}, n_actions={n_act})")
+        return GymnasiumState(params, init_optimizers(params), key, 0, 0, 0,
+                              empty_buffer(obs_size, n_act, cfg)), seed
+    s = resume_from
+    require(is_int(s.steps) and 0 <= s.steps <= total, "resume_from.steps",
+            f"an integer in [0, total_steps = {total}]", s.steps)
+    params = _checked_params(s.params, params,
+                             f"resume_from.params (obs_size={obs_size}, n_actions={n_act})")
+    buffer = empty_buffer(obs_size, n_act, cfg) if s.buffer is None else s.buffer
+    # the episode in progress is cut off: it counts as finished if it had begun
+    episode = s.episode + (1 if s.episode_frames else 0)
+    reset_seed = int(np.random.SeedSequence([seed, s.steps]).generate_state(1)[0] >> 1)
+    return GymnasiumState(params, s.opt_state, jnp.asarray(s.key), s.steps, episode, 0,
+                          buffer), reset_seed
+
+
+def _iteration_info(aux: dict, pending: dict, lrs, episode: int) -> dict:
+    """What the callback gets after a learning iteration (:func:`train_gymnasium`)."""
+    info = {k: float(v) for k, v in aux.items()}
+    info.update(reward_mean=float(np.mean(pending["reward"])),
+                strehl_measured_mean=float(np.mean(pending["strehl"])),
+                exploration_std=float(np.mean(pending["std"])),
+                critic_learning_rate=float(lrs[0]), actor_learning_rate=float(lrs[1]),
+                episodes=episode)
+    return info

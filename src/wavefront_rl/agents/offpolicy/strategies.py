@@ -262,7 +262,8 @@ class NAF(Strategy):
         v_in = (obs if cfg.encoder != "shared"
                 else jnp.zeros((1, cfg.actor_hidden_sizes[0]), jnp.float32))
         n_actions = act.shape[-1]
-        value = jax.vmap(lambda k: critic_network(cfg, n_actions).init(k, v_in, act[:, :0])["params"])(
+        value_network = critic_network(cfg, n_actions)
+        value = jax.vmap(lambda k: value_network.init(k, v_in, act[:, :0])["params"])(
             jax.random.split(k_critic, cfg.n_critics))
         return {"value": value, **init_precision(k_precision, n_actions, cfg)}
 
@@ -276,7 +277,8 @@ class NAF(Strategy):
             mu = jnp.tanh(raw + residual_base(prev, cfg))
         else:
             mu = actor_outputs(actor_params, x, prev, cfg)
-        v = jax.vmap(lambda p: critic_network(cfg, n_actions).apply({"params": p}, x, action[..., :0]))(
+        value_network = critic_network(cfg, n_actions)
+        v = jax.vmap(lambda p: value_network.apply({"params": p}, x, action[..., :0]))(
             critic_params["value"])
         return v + naf_advantage(critic_params, action - mu, cfg)
 

@@ -60,7 +60,6 @@ class TrainState(MemberStateMethods):
     horizon: int = struct.field(pytree_node=False, default=4)
 
 
-
 def init(seeds: Sequence[int], env_params=EnvParams(), cfg=OffPolicyConfig(),
          evaluate: Optional[Callable[..., dict]] = None) -> TrainState:
     """Initial train state of several members (leading axis ``len(seeds)``); the arguments are
@@ -68,22 +67,22 @@ def init(seeds: Sequence[int], env_params=EnvParams(), cfg=OffPolicyConfig(),
     m = member_setup(seeds, env_params, cfg, OffPolicyConfig, evaluate, "offpolicy")
     obs_size, n_act = m.envs[0].observation_size, m.envs[0].n_actuators
     params = jax.vmap(lambda k: init_params(split_seed_key(k)[0], obs_size, n_act, m.cfg))(m.keys)
-    opt_state = jax.vmap(_init_optimizers)(params)
-    buffer = jax.vmap(lambda _: replay.init(m.cfg.buffer_size, _transition_example(obs_size, n_act)))(
-        jnp.arange(len(m.seeds)))
+    opt_state = jax.vmap(init_optimizers)(params)
+    example = transition_example(obs_size, n_act)
+    buffer = jax.vmap(lambda _: replay.init(m.cfg.buffer_size, example))(jnp.arange(len(m.seeds)))
     return TrainState(params, opt_state, buffer, m.env_state, m.obs, m.key,
                       jnp.zeros((len(m.seeds),), jnp.int32), m.numbers, m.env_params, m.cfg,
                       evaluate, m.swept, m.horizon)
 
 
-def _init_optimizers(params) -> dict:
+def init_optimizers(params) -> dict:
     """The Adam states of one member: actor, critic, temperature."""
     tx = optimizer()
     return {"actor": tx.init(params["actor"]), "critic": tx.init(params["critic"]),
             "alpha": tx.init(params["log_alpha"])}
 
 
-def _transition_example(obs_size: int, n_act: int) -> dict:
+def transition_example(obs_size: int, n_act: int) -> dict:
     """One transition as the replay buffer stores it (zeros)."""
     return {"obs": jnp.zeros((obs_size,), jnp.float32),
             "action": jnp.zeros((n_act,), jnp.float32), "reward": jnp.zeros((), jnp.float32)}
@@ -109,7 +108,6 @@ def exploration_ladder(exploration_std, cfg: OffPolicyConfig):
         return jnp.full((cfg.num_envs,), std)
     frac = jnp.arange(cfg.num_envs, dtype=jnp.float32) / (cfg.num_envs - 1)
     return std * (cfg.exploration_std_min / std) ** frac
-
 
 
 def explore(params, x, prev, key, cfg: OffPolicyConfig, exploration_std):
@@ -154,7 +152,6 @@ def gradient_steps(params, opt_state, buffer, key, cfg: OffPolicyConfig, n_actio
     (params, opt_state), aux = jax.lax.scan(
         block, (params, opt_state), jax.random.split(key, cfg.gradient_steps // cfg.policy_delay))
     return params, opt_state, jax.tree.map(jnp.mean, aux)
-
 
 
 def _update_one(state: TrainState, t):
