@@ -37,14 +37,15 @@ def test_recovers_the_diversity_error_and_sampling_that_bias_nominal_pd():
     images = images_from_observation(obs, P)
     pd = PhaseDiversityConfig(n_starts=2, start_iterations=10, iterations=40)
     x_nominal, _ = jax.jit(lambda i: fit_phase_diversity(i, P, pd))(images)
-    x, theta, _ = jax.jit(lambda i: fit_myopic(i, P, MyopicConfig(pd, iterations=80)))(images)
+    x, theta, _ = jax.jit(lambda i: fit_myopic(i, P, MyopicConfig(pd, iterations=160)))(images)
     theta = np.asarray(theta)
     np.testing.assert_allclose(theta[:, 0], 0.1, atol=0.01)
     np.testing.assert_allclose(np.exp(theta[:, 1]) * 2.0, 2.1, atol=0.01)
     err = np.linalg.norm(np.asarray(x) - SCREENS, axis=1)
     err_nominal = np.linalg.norm(np.asarray(x_nominal) - SCREENS, axis=1)
-    # noise-free: the nominal fit is biased by 7-15 nm, the myopic one within 2.5 nm (one screen
-    # stops at 1.9 nm after 80 iterations, the others below 0.05 nm)
+    # noise-free: the nominal fit is biased by 7-15 nm, the myopic one within 2.5 nm (below 0.002
+    # nm after 160 iterations with jax 0.10.2; after 80, the slowest screen was still at 6.2 nm
+    # with a diversity error of 0.065, where earlier jax versions had it at 1.9 nm)
     assert np.all(err < 2.5) and np.all(err_nominal > 3 * err), (err, err_nominal)
 
 
