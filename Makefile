@@ -26,22 +26,17 @@ setup: $(STAMP)
 # subprocesses of the tests would otherwise each compile the same few thousand eager
 # operations again.
 JAX_CACHE := JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
-# The tests' programs are tiny trainings and fits, whose time is XLA compiling them, not running
-# them: the tests compile without LLVM's optimisation passes (a PPO test pair cold: 27 s against
-# 37 s). tests/test_golden.py still matches its pinned numbers bit for bit at that level. Only
-# the tests: `make train` and every command a user runs compile at XLA's default level.
-TEST_ENV := $(JAX_CACHE) XLA_FLAGS=--xla_backend_optimization_level=0
 
 # The fast suite (a few minutes on a 2-core machine): everything but the tests marked slow, in
 # two pytest-xdist workers (most of the time is XLA compilation, one core per program).
 test: $(STAMP)
-	$(TEST_ENV) $(VENV)/bin/python -m pytest tests -m "not slow" -n 2
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -m "not slow" -n 2
 
 # Everything, the long trainings marked slow included, in two workers (what CI runs). The slow
 # tests go first (tests/conftest.py) and each worker takes one test at a time (--maxschedchunk 1),
 # so that neither worker is left with a long test at the end.
 test-all: $(STAMP)
-	$(TEST_ENV) $(VENV)/bin/python -m pytest tests -n 2 --maxschedchunk 1
+	$(JAX_CACHE) $(VENV)/bin/python -m pytest tests -n 2 --maxschedchunk 1
 
 # ruff's default checks (pyproject.toml [tool.ruff]) on the code, tests, benchmarks and scripts;
 # CI runs it before the tests.
