@@ -26,7 +26,7 @@ import numpy as np
 
 from .._checks import is_int, require
 from . import dm as _dm
-from .instrument import images_of_phase, strehl_on_axis, strehl_peak, wrapped_phase_stats
+from .instrument import images_of_phase, strehl_from_images, wrapped_phase_stats
 from .mirror import DeformableMirror, mirror_for, nm_per_rad, pupil_rms, register_mirror_kind
 
 #: ``EnvParams`` field names of :func:`~wavefront_rl.optics.dm.check_geometry`'s arguments.
@@ -215,9 +215,7 @@ class ActuatorMirror(DeformableMirror):
     def _strehl_of(self, aberration_nm, action, params):
         action = jnp.clip(action, -1.0, 1.0)
         clean = images_of_phase(params.instrument, self.phase_rad(aberration_nm, action, params))
-        if params.strehl_definition == "on_axis":
-            return strehl_on_axis(clean)
-        return strehl_peak(clean)
+        return strehl_from_images(clean, params.strehl_definition)
 
     def fitting_limit(self, aberration_nm, params) -> dict:
         """:func:`wavefront_rl.optics.dm.fitting_limit` of the screen's Zernike wavefront
