@@ -285,11 +285,13 @@ def _train(args) -> int:
     return _interrupted_code() if summary["interrupted"] else 0
 
 
-def _interrupted_code() -> int:
-    """130 after SIGINT, 143 after SIGTERM (128 + the signal's number), as a shell reports it."""
+def _interrupted_code(stop=None) -> int:
+    """130 after SIGINT, 143 after SIGTERM (128 + the signal's number), as a shell reports it:
+    the first signal ``stop`` (a :class:`~wavefront_rl.runs.signals.Stop`; default: the one
+    listening now) received; 130 when no listener saw one (a ``KeyboardInterrupt``)."""
     from .runs import signals
 
-    stop = signals.current()
+    stop = stop or signals.current()
     return 130 if stop is None else stop.exit_code
 
 
@@ -537,12 +539,12 @@ def main(argv=None) -> int:
         # would tear JAX down under that thread (an abort), so leave now, as the user asked.
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(130 if stop is None else stop.exit_code)
+        os._exit(_interrupted_code(stop))
     except (SweepInterrupted, KeyboardInterrupt):
         # A sweep whose training was interrupted (it said how to resume) or Ctrl-C outside a
         # training: the shell's convention for an interrupted command, so that `&&` does not
         # go on.
-        return 130 if stop is None else stop.exit_code
+        return _interrupted_code(stop)
 
 
 if __name__ == "__main__":
