@@ -284,7 +284,7 @@ def _agent_config_classes() -> dict[str, set[str]]:
                for node in ast.walk(_parse(path))
                if isinstance(node, ast.ClassDef) and node.name.endswith("Config")}
     out = {}
-    for module in {getattr(a, "module_name", None) or a.module.__name__ for a in agents.AGENTS.values()}:
+    for module in {a.module.__name__ for a in agents.AGENTS.values()}:
         tree = _parse(modules[module])
         bound = {node.name for node in tree.body
                  if isinstance(node, ast.ClassDef) and node.name == "Config"}

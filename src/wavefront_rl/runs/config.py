@@ -74,14 +74,6 @@ def _field_tables() -> dict[str, dict]:
     }
 
 
-def __getattr__(name: str):
-    """``SECTION_FIELDS`` (the fields each section may set), ``FLOAT_FIELDS`` (those read as
-    floats) and ``TUPLE_FIELDS`` (those read as tuples), by section: :func:`_field_tables`."""
-    if name in ("SECTION_FIELDS", "FLOAT_FIELDS", "TUPLE_FIELDS"):
-        return _field_tables()[name.lower()]
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the problem in one line."""
 
